@@ -1,0 +1,326 @@
+"""Sans-IO codec: bytes in, validated messages out, and back. No sockets, no clocks.
+
+Goals, in order: never raise anything but a ``ProtocolError``; never buffer without bound;
+never lose, duplicate or reorder a valid message; be fast enough that decoding is not what
+limits the robot (>= 100k SetVelocity frames/s on one core).
+
+Plan for a stream: ``FrameDecoder.feed(data)`` appends to one buffer; ``next_message()``
+returns the next complete message, None until enough bytes have arrived, or raises the error
+of the one bad frame it just consumed (so the caller can answer it and call again). The length
+prefix is checked the moment its four bytes are in, so an oversized frame is refused before
+any of its payload is stored.
+
+Worst case (DoS): a peer that sends only partial frames holds at most
+``4 + max_frame_bytes`` bytes here, plus the chunk being fed; a peer that sends complete
+frames costs one msgpack unpack and one pydantic validation each, bounded by the frame size.
+The caller must drain ``next_message()`` after each ``feed()``; then the buffer never holds
+more than one partial frame plus one transport read.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+from pydantic import ValidationError
+
+from protocol._errors import (
+    DecoderClosed,
+    FrameTooLarge,
+    MalformedPayload,
+    MissingField,
+    NonFiniteNumber,
+    NotAMap,
+    OutOfRange,
+    ProtocolError,
+    TooManyItems,
+    TruncatedFrame,
+    UnknownField,
+    UnknownMessageType,
+    UnsupportedVersion,
+    ValidationFailed,
+    WrongType,
+)
+from protocol._messages import (
+    MAX_SEQ,
+    MAX_WAYPOINTS_HARD,
+    MESSAGE_ADAPTER,
+    PROTOCOL_VERSION,
+    Hello,
+    Message,
+    _Wire,
+)
+
+HEADER_BYTES = 4
+"""Length prefix: unsigned 32-bit big-endian count of the payload bytes that follow."""
+DEFAULT_MAX_FRAME_BYTES = 64 * 1024
+DEFAULT_MAX_WAYPOINTS = 256
+
+_HEADER = struct.Struct(">I")
+_COMPACT_THRESHOLD_BYTES = 64 * 1024
+"""Consumed bytes are dropped from the buffer's front once this many have accumulated."""
+_MAX_ECHO_CHARS = 60
+"""How much of an offending value an error message repeats back."""
+
+
+@dataclass(frozen=True, slots=True)
+class CodecLimits:
+    """Bounds the decoder enforces; the daemon fills them from its configuration."""
+
+    max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES
+    """Largest payload accepted or produced, excluding the 4-byte prefix [bytes]."""
+    max_waypoints: int = DEFAULT_MAX_WAYPOINTS
+    """Longest SetTrajectory accepted (at most the schema's hard cap of 4096)."""
+
+    def __post_init__(self) -> None:
+        if not 16 <= self.max_frame_bytes <= 2**32 - 1:
+            raise ValueError(
+                f"max_frame_bytes must be in [16, 2**32 - 1], got {self.max_frame_bytes}"
+            )
+        if not 1 <= self.max_waypoints <= MAX_WAYPOINTS_HARD:
+            raise ValueError(
+                f"max_waypoints must be in [1, {MAX_WAYPOINTS_HARD}], got {self.max_waypoints}"
+            )
+
+
+DEFAULT_LIMITS = CodecLimits()
+
+
+# --- encoding -------------------------------------------------------------------------------
+
+
+def encode_payload(message: _Wire, limits: CodecLimits = DEFAULT_LIMITS) -> bytes:
+    """Return the msgpack map of ``message``: keys in declaration order, None fields omitted.
+
+    Floats are always float64, integers take msgpack's shortest form, ``bytes`` are bin.
+    Raises FrameTooLarge when the payload would exceed ``limits.max_frame_bytes``.
+    """
+    payload: bytes = msgpack.packb(message.model_dump(exclude_none=True), use_bin_type=True)
+    if len(payload) > limits.max_frame_bytes:
+        raise FrameTooLarge(
+            f"encoded payload is {len(payload)} bytes, limit is {limits.max_frame_bytes}",
+            seq=getattr(message, "seq", None),
+            message_type=getattr(message, "type", None),
+        )
+    return payload
+
+
+def encode_frame(message: _Wire, limits: CodecLimits = DEFAULT_LIMITS) -> bytes:
+    """Return ``message`` as one stream frame (and one UDP datagram): prefix + payload."""
+    payload = encode_payload(message, limits)
+    return _HEADER.pack(len(payload)) + payload
+
+
+# --- decoding one payload -------------------------------------------------------------------
+
+# pydantic error type -> our error class. Anything not listed is a type mismatch.
+_PYDANTIC_ERROR_CLASSES: dict[str, type[ValidationFailed]] = {
+    "missing": MissingField,
+    "union_tag_not_found": MissingField,
+    "union_tag_invalid": UnknownMessageType,
+    "extra_forbidden": UnknownField,
+    "finite_number": NonFiniteNumber,
+    "greater_than": OutOfRange,
+    "greater_than_equal": OutOfRange,
+    "less_than": OutOfRange,
+    "less_than_equal": OutOfRange,
+    "literal_error": OutOfRange,
+    "string_too_long": OutOfRange,
+    "string_too_short": OutOfRange,
+    "bytes_too_long": OutOfRange,
+    "too_long": TooManyItems,
+    "too_short": TooManyItems,
+}
+
+
+def _echo(value: object) -> str:
+    """A short repr of an offending value for an error message."""
+    text = repr(value)
+    return text if len(text) <= _MAX_ECHO_CHARS else text[: _MAX_ECHO_CHARS - 3] + "..."
+
+
+def _identify(obj: dict[Any, Any]) -> tuple[str | None, int | None]:
+    """Best-effort ``type`` and ``seq`` of a map, for error reports (never raises)."""
+    raw_type = obj.get("type")
+    message_type = raw_type[:64] if isinstance(raw_type, str) else None
+    raw_seq = obj.get("seq")
+    seq = raw_seq if type(raw_seq) is int and 0 <= raw_seq <= MAX_SEQ else None
+    return message_type, seq
+
+
+def _translate(exc: ValidationError, message_type: str | None, seq: int | None) -> ProtocolError:
+    """Turn pydantic's report into the one ProtocolError subclass of its first problem."""
+    problems = exc.errors(include_url=False)
+    first = problems[0]
+    kind = first["type"]
+    error_class = _PYDANTIC_ERROR_CLASSES.get(kind, WrongType)
+    location = first["loc"]
+    if kind in ("union_tag_not_found", "union_tag_invalid"):
+        field = "type"
+    else:
+        # loc starts with the union tag ("SetVelocity", ...) when the tag was valid.
+        field = ".".join(str(part) for part in location[1:]) or None
+    reason = first["msg"]
+    if kind == "union_tag_invalid":
+        reason = f"unknown message type {_echo(first['input'])}"
+    elif kind not in ("missing", "union_tag_not_found"):
+        reason = f"{reason}, got {_echo(first['input'])}"
+    if len(problems) > 1:
+        reason += f" (and {len(problems) - 1} more problem(s))"
+    return error_class(reason, seq=seq, message_type=message_type, field=field)
+
+
+def decode_payload(payload: bytes | bytearray, limits: CodecLimits = DEFAULT_LIMITS) -> Message:
+    """Decode and validate one frame's payload (without its prefix) into a message.
+
+    Raises exactly one ProtocolError subclass for any bad input; none of them is fatal, since
+    the frame boundary is already known.
+    """
+    try:
+        obj = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True)
+    except Exception as exc:  # msgpack raises several unrelated types; all mean "bad bytes"
+        raise MalformedPayload(f"payload is not one msgpack object: {exc}") from None
+    if not isinstance(obj, dict):
+        raise NotAMap(f"top-level msgpack object is a {type(obj).__name__}, not a map")
+    message_type, seq = _identify(obj)
+    if message_type == "SetTrajectory":
+        waypoints = obj.get("waypoints")
+        if isinstance(waypoints, list) and len(waypoints) > limits.max_waypoints:
+            raise TooManyItems(
+                f"{len(waypoints)} waypoints, this robot accepts at most {limits.max_waypoints}",
+                seq=seq,
+                message_type=message_type,
+                field="waypoints",
+            )
+    try:
+        message = MESSAGE_ADAPTER.validate_python(obj)
+    except ValidationError as exc:
+        raise _translate(exc, message_type, seq) from None
+    if type(message) is Hello and message.version != PROTOCOL_VERSION:
+        raise UnsupportedVersion(
+            f"peer speaks protocol version {message.version}, this side speaks {PROTOCOL_VERSION}",
+            seq=seq,
+            message_type="Hello",
+            field="version",
+        )
+    return message
+
+
+def decode_datagram(datagram: bytes, limits: CodecLimits = DEFAULT_LIMITS) -> Message:
+    """Decode one UDP datagram, which must hold exactly one frame, prefix included.
+
+    The prefix lets a receiver tell a datagram the kernel truncated (TruncatedFrame) from a
+    whole one. No error here is fatal to the socket: drop the datagram and count it.
+    """
+    if len(datagram) < HEADER_BYTES:
+        raise TruncatedFrame(f"datagram of {len(datagram)} bytes has no complete length prefix")
+    (length,) = _HEADER.unpack_from(datagram, 0)
+    if length > limits.max_frame_bytes:
+        raise FrameTooLarge(f"frame announces {length} bytes, limit is {limits.max_frame_bytes}")
+    available = len(datagram) - HEADER_BYTES
+    if length > available:
+        raise TruncatedFrame(f"frame announces {length} bytes, datagram holds {available}")
+    if length < available:
+        raise MalformedPayload(
+            f"datagram holds {available - length} bytes after its {length}-byte frame"
+        )
+    return decode_payload(memoryview(datagram)[HEADER_BYTES:], limits)
+
+
+# --- decoding a stream ----------------------------------------------------------------------
+
+
+class FrameDecoder:
+    """Incremental decoder of a stream of length-prefixed frames (TCP, Unix socket).
+
+    Usage::
+
+        decoder.feed(data)
+        while True:
+            try:
+                message = decoder.next_message()
+            except ProtocolError as exc:
+                if exc.fatal: close the stream; break
+                answer with Error(in_reply_to=exc.seq, code=exc.code); continue
+            if message is None: break   # wait for more bytes
+            handle(message)
+    """
+
+    __slots__ = ("_buffer", "_closed_by", "_limits", "_position")
+
+    def __init__(self, limits: CodecLimits = DEFAULT_LIMITS) -> None:
+        self._limits = limits
+        self._buffer = bytearray()
+        self._position = 0  # start of the first unconsumed byte in _buffer
+        self._closed_by: ProtocolError | None = None
+
+    @property
+    def buffered_bytes(self) -> int:
+        """Bytes received but not yet consumed as a frame."""
+        return len(self._buffer) - self._position
+
+    @property
+    def closed(self) -> bool:
+        """True after a fatal error or end of stream; the decoder accepts nothing more."""
+        return self._closed_by is not None
+
+    def feed(self, data: bytes | bytearray | memoryview) -> None:
+        """Append received bytes. Raises DecoderClosed after a fatal error or end of stream."""
+        if self._closed_by is not None:
+            raise DecoderClosed(f"decoder is closed ({self._closed_by.code})")
+        self._buffer += data
+
+    def next_message(self) -> Message | None:
+        """Return the next message, None until a whole frame is buffered, or raise its error.
+
+        A non-fatal error consumes its frame: call again for the next one. A fatal error
+        (FrameTooLarge) closes the decoder.
+        """
+        if self._closed_by is not None:
+            raise DecoderClosed(f"decoder is closed ({self._closed_by.code})")
+        buffer = self._buffer
+        start = self._position
+        available = len(buffer) - start
+        if available < HEADER_BYTES:
+            self._compact()
+            return None
+        (length,) = _HEADER.unpack_from(buffer, start)
+        if length > self._limits.max_frame_bytes:
+            error = FrameTooLarge(
+                f"frame announces {length} bytes, limit is {self._limits.max_frame_bytes}"
+            )
+            self._close(error)
+            raise error
+        end = start + HEADER_BYTES + length
+        if end > len(buffer):
+            self._compact()
+            return None
+        self._position = end
+        return decode_payload(buffer[start + HEADER_BYTES : end], self._limits)
+
+    def end_of_stream(self) -> None:
+        """Tell the decoder the peer closed; raises TruncatedFrame if a partial frame remains.
+
+        Call it only after draining ``next_message()``.
+        """
+        if self._closed_by is not None:
+            return
+        leftover = self.buffered_bytes
+        if leftover:
+            error = TruncatedFrame(f"stream ended with {leftover} bytes of an incomplete frame")
+            self._close(error)
+            raise error
+        self._close(DecoderClosed("end of stream"))
+
+    def _compact(self) -> None:
+        """Drop consumed bytes once enough have piled up (amortised O(1) per byte)."""
+        if self._position >= _COMPACT_THRESHOLD_BYTES or self._position == len(self._buffer):
+            del self._buffer[: self._position]
+            self._position = 0
+
+    def _close(self, error: ProtocolError) -> None:
+        self._closed_by = error
+        self._buffer = bytearray()
+        self._position = 0
