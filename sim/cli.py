@@ -27,10 +27,50 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _demo(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
+    from sim.demo import run_demo
+
+    if args.json:
+        summary = run_demo(duration_s=args.duration)
+        print(json.dumps({k: v for k, v in asdict(summary).items() if k != "progress"}))
+        return 0
+    print("racbot-sim demo: lock-step run of the control step on a simulated robot "
+          f"({args.duration:g} s of simulated time)")
+    summary = run_demo(duration_s=args.duration, on_progress=print)
+    print(f"commands sent / acked / errors: {summary.commands_sent} / "
+          f"{summary.commands_acked} / {summary.errors}")
+    if summary.final_pose_error_m is not None:
+        heading = summary.final_heading_error_rad
+        print(f"final setPoint error: {summary.final_pose_error_m * 100:.2f} cm"
+              + (f", heading {heading:.3f} rad" if heading is not None else ""))
+    print(f"estimate error (dead reckoning vs true): {summary.estimate_error_m * 1000:.2f} mm")
+    print(f"adaptive mass estimate {summary.final_mass_estimate_kg:.2f} kg "
+          f"(true {summary.true_mass_kg:.2f} kg); max |duty| {summary.max_abs_duty:.1%}; "
+          f"fault ticks {summary.faults}")
+    return 0
+
+
+def _positive_seconds(text: str) -> float:
+    value = float(text)
+    if not 0.0 < value <= 3600.0:
+        raise argparse.ArgumentTypeError(f"must be in (0, 3600] seconds, got {text}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of racbot-sim (exposed for tests and docs)."""
     parser = make_parser("racbot-sim", "Simulator, fake services, demo and benchmarks.")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    demo = commands.add_parser(
+        "demo", help="scripted brain drives the control step on a simulated robot",
+        description="Lock-step demo: setVelocity, setVelocity at 1.3 rad, Halt, setPoint to "
+        "(0, 0); prints progress and a summary.")
+    demo.add_argument("--duration", type=_positive_seconds, default=14.0,
+                      help="simulated seconds to run (default 14)")
+    demo.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    demo.set_defaults(handler=_demo)
     bench = commands.add_parser("bench", help="measure speed figures next to their floors")
     bench.add_argument("--quick", action="store_true", help="fewer repetitions")
     bench.add_argument("--json", action="store_true", help="one JSON object on stdout")

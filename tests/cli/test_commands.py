@@ -1,0 +1,88 @@
+"""The three installed commands, run as a user runs them: as processes, with timeouts."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+import protocol
+import racbotd
+
+COMMAND_TIMEOUT_S = 120.0
+
+ENTRY_POINTS = {
+    "racbotd": "racbotd.cli",
+    "racbotctl": "racbotd.ctl",
+    "racbot-sim": "sim.cli",
+}
+
+
+def run(command: str, *args: str) -> subprocess.CompletedProcess[str]:
+    """Run an installed command through its module (same code, no PATH dependence)."""
+    return subprocess.run(
+        [sys.executable, "-m", ENTRY_POINTS[command], *args],
+        capture_output=True, text=True, timeout=COMMAND_TIMEOUT_S, check=False,
+    )
+
+
+@pytest.mark.parametrize("command", sorted(ENTRY_POINTS))
+def test_every_command_answers_version_and_help_with_subcommands(command):
+    version = run(command, "--version")
+    assert version.returncode == 0
+    assert version.stdout.strip() == f"{command} {racbotd.__version__}"
+    helped = run(command, "--help")
+    assert helped.returncode == 0 and "COMMAND" in helped.stdout
+    bare = run(command)
+    assert bare.returncode == 2 and "required" in bare.stderr
+
+
+def test_encode_then_decode_round_trips_a_message():
+    message = {"type": "SetPoint", "seq": 5, "stamp_s": 1.5, "x_m": 0.25, "y_m": -1.0}
+    encoded = run("racbotctl", "encode", json.dumps(message))
+    assert encoded.returncode == 0, encoded.stderr
+    frame = bytes.fromhex(encoded.stdout.strip())
+    assert protocol.decode_datagram(frame) == protocol.SetPoint(**message)
+    decoded = run("racbotctl", "decode", encoded.stdout)
+    assert decoded.returncode == 0
+    assert json.loads(decoded.stdout) == message
+
+
+@pytest.mark.parametrize(
+    ("args", "status", "needle"),
+    [
+        (["encode", "{not json"], 2, "not JSON"),
+        (["encode", "[1, 2]"], 2, "JSON object"),
+        (["encode", '{"type": "Kick", "seq": 1, "stamp_s": 0.0, "power": 3}'], 2,
+         "out_of_range (Kick, seq 1, field 'power')"),
+        (["decode", "zz"], 2, "not hex"),
+        (["decode", "ffffffff00"], 1, "frame_too_large"),
+        (["decode", "0000002183a4"], 1, "truncated_frame"),
+    ],
+)
+def test_bad_input_gets_one_clear_line_and_a_nonzero_exit(args, status, needle):
+    result = run("racbotctl", *args)
+    assert result.returncode == status
+    assert needle in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+
+
+def test_demo_drives_the_robot_to_its_setpoint_and_answers_every_command():
+    result = run("racbot-sim", "demo", "--json")
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout)
+    assert summary["commands_sent"] == summary["commands_acked"] >= 4
+    assert summary["errors"] == 0 and summary["faults"] == 0
+    assert summary["final_pose_error_m"] < 0.02
+    assert summary["final_heading_error_rad"] < 0.1
+    assert summary["max_abs_duty"] <= 1.0
+
+
+def test_bench_quick_json_emits_its_figures():
+    result = run("racbot-sim", "bench", "--quick", "--json")
+    assert result.returncode == 0, result.stderr
+    figures = json.loads(result.stdout)
+    for key in ("decode_msgs_per_s", "unpack_floor_msgs_per_s"):
+        assert figures[key] > 0
