@@ -7,8 +7,21 @@ import argparse
 from racbotd import __version__
 
 
-def make_parser(prog: str, description: str) -> argparse.ArgumentParser:
-    """An argparse parser with ``--version`` and a required subcommand group."""
+def make_parser(
+    prog: str, description: str
+) -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
+    """A parser with ``--version`` and a required subcommand; returns (parser, subcommands).
+
+    Each subcommand sets ``handler``: a function of the parsed namespace returning the exit
+    status (see ``dispatch``).
+    """
     parser = argparse.ArgumentParser(prog=prog, description=description)
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
-    return parser
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    return parser, commands
+
+
+def dispatch(parser: argparse.ArgumentParser, argv: list[str] | None) -> int:
+    """Parse ``argv`` and run the chosen subcommand's handler; returns its exit status."""
+    args = parser.parse_args(argv)
+    return args.handler(args)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from racbotd._cli_common import make_parser
+from racbotd._cli_common import dispatch, make_parser
 
 
 def _check_config(args: argparse.Namespace) -> int:
@@ -23,8 +23,7 @@ def _check_config(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of racbotd (exposed for tests and docs)."""
-    parser = make_parser("racbotd", "Motion-control service of a differential soccer robot.")
-    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    parser, commands = make_parser("racbotd", "Motion-control service of a soccer robot.")
     check = commands.add_parser(
         "check-config",
         help="validate a configuration file and print the effective configuration",
@@ -38,8 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``racbotd``; returns the process exit status."""
-    args = build_parser().parse_args(argv)
-    return args.handler(args)
+    return dispatch(build_parser(), argv)
 
 
 if __name__ == "__main__":

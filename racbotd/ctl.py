@@ -15,7 +15,7 @@ import sys
 import msgpack
 
 import protocol
-from racbotd._cli_common import make_parser
+from racbotd._cli_common import dispatch, make_parser
 
 
 def _encode(args: argparse.Namespace) -> int:
@@ -69,17 +69,20 @@ def _decode(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of racbotctl (exposed for tests and docs)."""
-    parser = make_parser("racbotctl", "Operator tool for racbotd.")
-    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    parser, commands = make_parser("racbotctl", "Operator tool for racbotd.")
     encode = commands.add_parser(
-        "encode", help="encode a message given as JSON into a frame (hex)",
+        "encode",
+        help="encode a message given as JSON into a frame (hex)",
         description="Validate a message written as a JSON object, print its frame in hex. "
-        'Example: racbotctl encode \'{"type": "Halt", "seq": 1, "stamp_s": 0.0}\'')
+        'Example: racbotctl encode \'{"type": "Halt", "seq": 1, "stamp_s": 0.0}\'',
+    )
     encode.add_argument("message", help="the message as a JSON object, with its type")
     encode.set_defaults(handler=_encode)
     decode = commands.add_parser(
-        "decode", help="decode frames given in hex into JSON, one line each",
-        description="Decode one or more concatenated frames (hex, whitespace ignored).")
+        "decode",
+        help="decode frames given in hex into JSON, one line each",
+        description="Decode one or more concatenated frames (hex, whitespace ignored).",
+    )
     decode.add_argument("hex", help="frame bytes in hex")
     decode.set_defaults(handler=_decode)
     return parser
@@ -87,8 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``racbotctl``; returns the process exit status."""
-    args = build_parser().parse_args(argv)
-    return args.handler(args)
+    return dispatch(build_parser(), argv)
 
 
 if __name__ == "__main__":

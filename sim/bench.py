@@ -18,8 +18,9 @@ def _velocity_stream(count: int) -> bytes:
     """``count`` distinct SetVelocity frames, as the brain would send them."""
     return b"".join(
         protocol.encode_frame(
-            protocol.SetVelocity(seq=i, stamp_s=i * 0.01, angle_rad=0.001 * (i % 1000),
-                                 speed_mps=0.3)
+            protocol.SetVelocity(
+                seq=i, stamp_s=i * 0.01, angle_rad=0.001 * (i % 1000), speed_mps=0.3
+            )
         )
         for i in range(count)
     )
@@ -33,9 +34,12 @@ def decode_rate(frames_per_batch: int = 20_000, batches: int = 7) -> dict[str, f
     floor below which no msgpack-based decoder can go.
     """
     stream = _velocity_stream(frames_per_batch)
-    payloads = [protocol.encode_payload(
-        protocol.SetVelocity(seq=i, stamp_s=0.0, angle_rad=0.0, speed_mps=0.3))
-        for i in range(frames_per_batch)]
+    payloads = [
+        protocol.encode_payload(
+            protocol.SetVelocity(seq=i, stamp_s=0.0, angle_rad=0.0, speed_mps=0.3)
+        )
+        for i in range(frames_per_batch)
+    ]
     rates, floors = [], []
     for _ in range(batches):
         decoder = protocol.FrameDecoder()

@@ -7,22 +7,28 @@ import json
 import platform
 import sys
 
-from racbotd._cli_common import make_parser
+from racbotd._cli_common import dispatch, make_parser
 
 
 def _bench(args: argparse.Namespace) -> int:
+    from racbotd.control._timing import measure_step_us
     from sim import bench
 
     frames, batches = (5_000, 5) if args.quick else (20_000, 9)
+    step = measure_step_us(20_000 if args.quick else 100_000)
     results: dict[str, object] = {
         "machine": {"python": platform.python_version(), "cpu": platform.machine()},
         **bench.decode_rate(frames_per_batch=frames, batches=batches),
+        "step_no_ekf_us": {"p50": step["median_us"], "p99": step["p99_us"]},
     }
     if args.json:
         print(json.dumps(results))
     else:
         for key, value in results.items():
-            shown = f"{value:,.0f}" if isinstance(value, float) else value
+            if isinstance(value, dict) and "p50" in value:
+                shown = f"p50 {value['p50']:.1f}  p99 {value['p99']:.1f}"
+            else:
+                shown = f"{value:,.0f}" if isinstance(value, float) else value
             print(f"{key:28s} {shown}")
     return 0
 
@@ -36,19 +42,27 @@ def _demo(args: argparse.Namespace) -> int:
         summary = run_demo(duration_s=args.duration)
         print(json.dumps({k: v for k, v in asdict(summary).items() if k != "progress"}))
         return 0
-    print("racbot-sim demo: lock-step run of the control step on a simulated robot "
-          f"({args.duration:g} s of simulated time)")
+    print(
+        "racbot-sim demo: lock-step run of the control step on a simulated robot "
+        f"({args.duration:g} s of simulated time)"
+    )
     summary = run_demo(duration_s=args.duration, on_progress=print)
-    print(f"commands sent / acked / errors: {summary.commands_sent} / "
-          f"{summary.commands_acked} / {summary.errors}")
+    print(
+        f"commands sent / acked / errors: {summary.commands_sent} / "
+        f"{summary.commands_acked} / {summary.errors}"
+    )
     if summary.final_pose_error_m is not None:
         heading = summary.final_heading_error_rad
-        print(f"final setPoint error: {summary.final_pose_error_m * 100:.2f} cm"
-              + (f", heading {heading:.3f} rad" if heading is not None else ""))
+        print(
+            f"final setPoint error: {summary.final_pose_error_m * 100:.2f} cm"
+            + (f", heading {heading:.3f} rad" if heading is not None else "")
+        )
     print(f"estimate error (dead reckoning vs true): {summary.estimate_error_m * 1000:.2f} mm")
-    print(f"adaptive mass estimate {summary.final_mass_estimate_kg:.2f} kg "
-          f"(true {summary.true_mass_kg:.2f} kg); max |duty| {summary.max_abs_duty:.1%}; "
-          f"fault ticks {summary.faults}")
+    print(
+        f"adaptive mass estimate {summary.final_mass_estimate_kg:.2f} kg "
+        f"(true {summary.true_mass_kg:.2f} kg); max |duty| {summary.max_abs_duty:.1%}; "
+        f"fault ticks {summary.faults}"
+    )
     return 0
 
 
@@ -61,14 +75,19 @@ def _positive_seconds(text: str) -> float:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of racbot-sim (exposed for tests and docs)."""
-    parser = make_parser("racbot-sim", "Simulator, fake services, demo and benchmarks.")
-    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    parser, commands = make_parser("racbot-sim", "Simulator, fake services, demo and benchmarks.")
     demo = commands.add_parser(
-        "demo", help="scripted brain drives the control step on a simulated robot",
+        "demo",
+        help="scripted brain drives the control step on a simulated robot",
         description="Lock-step demo: setVelocity, setVelocity at 1.3 rad, Halt, setPoint to "
-        "(0, 0); prints progress and a summary.")
-    demo.add_argument("--duration", type=_positive_seconds, default=14.0,
-                      help="simulated seconds to run (default 14)")
+        "(0, 0); prints progress and a summary.",
+    )
+    demo.add_argument(
+        "--duration",
+        type=_positive_seconds,
+        default=14.0,
+        help="simulated seconds to run (default 14)",
+    )
     demo.add_argument("--json", action="store_true", help="one JSON object on stdout")
     demo.set_defaults(handler=_demo)
     bench = commands.add_parser("bench", help="measure speed figures next to their floors")
@@ -80,8 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``racbot-sim``; returns the process exit status."""
-    args = build_parser().parse_args(argv)
-    return args.handler(args)
+    return dispatch(build_parser(), argv)
 
 
 if __name__ == "__main__":

@@ -40,13 +40,16 @@ class ScriptedCommand:
 
 
 DEMO_SCRIPT: tuple[ScriptedCommand, ...] = (
-    ScriptedCommand(0.5, lambda s, t: protocol.SetVelocity(
-        seq=s, stamp_s=t, angle_rad=0.0, speed_mps=0.3)),
-    ScriptedCommand(3.5, lambda s, t: protocol.SetVelocity(
-        seq=s, stamp_s=t, angle_rad=1.3, speed_mps=0.3)),
+    ScriptedCommand(
+        0.5, lambda s, t: protocol.SetVelocity(seq=s, stamp_s=t, angle_rad=0.0, speed_mps=0.3)
+    ),
+    ScriptedCommand(
+        3.5, lambda s, t: protocol.SetVelocity(seq=s, stamp_s=t, angle_rad=1.3, speed_mps=0.3)
+    ),
     ScriptedCommand(6.0, lambda s, t: protocol.Halt(seq=s, stamp_s=t)),
-    ScriptedCommand(7.0, lambda s, t: protocol.SetPoint(
-        seq=s, stamp_s=t, x_m=0.0, y_m=0.0, heading_rad=0.0)),
+    ScriptedCommand(
+        7.0, lambda s, t: protocol.SetPoint(seq=s, stamp_s=t, x_m=0.0, y_m=0.0, heading_rad=0.0)
+    ),
 )
 """setVelocity along +x, then at 1.3 rad (the paper's Fig. 8 angle), Halt, setPoint (0, 0)."""
 
@@ -122,16 +125,18 @@ def run_demo(
             else:
                 summary.errors += 1
         # Robot: one control tick on the simulated counts, then the plant moves.
-        out = step.step(*encoder_counts(DEMO_TRUE_ROBOT, plant, 2**32 - 5000), now,
-                        reference.sample(now))
-        summary.max_abs_duty = max(summary.max_abs_duty, abs(out.duty_left),
-                                   abs(out.duty_right))
+        out = step.step(
+            *encoder_counts(DEMO_TRUE_ROBOT, plant, 2**32 - 5000), now, reference.sample(now)
+        )
+        summary.max_abs_duty = max(summary.max_abs_duty, abs(out.duty_left), abs(out.duty_right))
         summary.faults += out.fault
         plant = advance(DEMO_TRUE_ROBOT, plant, out.torque_left_nm, out.torque_right_nm, dt)
         if tick % round(DEMO_TICK_HZ) == 0:
-            line = (f"t={now:5.1f} s  {out.mode.name:8s} true=({plant.x_m:+.3f}, "
-                    f"{plant.y_m:+.3f}, {math.remainder(plant.h_rad, math.tau):+.2f})  "
-                    f"v={plant.v_mps:.2f} m/s  m_hat={out.mass_kg:.2f} kg")
+            line = (
+                f"t={now:5.1f} s  {out.mode.name:8s} true=({plant.x_m:+.3f}, "
+                f"{plant.y_m:+.3f}, {math.remainder(plant.h_rad, math.tau):+.2f})  "
+                f"v={plant.v_mps:.2f} m/s  m_hat={out.mass_kg:.2f} kg"
+            )
             summary.progress.append(line)
             if on_progress is not None:
                 on_progress(line)
@@ -139,9 +144,11 @@ def run_demo(
     summary.estimate_error_m = math.hypot(estimate.x_m - plant.x_m, estimate.y_m - plant.y_m)
     summary.final_mass_estimate_kg = step.dynamics.m_hat
     if last_point is not None:
-        summary.final_pose_error_m = math.hypot(plant.x_m - last_point.x_m,
-                                                plant.y_m - last_point.y_m)
+        summary.final_pose_error_m = math.hypot(
+            plant.x_m - last_point.x_m, plant.y_m - last_point.y_m
+        )
         if last_point.heading_rad is not None:
             summary.final_heading_error_rad = abs(
-                math.remainder(plant.h_rad - last_point.heading_rad, math.tau))
+                math.remainder(plant.h_rad - last_point.heading_rad, math.tau)
+            )
     return summary

@@ -24,7 +24,10 @@ def run(command: str, *args: str) -> subprocess.CompletedProcess[str]:
     """Run an installed command through its module (same code, no PATH dependence)."""
     return subprocess.run(
         [sys.executable, "-m", ENTRY_POINTS[command], *args],
-        capture_output=True, text=True, timeout=COMMAND_TIMEOUT_S, check=False,
+        capture_output=True,
+        text=True,
+        timeout=COMMAND_TIMEOUT_S,
+        check=False,
     )
 
 
@@ -55,8 +58,11 @@ def test_encode_then_decode_round_trips_a_message():
     [
         (["encode", "{not json"], 2, "not JSON"),
         (["encode", "[1, 2]"], 2, "JSON object"),
-        (["encode", '{"type": "Kick", "seq": 1, "stamp_s": 0.0, "power": 3}'], 2,
-         "out_of_range (Kick, seq 1, field 'power')"),
+        (
+            ["encode", '{"type": "Kick", "seq": 1, "stamp_s": 0.0, "power": 3}'],
+            2,
+            "out_of_range (Kick, seq 1, field 'power')",
+        ),
         (["decode", "zz"], 2, "not hex"),
         (["decode", "ffffffff00"], 1, "frame_too_large"),
         (["decode", "0000002183a4"], 1, "truncated_frame"),
@@ -86,3 +92,4 @@ def test_bench_quick_json_emits_its_figures():
     figures = json.loads(result.stdout)
     for key in ("decode_msgs_per_s", "unpack_floor_msgs_per_s"):
         assert figures[key] > 0
+    assert 0 < figures["step_no_ekf_us"]["p50"] <= figures["step_no_ekf_us"]["p99"]

@@ -1,0 +1,419 @@
+"""Typed configuration of the control core: every physical parameter and gain, once.
+
+Each field names its unit and its source (paper equation, datasheet, or an assumption with
+its reason). The models are frozen and reject unknown keys, so a typo in the daemon's TOML
+file fails loudly at start-up instead of silently using a default. Importing this module has
+no side effects; the daemon composes :class:`ControlConfig` into its own configuration.
+
+The control core reads these values into plain attributes at construction: nothing here is
+validated or looked up per control tick.
+"""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from protocol import DEFAULT_MAX_FRAME_BYTES, DEFAULT_MAX_WAYPOINTS, CodecLimits
+from protocol._messages import MAX_WAYPOINTS_HARD
+
+__all__ = [
+    "AdaptiveConfig",
+    "ControlConfig",
+    "DrivetrainConfig",
+    "DynamicsConfig",
+    "EncoderConfig",
+    "KinematicControllerConfig",
+    "LoopConfig",
+    "MotorConfig",
+    "PointStabilisationConfig",
+    "ProtocolConfig",
+    "RacbotdConfig",
+    "RobotGeometryConfig",
+]
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
+
+
+class RobotGeometryConfig(_Frozen):
+    """Wheel radius and track width of the differential base."""
+
+    wheel_radius_m: float = Field(
+        0.03,
+        gt=0.0,
+        description="Drive-wheel radius [m]. Source: assumption: 60 mm wheels, usual for a "
+        "small-size soccer robot; the paper does not give it. Measure on the robot.",
+    )
+    wheelbase_m: float = Field(
+        0.15,
+        gt=0.0,
+        description="Distance b between the two wheel contact points [m]. Source: assumption: "
+        "robot of about 180 mm diameter; eqs. (29)-(31) use it.",
+    )
+
+
+class DrivetrainConfig(_Frozen):
+    """Gearbox between motor shaft and wheel."""
+
+    gear_ratio: float = Field(
+        3.71,
+        gt=0.0,
+        description="Motor revolutions per wheel revolution [-]. Source: paper III.F (1:3.71).",
+    )
+    gear_efficiency: float = Field(
+        1.0,
+        gt=0.0,
+        le=1.0,
+        description="Gearbox torque efficiency [-]: wheel torque = efficiency * ratio * motor "
+        "torque. Source: assumption: ideal gearbox, as the paper implicitly assumes.",
+    )
+
+
+class EncoderConfig(_Frozen):
+    """Quadrature counters of the HOSTMOT-4 card and the wheel-speed tracking filter."""
+
+    counts_per_motor_rev: int = Field(
+        2048,
+        gt=0,
+        description="Counter counts per motor revolution [counts/rev]. Source: paper III.F "
+        "(512-line encoder read in quadrature, 4 * 512).",
+    )
+    counter_bits: int = Field(
+        32,
+        ge=8,
+        le=64,
+        description="Width of the hardware counter [bit]; counts wrap modulo 2**bits. "
+        "Source: HOSTMOT-4 register map (Counter0..3 are 32 bit).",
+    )
+    speed_filter_time_constant_s: float = Field(
+        0.01,
+        gt=0.0,
+        description="Time constant of the fading-memory alpha-beta tracker on each wheel "
+        "angle [s]; theta = exp(-dt / tau). Source: assumption: 10 ms keeps the velocity-loop "
+        "lag small against its 50 ms time constant while averaging ~20 ticks of quantisation.",
+    )
+
+
+class MotorConfig(_Frozen):
+    """DC motor, H-bridge and PWM register scaling, eqs. (21)-(27)."""
+
+    current_per_torque_a_per_nm: float = Field(
+        0.487,
+        gt=0.0,
+        description="k_i, motor current per motor-shaft torque [A/(N*m)]. Source: paper eq. "
+        "(21) (datasheet value quoted there).",
+    )
+    max_current_a: float = Field(
+        0.4,
+        gt=0.0,
+        description="I_MAX, commanded current clamp [A]. Source: paper eq. (23) (datasheet "
+        "0.35 A ideal, 0.57 A maximum; 0.4 A chosen).",
+    )
+    supply_voltage_v: float = Field(
+        12.0,
+        gt=0.0,
+        description="H-bridge supply voltage, the voltage at 100 % duty [V]. Source: paper "
+        "eq. (23)-(24).",
+    )
+    max_power_w: float = Field(
+        4.8,
+        gt=0.0,
+        description="P_MAX, clamp on electrical input power |V*I| per motor [W]. Source: "
+        "paper eq. (23) (12 V * 0.4 A).",
+    )
+    resistance_ohm: float = Field(
+        30.0,
+        gt=0.0,
+        description="Armature resistance R [ohm]. Source: assumption: the value implied by "
+        "eq. (25) (12 V drives 0.4 A, i.e. R = 12 / 0.4), so that eq. (26) k_ap = 100 * R / V "
+        "reproduces the paper's 250 %/A. Measure on the motor.",
+    )
+    back_emf_v_per_radps: float = Field(
+        0.0134,
+        ge=0.0,
+        description="k_e, back-EMF constant at the motor shaft [V/(rad/s)]. Source: "
+        "assumption: order of a 22 mm, 12 V coreless motor (1.4 mV/rpm). Used only when "
+        "back_emf_compensation is on.",
+    )
+    back_emf_compensation: bool = Field(
+        False,
+        description="Apply V = R*I + k_e*omega instead of the paper's V = R*I [-]. Source: "
+        "DESIGN.md on eq. (25). Off reproduces the paper exactly.",
+    )
+    pwm_full_scale_count: int = Field(
+        32767,
+        gt=0,
+        le=32767,
+        description="PWMVAL word for 100 % duty in HOSTMOT-4 signed mode [count]. Source: "
+        "LinuxCNC hal_m5i20 (M5I20_DAC_SCALE_MULTIPLY = 32767 for full scale, 16 bit "
+        "two's complement; the card keeps the top 10 magnitude bits).",
+    )
+
+
+class KinematicControllerConfig(_Frozen):
+    """Kanayama tracking law (15)-(16) and the velocity/acceleration envelope."""
+
+    k_x_per_s: float = Field(
+        4.0,
+        gt=0.0,
+        description="K_x of eq. (15) [1/s]. Source: assumption: longitudinal error time "
+        "constant 0.25 s, well below the 20 /s velocity loop.",
+    )
+    k_y_per_m2: float = Field(
+        40.0,
+        gt=0.0,
+        description="K_y of eq. (16) [1/m^2]. Source: assumption: lateral natural frequency "
+        "v_r*sqrt(K_y) = 1.9 rad/s at 0.3 m/s.",
+    )
+    k_h: float = Field(
+        4.0,
+        gt=0.0,
+        description="K_h of eq. (16): [1/s] in the printed form, [1/m] when "
+        "heading_term_scaled_by_vr. Source: assumption: critical damping "
+        "K_h = 2*v_r*sqrt(K_y) at v_r = 0.3 m/s (printed form).",
+    )
+    heading_term_scaled_by_vr: bool = Field(
+        False,
+        description="Use Kanayama's w = w_r + v_r*(K_y*y_e + K_h*sin h_e) instead of the "
+        "printed (16) w = w_r + K_y*v_r*y_e + K_h*sin h_e [-]. Source: Kanayama 1990 vs. paper.",
+    )
+    max_speed_mps: float = Field(
+        1.0, gt=0.0, description="|v| limit [m/s]. Source: assumption: small-size robot."
+    )
+    max_angular_speed_radps: float = Field(
+        8.0, gt=0.0, description="|w| limit [rad/s]. Source: assumption: small-size robot."
+    )
+    max_wheel_speed_mps: float = Field(
+        1.2,
+        gt=0.0,
+        description="|wheel rim speed| limit [m/s]. Source: assumption: about 2/3 of the "
+        "12 V no-load speed with the assumed k_e and wheel radius.",
+    )
+    max_accel_mps2: float = Field(
+        3.0,
+        gt=0.0,
+        description="|dv/dt| limit [m/s^2]. Source: assumption: below the wheel-slip limit "
+        "of rubber on carpet (mu ~ 0.5).",
+    )
+    max_angular_accel_radps2: float = Field(
+        40.0,
+        gt=0.0,
+        description="|dw/dt| limit [rad/s^2]. Source: assumption: same slip limit at the "
+        "wheels, 2 * a / b.",
+    )
+
+
+class PointStabilisationConfig(_Frozen):
+    """Aicardi et al. (1995) polar point-stabilisation law for setPoint."""
+
+    gamma_per_s: float = Field(
+        1.5,
+        gt=0.0,
+        description="gamma, v = gamma * rho * cos(alpha) [1/s]. Source: assumption "
+        "(Aicardi et al. use 3 /s for a slower vehicle).",
+    )
+    k_alpha_per_s: float = Field(
+        4.0,
+        gt=0.0,
+        description="k, bearing gain of w [1/s]. Source: assumption (Aicardi et al.: 6 /s).",
+    )
+    k_theta: float = Field(
+        1.5,
+        gt=0.0,
+        description="h, weight of the final-heading error [-]. Source: assumption "
+        "(Aicardi et al.: 1).",
+    )
+    arrive_radius_m: float = Field(
+        0.01,
+        gt=0.0,
+        description="Distance below which the polar law hands over to pure rotation [m]. "
+        "Source: assumption: below the paper's 1-2 cm field accuracy (Fig. 6).",
+    )
+    leave_radius_m: float = Field(
+        0.03,
+        gt=0.0,
+        description="Distance above which a reached point is approached again [m] "
+        "(hysteresis against chattering). Source: assumption.",
+    )
+    align_gain_per_s: float = Field(
+        4.0, gt=0.0, description="Gain of the final in-place rotation [1/s]. Source: assumption."
+    )
+    heading_tolerance_rad: float = Field(
+        0.02, gt=0.0, description="Heading error counted as reached [rad]. Source: assumption."
+    )
+    heading_leave_tolerance_rad: float = Field(
+        0.06,
+        gt=0.0,
+        description="Heading error that re-activates alignment once arrived [rad] "
+        "(hysteresis). Source: assumption.",
+    )
+
+    @model_validator(mode="after")
+    def _hysteresis(self) -> PointStabilisationConfig:
+        if not self.leave_radius_m > self.arrive_radius_m:
+            raise ValueError("leave_radius_m must exceed arrive_radius_m (hysteresis)")
+        if not self.heading_leave_tolerance_rad > self.heading_tolerance_rad:
+            raise ValueError("heading_leave_tolerance_rad must exceed heading_tolerance_rad")
+        return self
+
+
+class DynamicsConfig(_Frozen):
+    """Nominal rigid-body model (7)-(9) and the reference model of the velocity loop."""
+
+    mass_kg: float = Field(
+        1.5,
+        gt=0.0,
+        description="Nominal robot mass m [kg]. Source: assumption: small-size robot; the "
+        "adaptive layer corrects it.",
+    )
+    inertia_kgm2: float = Field(
+        0.006,
+        gt=0.0,
+        description="Nominal yaw inertia I about the axle midpoint [kg*m^2]. Source: "
+        "assumption: uniform disc of 0.09 m radius, m*r^2/2.",
+    )
+    viscous_linear_n_per_mps: float = Field(
+        0.5,
+        ge=0.0,
+        description="Nominal viscous friction on v [N/(m/s)]. Source: assumption.",
+    )
+    viscous_angular_nm_per_radps: float = Field(
+        0.005,
+        ge=0.0,
+        description="Nominal viscous friction on w [N*m/(rad/s)]. Source: assumption.",
+    )
+    velocity_gain_per_s: float = Field(
+        20.0,
+        gt=0.0,
+        description="k_v, pole of the linear-velocity reference model de/dt = -k_v e [1/s]. "
+        "Source: assumption: 5x faster than K_x.",
+    )
+    angular_velocity_gain_per_s: float = Field(
+        20.0,
+        gt=0.0,
+        description="k_w, pole of the angular-velocity reference model [1/s]. Source: assumption.",
+    )
+
+
+class AdaptiveConfig(_Frozen):
+    """Lyapunov MRAC adaptation rates and projection bounds (replaces eqs. (17)-(20))."""
+
+    enabled: bool = Field(True, description="Adapt the estimates [-]. Off = fixed nominal model.")
+    rate_mass: float = Field(
+        60.0,
+        ge=0.0,
+        description="gamma_m in dm/dt = gamma_m * a_v * e_v [kg*s^2/m^2]. "
+        "Source: assumption, tuned in simulation.",
+    )
+    rate_inertia: float = Field(
+        0.02,
+        ge=0.0,
+        description="gamma_I in dI/dt = gamma_I * alpha_v * e_w [kg*m^2*s^2/rad^2]. "
+        "Source: assumption, tuned in simulation.",
+    )
+    rate_friction_linear: float = Field(
+        5.0,
+        ge=0.0,
+        description="gamma_cv in dc_v/dt = gamma_cv * v * e_v [kg/m^2]. Source: assumption.",
+    )
+    rate_friction_angular: float = Field(
+        0.005,
+        ge=0.0,
+        description="gamma_cw in dc_w/dt = gamma_cw * w * e_w [kg*m^2/rad^2]. Source: assumption.",
+    )
+    mass_min_kg: float = Field(0.5, gt=0.0, description="Projection lower bound on m [kg].")
+    mass_max_kg: float = Field(5.0, gt=0.0, description="Projection upper bound on m [kg].")
+    inertia_min_kgm2: float = Field(
+        0.001, gt=0.0, description="Projection lower bound on I [kg*m^2]."
+    )
+    inertia_max_kgm2: float = Field(
+        0.03, gt=0.0, description="Projection upper bound on I [kg*m^2]."
+    )
+    friction_linear_max_n_per_mps: float = Field(
+        5.0, gt=0.0, description="Projection upper bound on c_v [N/(m/s)]; lower bound 0."
+    )
+    friction_angular_max_nm_per_radps: float = Field(
+        0.05, gt=0.0, description="Projection upper bound on c_w [N*m/(rad/s)]; lower bound 0."
+    )
+
+    @model_validator(mode="after")
+    def _ordered(self) -> AdaptiveConfig:
+        if not self.mass_min_kg < self.mass_max_kg:
+            raise ValueError("mass_min_kg must be below mass_max_kg")
+        if not self.inertia_min_kgm2 < self.inertia_max_kgm2:
+            raise ValueError("inertia_min_kgm2 must be below inertia_max_kgm2")
+        return self
+
+
+class LoopConfig(_Frozen):
+    """Timing sanity limits of the control step."""
+
+    max_tick_period_s: float = Field(
+        0.02,
+        gt=0.0,
+        description="A tick later than this after the previous one is a timing fault: zero "
+        "PWM, no adaptation, filters re-initialised [s]. Source: assumption: 20 missed 1 kHz "
+        "ticks.",
+    )
+
+
+class ControlConfig(_Frozen):
+    """Everything the control core needs, composed from the groups above."""
+
+    geometry: RobotGeometryConfig = Field(default_factory=RobotGeometryConfig)
+    drivetrain: DrivetrainConfig = Field(default_factory=DrivetrainConfig)
+    encoder: EncoderConfig = Field(default_factory=EncoderConfig)
+    motor: MotorConfig = Field(default_factory=MotorConfig)
+    kinematic: KinematicControllerConfig = Field(default_factory=KinematicControllerConfig)
+    point: PointStabilisationConfig = Field(default_factory=PointStabilisationConfig)
+    dynamics: DynamicsConfig = Field(default_factory=DynamicsConfig)
+    adaptive: AdaptiveConfig = Field(default_factory=AdaptiveConfig)
+    loop: LoopConfig = Field(default_factory=LoopConfig)
+
+    @model_validator(mode="after")
+    def _nominal_inside_bounds(self) -> ControlConfig:
+        d, a = self.dynamics, self.adaptive
+        if not a.mass_min_kg < d.mass_kg < a.mass_max_kg:
+            raise ValueError("dynamics.mass_kg must lie strictly inside the adaptive bounds")
+        if not a.inertia_min_kgm2 < d.inertia_kgm2 < a.inertia_max_kgm2:
+            raise ValueError("dynamics.inertia_kgm2 must lie strictly inside the adaptive bounds")
+        if not d.viscous_linear_n_per_mps <= a.friction_linear_max_n_per_mps:
+            raise ValueError("dynamics.viscous_linear_n_per_mps exceeds its adaptive bound")
+        if not d.viscous_angular_nm_per_radps <= a.friction_angular_max_nm_per_radps:
+            raise ValueError("dynamics.viscous_angular_nm_per_radps exceeds its adaptive bound")
+        return self
+
+
+class ProtocolConfig(_Frozen):
+    """Bounds the daemon's decoders enforce on every link (see protocol/PROTOCOL.md)."""
+
+    max_frame_bytes: int = Field(
+        DEFAULT_MAX_FRAME_BYTES,
+        ge=16,
+        le=2**24,
+        description="Largest frame payload accepted or sent [bytes]. Source: PROTOCOL.md "
+        "section 2 (default 64 KiB); a larger frame closes the link.",
+    )
+    max_waypoints: int = Field(
+        DEFAULT_MAX_WAYPOINTS,
+        ge=1,
+        le=MAX_WAYPOINTS_HARD,
+        description="Longest SetTrajectory accepted [waypoints]. Source: assumption: a brain "
+        "plans a few dozen points ahead; the schema's hard cap is 4096.",
+    )
+
+    def codec_limits(self) -> CodecLimits:
+        """The codec's view of these bounds."""
+        return CodecLimits(max_frame_bytes=self.max_frame_bytes, max_waypoints=self.max_waypoints)
+
+
+class RacbotdConfig(_Frozen):
+    """The daemon's one configuration file (TOML), section by section.
+
+    Every section is optional: an empty file is the embedded default. The daemon issue adds
+    the sections for links, backend, rates and timeouts.
+    """
+
+    protocol: ProtocolConfig = Field(default_factory=ProtocolConfig)
+    control: ControlConfig = Field(default_factory=ControlConfig)

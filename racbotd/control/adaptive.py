@@ -1,0 +1,136 @@
+"""Dynamic layer with model reference adaptive control (eqs. (7)-(9), (17)-(20), Fig. 4).
+
+Model (derived in CONTROL.md from (7)-(9) with the corrected input matrix, left first)::
+
+    m dv/dt = (tau_l + tau_r) / r - c_v v
+    I dw/dt = b (tau_r - tau_l) / (2 r) - c_w w
+
+Reference model (the "virtual velocity" of Fig. 4): the velocity errors e_v = v_d - v and
+e_w = w_d - w should obey de/dt = -k e. The certainty-equivalence control is::
+
+    a_v = dv_d/dt + k_v e_v          a_w = dw_d/dt + k_w e_w      (virtual accelerations)
+    F   = m^ a_v + c_v^ v            T   = I^ a_w + c_w^ w
+    tau_l = r (F/2 - T/b)            tau_r = r (F/2 + T/b)
+
+and the Lyapunov adaptation law (replacing the sketched (17)-(20))::
+
+    dm^/dt  = gamma_m  a_v e_v       dI^/dt  = gamma_I  a_w e_w
+    dc_v^/dt = gamma_cv v  e_v       dc_w^/dt = gamma_cw w  e_w
+
+each projected onto its bounds, and frozen on ticks where the motor block saturated
+(anti-windup: the applied force was not F, so the error carries no information on m^).
+"""
+
+from __future__ import annotations
+
+from racbotd.config import AdaptiveConfig, DynamicsConfig, RobotGeometryConfig
+
+__all__ = ["AdaptiveDynamics"]
+
+
+class AdaptiveDynamics:
+    """Computed-torque velocity loop with adaptive m, I and viscous friction estimates.
+
+    Use: ``torques(...)`` with the current estimates, send them through the motor block,
+    then ``adapt(dt, frozen)`` with the motor block's saturation flag. The estimates are
+    plain attributes ``m_hat``, ``i_hat``, ``cv_hat``, ``cw_hat`` for telemetry.
+    """
+
+    __slots__ = (
+        "_a_v",
+        "_a_w",
+        "_b",
+        "_cv_max",
+        "_cw_max",
+        "_e_v",
+        "_e_w",
+        "_enabled",
+        "_g_cv",
+        "_g_cw",
+        "_g_i",
+        "_g_m",
+        "_i_max",
+        "_i_min",
+        "_k_v",
+        "_k_w",
+        "_m_max",
+        "_m_min",
+        "_nominal",
+        "_r",
+        "_v",
+        "_w",
+        "cv_hat",
+        "cw_hat",
+        "i_hat",
+        "m_hat",
+    )
+
+    def __init__(
+        self, dynamics: DynamicsConfig, adaptive: AdaptiveConfig, geometry: RobotGeometryConfig
+    ) -> None:
+        self._r = geometry.wheel_radius_m
+        self._b = geometry.wheelbase_m
+        self._k_v = dynamics.velocity_gain_per_s
+        self._k_w = dynamics.angular_velocity_gain_per_s
+        self._enabled = adaptive.enabled
+        self._g_m = adaptive.rate_mass
+        self._g_i = adaptive.rate_inertia
+        self._g_cv = adaptive.rate_friction_linear
+        self._g_cw = adaptive.rate_friction_angular
+        self._m_min, self._m_max = adaptive.mass_min_kg, adaptive.mass_max_kg
+        self._i_min, self._i_max = adaptive.inertia_min_kgm2, adaptive.inertia_max_kgm2
+        self._cv_max = adaptive.friction_linear_max_n_per_mps
+        self._cw_max = adaptive.friction_angular_max_nm_per_radps
+        self._nominal = (
+            dynamics.mass_kg,
+            dynamics.inertia_kgm2,
+            dynamics.viscous_linear_n_per_mps,
+            dynamics.viscous_angular_nm_per_radps,
+        )
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to the nominal model; forget the last errors."""
+        self.m_hat, self.i_hat, self.cv_hat, self.cw_hat = self._nominal
+        self._a_v = self._a_w = self._e_v = self._e_w = self._v = self._w = 0.0
+
+    def torques(
+        self, v_d: float, w_d: float, dv_d: float, dw_d: float, v: float, w: float
+    ) -> tuple[float, float, float, float]:
+        """Return (tau_left, tau_right, e_v, e_w) for the desired and measured twist."""
+        e_v = v_d - v
+        e_w = w_d - w
+        a_v = dv_d + self._k_v * e_v
+        a_w = dw_d + self._k_w * e_w
+        force = self.m_hat * a_v + self.cv_hat * v
+        moment = self.i_hat * a_w + self.cw_hat * w
+        self._a_v, self._a_w, self._e_v, self._e_w, self._v, self._w = a_v, a_w, e_v, e_w, v, w
+        half_f = 0.5 * force
+        t_b = moment / self._b
+        r = self._r
+        return r * (half_f - t_b), r * (half_f + t_b), e_v, e_w
+
+    def expected_accel(self, scale: float) -> tuple[float, float]:
+        """(dv/dt, dw/dt) the estimated model predicts when ``scale`` * the last torques act."""
+        force = self.m_hat * self._a_v + self.cv_hat * self._v
+        moment = self.i_hat * self._a_w + self.cw_hat * self._w
+        return (
+            (scale * force - self.cv_hat * self._v) / self.m_hat,
+            (scale * moment - self.cw_hat * self._w) / self.i_hat,
+        )
+
+    def adapt(self, dt_s: float, frozen: bool) -> bool:
+        """Euler step of the adaptation law for the last ``torques`` call; True if applied."""
+        if frozen or not self._enabled:
+            return False
+        e_v, e_w = self._e_v, self._e_w
+        m = self.m_hat + self._g_m * self._a_v * e_v * dt_s
+        i = self.i_hat + self._g_i * self._a_w * e_w * dt_s
+        cv = self.cv_hat + self._g_cv * self._v * e_v * dt_s
+        cw = self.cw_hat + self._g_cw * self._w * e_w * dt_s
+        # Projection onto the box: clipping the Euler step is the discrete projection operator.
+        self.m_hat = min(max(m, self._m_min), self._m_max)
+        self.i_hat = min(max(i, self._i_min), self._i_max)
+        self.cv_hat = min(max(cv, 0.0), self._cv_max)
+        self.cw_hat = min(max(cw, 0.0), self._cw_max)
+        return True

@@ -1,0 +1,258 @@
+"""The control step: one synchronous, deterministic call per tick, Fig. 3 end to end.
+
+    counts -> binary interpreter (28) -> displacements (30)-(31) -> estimator -> pose
+           -> wheel speeds -> direct kinematics (29) -> measured (v, w)
+    reference -> pose error (10) -> Kanayama (15)-(16) | Aicardi point law | halt
+           -> speed/acceleration envelope -> (v_d, w_d, dv_d, dw_d)
+           -> adaptive dynamics (7)-(9), MRAC -> wheel torques
+           -> motor block (21)-(27) -> currents, duties, PWM words
+           -> adaptation update unless saturated (anti-windup)
+
+Time is an argument; there is no I/O, no clock, no global state, no logging. Faults (time
+not strictly increasing, a gap above ``loop.max_tick_period_s``, a non-finite time, pose,
+reference or command) give zero PWM words for that tick and ``mode == Mode.FAULT``; odometry
+still integrates the exact counter deltas so the pose is not lost.
+"""
+
+from __future__ import annotations
+
+import math
+
+from racbotd.config import ControlConfig
+from racbotd.control.adaptive import AdaptiveDynamics
+from racbotd.control.encoders import WheelEncoders
+from racbotd.control.interfaces import (
+    ORIGIN,
+    Mode,
+    PointTarget,
+    Pose,
+    PoseEstimator,
+    Reference,
+    ReferenceSample,
+    StepOutput,
+)
+from racbotd.control.kinematic import KanayamaController, VelocityLimiter
+from racbotd.control.motor import MotorDriver
+from racbotd.control.odometry import DeadReckoning
+from racbotd.control.point_stabilisation import PointStabiliser
+from racbotd.control.pose_error import pose_error
+
+__all__ = ["ControlStep"]
+
+_isfinite = math.isfinite
+_NAN = math.nan
+
+
+class ControlStep:
+    """Controller and estimator plumbing of one robot; call :meth:`step` once per tick.
+
+    Args:
+        config: the validated control configuration (read once here).
+        estimator: a :class:`PoseEstimator`; dead reckoning when omitted.
+
+    Lifecycle: :meth:`reset` latches the counters, the time and the initial pose; the first
+    :meth:`step` without a prior reset does that itself and returns a zero command
+    (``Mode.INIT``). Same inputs after the same reset give bit-identical outputs.
+    """
+
+    def __init__(self, config: ControlConfig, estimator: PoseEstimator | None = None) -> None:
+        self.config = config
+        self.estimator: PoseEstimator = estimator if estimator is not None else DeadReckoning()
+        self._b = config.geometry.wheelbase_m
+        self._inv_r = 1.0 / config.geometry.wheel_radius_m
+        self._max_dt = config.loop.max_tick_period_s
+        self.encoders = WheelEncoders(config.encoder, config.drivetrain, config.geometry)
+        self.kinematic = KanayamaController(config.kinematic)
+        self.limiter = VelocityLimiter(config.kinematic, config.geometry)
+        self.point = PointStabiliser(config.point)
+        self.dynamics = AdaptiveDynamics(config.dynamics, config.adaptive, config.geometry)
+        self.motor = MotorDriver(config.motor, config.drivetrain)
+        self._initialised = False
+        self._t = 0.0
+        self._last_target: PointTarget | None = None
+        self._acc_v = 0.0  # model-predicted acceleration over the coming interval
+        self._acc_w = 0.0
+
+    def reset(
+        self,
+        counts_left: int,
+        counts_right: int,
+        time_s: float,
+        pose: Pose = ORIGIN,
+        reset_adaptation: bool = True,
+    ) -> None:
+        """Latch counters and time, set the pose; controller state back to rest."""
+        self.encoders.reset(counts_left, counts_right)
+        self.estimator.reset(pose, time_s)
+        self.limiter.reset()
+        self.point.reset()
+        if reset_adaptation:
+            self.dynamics.reset()
+        self._t = time_s
+        self._last_target = None
+        self._acc_v = self._acc_w = 0.0
+        self._initialised = True
+
+    def step(
+        self, counts_left: int, counts_right: int, time_s: float, reference: Reference
+    ) -> StepOutput:
+        """Run one tick: raw counter reads (left, right), the tick time and the reference."""
+        if not self._initialised:
+            self.reset(counts_left, counts_right, time_s)
+            return self._zero_output(time_s, 0.0, Mode.INIT, fault=False)
+        dt = time_s - self._t
+        time_ok = _isfinite(dt) and 0.0 < dt <= self._max_dt
+        enc = self.encoders
+        b = self._b
+        hb = 0.5 * b * self._acc_w
+        d_l, d_r, s_l, s_r = enc.update(
+            counts_left, counts_right, dt if time_ok else None, self._acc_v - hb, self._acc_v + hb
+        )
+        self._acc_v = self._acc_w = 0.0
+        pose = self.estimator.propagate(0.5 * (d_l + d_r), (d_r - d_l) / b, time_s)
+        if _isfinite(time_s) and time_s > self._t:  # the clock only moves forward
+            self._t = time_s
+        if not time_ok:
+            enc.restart_speed(s_l, s_r)
+            self.limiter.reset(0.5 * (s_l + s_r), (s_r - s_l) / b)
+            return self._zero_output(time_s, dt, Mode.FAULT, fault=True, pose=pose)
+        v_meas = 0.5 * (s_l + s_r)
+        w_meas = (s_r - s_l) / b
+        x, y, h = pose
+
+        # Reference -> desired twist.
+        if reference is None:
+            mode = Mode.HALT
+            v_cmd = w_cmd = 0.0
+            rx, ry, rh, rv, rw = x, y, h, 0.0, 0.0
+            x_e = y_e = h_e = 0.0
+            self._last_target = None
+        elif isinstance(reference, ReferenceSample):
+            mode = Mode.TRACK
+            rx, ry, rh, rv, rw = reference[:5]
+            x_e, y_e, h_e = pose_error(x, y, h, rx, ry, rh)
+            v_cmd, w_cmd = self.kinematic.command(x_e, y_e, h_e, rv, rw)
+            self._last_target = None
+        elif isinstance(reference, PointTarget):
+            if reference != self._last_target:
+                self.point.reset()
+                self._last_target = reference
+            rx, ry, rh_opt = reference
+            rh = rh_opt if rh_opt is not None else h
+            rv = rw = 0.0
+            x_e, y_e, h_e = pose_error(x, y, h, rx, ry, rh)
+            v_cmd, w_cmd, mode = self.point.command(x, y, h, rx, ry, rh_opt)
+        else:
+            raise TypeError(f"unsupported reference type {type(reference).__name__}")
+        if not (_isfinite(v_cmd) and _isfinite(w_cmd)):
+            self.limiter.reset(v_meas, w_meas)
+            return self._zero_output(time_s, dt, Mode.FAULT, fault=True, pose=pose)
+
+        # Envelope, dynamics, motor.
+        v_d, w_d, dv_d, dw_d, limited = self.limiter.limit(v_cmd, w_cmd, dt)
+        dyn = self.dynamics
+        tau_l, tau_r, _, _ = dyn.torques(v_d, w_d, dv_d, dw_d, v_meas, w_meas)
+        inv_r = self._inv_r
+        mc = self.motor.command(tau_l, tau_r, s_l * inv_r, s_r * inv_r)
+        fault = mc.fault
+        frozen = not dyn.adapt(dt, mc.saturated)
+        if fault:
+            mode = Mode.FAULT
+            tau_l = tau_r = 0.0
+        else:
+            tau_l *= mc.scale
+            tau_r *= mc.scale
+            self._acc_v, self._acc_w = dyn.expected_accel(mc.scale)
+        return StepOutput(
+            mc.word_left,
+            mc.word_right,
+            mc.duty_left,
+            mc.duty_right,
+            mc.current_left_a,
+            mc.current_right_a,
+            tau_l,
+            tau_r,
+            time_s,
+            dt,
+            mode,
+            x,
+            y,
+            h,
+            rx,
+            ry,
+            rh,
+            rv,
+            rw,
+            x_e,
+            y_e,
+            h_e,
+            v_cmd,
+            w_cmd,
+            v_d,
+            w_d,
+            dv_d,
+            dw_d,
+            v_meas,
+            w_meas,
+            s_l,
+            s_r,
+            dyn.m_hat,
+            dyn.i_hat,
+            dyn.cv_hat,
+            dyn.cw_hat,
+            mc.scale,
+            limited,
+            mc.saturated,
+            frozen,
+            fault,
+        )
+
+    def _zero_output(
+        self, time_s: float, dt: float, mode: Mode, fault: bool, pose: Pose | None = None
+    ) -> StepOutput:
+        x, y, h = pose if pose is not None else self.estimator.pose
+        dyn = self.dynamics
+        n = _NAN
+        return StepOutput(
+            0,
+            0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            time_s,
+            dt,
+            mode,
+            x,
+            y,
+            h,
+            n,
+            n,
+            n,
+            n,
+            n,
+            n,
+            n,
+            n,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            n,
+            n,
+            n,
+            n,
+            dyn.m_hat,
+            dyn.i_hat,
+            dyn.cv_hat,
+            dyn.cw_hat,
+            0.0,
+            False,
+            False,
+            True,
+            fault,
+        )
