@@ -225,13 +225,14 @@ class PointStabilisationConfig(_Frozen):
         "(Aicardi et al.: 1).",
     )
     arrive_radius_m: float = Field(
-        0.01,
+        0.005,
         gt=0.0,
-        description="Distance below which the polar law hands over to pure rotation [m]. "
-        "Source: assumption: below the paper's 1-2 cm field accuracy (Fig. 6).",
+        description="Distance below which the polar law hands over to pure rotation [m]; "
+        "the exponential approach stops here, so it is the final position error. Source: "
+        "assumption: half the < 1 cm goal, a few sigma of the fused estimate's noise.",
     )
     leave_radius_m: float = Field(
-        0.03,
+        0.02,
         gt=0.0,
         description="Distance above which a reached point is approached again [m] "
         "(hysteresis against chattering). Source: assumption.",

@@ -1,7 +1,8 @@
 """Benchmarks of the project, each figure measured next to its floor in the same run.
 
-This module grows with the benchmark issue; today it measures the protocol decoder (and the
-control step once it exists). Benchmarks are not tests: nothing here asserts a speed.
+This module grows with the benchmark issue; today it measures the protocol decoder here and
+the control step through ``racbotd.control._timing``. Benchmarks are not tests: nothing here
+asserts a speed.
 """
 
 from __future__ import annotations

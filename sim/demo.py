@@ -27,6 +27,8 @@ DEMO_START = PlantState(x_m=-1.0, y_m=-0.6, h_rad=0.3)
 """Where the simulated robot starts on the field [m, m, rad]."""
 DEMO_TRUE_ROBOT = PlantParameters(mass_kg=1.8, inertia_kgm2=0.0075)
 """The simulated robot: 20 % heavier and 25 % more inertia than the configured nominal."""
+COUNTER_POWER_UP = 2**32 - 5000
+"""Counter value at power-up: close to 2**32, so the demo crosses the counters' wraparound."""
 CHUNK_BYTES = 7
 """The brain's bytes reach the decoder in chunks this small, as a slow link would cut them."""
 
@@ -97,7 +99,7 @@ def run_demo(
     robot_decoder, brain_decoder = protocol.FrameDecoder(), protocol.FrameDecoder()
     step = ControlStep(config)
     plant = DEMO_START
-    counts = encoder_counts(DEMO_TRUE_ROBOT, plant, offset_left=2**32 - 5000)
+    counts = encoder_counts(DEMO_TRUE_ROBOT, plant, COUNTER_POWER_UP, COUNTER_POWER_UP)
     step.reset(*counts, 0.0, pose=Pose(plant.x_m, plant.y_m, plant.h_rad))
     reference: ReferenceSource = HaltReference()
     pending = list(DEMO_SCRIPT)
@@ -126,7 +128,9 @@ def run_demo(
                 summary.errors += 1
         # Robot: one control tick on the simulated counts, then the plant moves.
         out = step.step(
-            *encoder_counts(DEMO_TRUE_ROBOT, plant, 2**32 - 5000), now, reference.sample(now)
+            *encoder_counts(DEMO_TRUE_ROBOT, plant, COUNTER_POWER_UP, COUNTER_POWER_UP),
+            now,
+            reference.sample(now),
         )
         summary.max_abs_duty = max(summary.max_abs_duty, abs(out.duty_left), abs(out.duty_right))
         summary.faults += out.fault

@@ -81,7 +81,7 @@ def test_demo_drives_the_robot_to_its_setpoint_and_answers_every_command():
     summary = json.loads(result.stdout)
     assert summary["commands_sent"] == summary["commands_acked"] >= 4
     assert summary["errors"] == 0 and summary["faults"] == 0
-    assert summary["final_pose_error_m"] < 0.02
+    assert summary["final_pose_error_m"] < 0.01  # the setPoint goal: under 1 cm
     assert summary["final_heading_error_rad"] < 0.1
     assert summary["max_abs_duty"] <= 1.0
 
