@@ -99,10 +99,14 @@ class MotorConfig(_Frozen):
     """DC motor, H-bridge and PWM register scaling, eqs. (21)-(27)."""
 
     current_per_torque_a_per_nm: float = Field(
-        0.487,
+        48.7,
         gt=0.0,
-        description="k_i, motor current per motor-shaft torque [A/(N*m)]. Source: paper eq. "
-        "(21) (datasheet value quoted there).",
+        description="k_i, motor current per motor-shaft torque [A/(N*m)]; the motor's torque "
+        "and back-EMF constant is k_t = k_e = 1 / k_i (SI). Source: paper eq. (21) gives "
+        "k_i = 0.487 without a unit; read as A/(N*cm) (= 48.7 A/(N*m), k_t = 20.5 mN*m/A) it "
+        "describes a 12 V motor of the right class. Read as A/(N*m) it would mean "
+        "k_e = 2.05 V/(rad/s): such a motor stalls at 5.9 rad/s on 12 V and the robot could "
+        "not reach the paper's 0.3 m/s. See CONTROL.md.",
     )
     max_current_a: float = Field(
         0.4,
@@ -129,17 +133,10 @@ class MotorConfig(_Frozen):
         "eq. (25) (12 V drives 0.4 A, i.e. R = 12 / 0.4), so that eq. (26) k_ap = 100 * R / V "
         "reproduces the paper's 250 %/A. Measure on the motor.",
     )
-    back_emf_v_per_radps: float = Field(
-        0.0134,
-        ge=0.0,
-        description="k_e, back-EMF constant at the motor shaft [V/(rad/s)]. Source: "
-        "assumption: order of a 22 mm, 12 V coreless motor (1.4 mV/rpm). Used only when "
-        "back_emf_compensation is on.",
-    )
     back_emf_compensation: bool = Field(
         False,
-        description="Apply V = R*I + k_e*omega instead of the paper's V = R*I [-]. Source: "
-        "DESIGN.md on eq. (25). Off reproduces the paper exactly.",
+        description="Apply V = R*I + k_e*omega (k_e = 1 / k_i) instead of the paper's "
+        "V = R*I [-]. Source: DESIGN.md on eq. (25). Off reproduces the paper exactly.",
     )
     pwm_full_scale_count: int = Field(
         32767,
@@ -149,6 +146,11 @@ class MotorConfig(_Frozen):
         "LinuxCNC hal_m5i20 (M5I20_DAC_SCALE_MULTIPLY = 32767 for full scale, 16 bit "
         "two's complement; the card keeps the top 10 magnitude bits).",
     )
+
+    @property
+    def back_emf_v_per_radps(self) -> float:
+        """k_e = k_t = 1 / k_i at the motor shaft [V/(rad/s)]: one physical constant in SI."""
+        return 1.0 / self.current_per_torque_a_per_nm
 
 
 class KinematicControllerConfig(_Frozen):
@@ -191,16 +193,18 @@ class KinematicControllerConfig(_Frozen):
         "12 V no-load speed with the assumed k_e and wheel radius.",
     )
     max_accel_mps2: float = Field(
-        3.0,
+        1.0,
         gt=0.0,
-        description="|dv/dt| limit [m/s^2]. Source: assumption: below the wheel-slip limit "
-        "of rubber on carpet (mu ~ 0.5).",
+        description="|dv/dt| limit [m/s^2]. Source: actuator limit: at I_MAX each wheel "
+        "pushes I_MAX / k_i * gear / r = 1.0 N, so 2.0 N accelerate 1.5 kg at 1.35 m/s^2; "
+        "1.0 leaves a quarter of the current for friction and the velocity loop.",
     )
     max_angular_accel_radps2: float = Field(
-        40.0,
+        15.0,
         gt=0.0,
-        description="|dw/dt| limit [rad/s^2]. Source: assumption: same slip limit at the "
-        "wheels, 2 * a / b.",
+        description="|dw/dt| limit [rad/s^2]. Source: actuator limit: +-1.0 N at the wheels "
+        "give (b/2) * 2.0 N = 0.15 N*m, i.e. 25 rad/s^2 on 0.006 kg*m^2; 15 keeps the same "
+        "margin.",
     )
 
 

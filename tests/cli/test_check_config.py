@@ -30,7 +30,7 @@ def test_default_is_printed_as_a_valid_config_file_that_reads_back_identically(t
     written = tmp_path / "effective.toml"
     written.write_text(result.stdout, encoding="utf-8")
     assert load_config(written) == RacbotdConfig()
-    assert tomllib.loads(result.stdout)["control"]["motor"]["current_per_torque_a_per_nm"] == 0.487
+    assert tomllib.loads(result.stdout)["control"]["motor"]["current_per_torque_a_per_nm"] == 48.7
 
 
 def test_a_partial_file_overrides_only_what_it_names(tmp_path):

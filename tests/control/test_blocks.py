@@ -59,11 +59,13 @@ def test_wrap_angle_half_open_interval():
 
 def test_config_paper_values_and_validators():
     m = CFG.motor
+    # The paper's k_i = 0.487 read as A/(N*cm); k_e = k_t = 1 / k_i in SI.
     assert (m.current_per_torque_a_per_nm, m.max_current_a, m.supply_voltage_v) == (
-        0.487,
+        48.7,
         0.4,
         12.0,
     )
+    assert m.back_emf_v_per_radps == pytest.approx(0.020534, rel=1e-4)
     assert m.max_power_w == 4.8 and m.back_emf_compensation is False
     assert CFG.encoder.counts_per_motor_rev == 2048 and CFG.drivetrain.gear_ratio == 3.71
     with pytest.raises(ValidationError):
@@ -149,10 +151,10 @@ def test_aicardi_hand_values():
 
 
 def test_duty_eq_27_hand_value_and_driver_agree():
-    # DC = k_ap k_i tau = (100 / 0.4) * 0.487 * 0.5 N*m (motor shaft) = 60.875 %.
-    assert paper_duty_percent(0.5, 0.487, 0.4) == pytest.approx(60.875)
+    # DC = k_ap k_i tau = (100 / 0.4) * 48.7 * 0.005 N*m (motor shaft) = 60.875 %.
+    assert paper_duty_percent(0.005, 48.7, 0.4) == pytest.approx(60.875)
     drv = MotorDriver(CFG.motor, CFG.drivetrain)
-    mc = drv.command(0.5 * 3.71, -0.25 * 3.71)  # wheel torques of 0.5 and -0.25 N*m motor torque
+    mc = drv.command(0.005 * 3.71, -0.0025 * 3.71)  # wheel torques for 5 and -2.5 mN*m
     assert mc.current_left_a == pytest.approx(0.2435)
     assert mc.duty_left == pytest.approx(0.60875) and mc.duty_right == pytest.approx(-0.304375)
     assert mc.word_left == round(0.60875 * 32767) == 19947
@@ -170,11 +172,13 @@ def test_saturation_hand_values_keep_ratio():
 
 def test_back_emf_compensation_hand_value():
     drv = MotorDriver(MotorConfig(back_emf_compensation=True), CFG.drivetrain)
-    mc = drv.command(0.5 * 3.71, 0.0, 10.0, -10.0)  # wheel speeds 10 rad/s
-    emf = 0.0134 * 3.71 * 10.0
+    # 5 mN*m at the motor shaft -> I = 48.7 * 0.005 = 0.2435 A; wheel speeds +-10 rad/s.
+    mc = drv.command(0.005 * 3.71, 0.0, 10.0, -10.0)
+    emf = (1.0 / 48.7) * 3.71 * 10.0
+    assert mc.current_left_a == pytest.approx(0.2435)
     assert mc.duty_left == pytest.approx((30.0 * 0.2435 + emf) / 12.0)
     assert mc.duty_right == pytest.approx(-emf / 12.0)
-    off = MotorDriver(CFG.motor, CFG.drivetrain).command(0.5 * 3.71, 0.0, 10.0, -10.0)
+    off = MotorDriver(CFG.motor, CFG.drivetrain).command(0.005 * 3.71, 0.0, 10.0, -10.0)
     assert off.duty_right == 0.0  # switch off reproduces the paper: no speed term
 
 
