@@ -11,6 +11,9 @@ validated or looked up per control tick.
 
 from __future__ import annotations
 
+import math
+from typing import Literal
+
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from protocol import DEFAULT_MAX_FRAME_BYTES, DEFAULT_MAX_WAYPOINTS, CodecLimits
@@ -22,13 +25,20 @@ __all__ = [
     "DrivetrainConfig",
     "DynamicsConfig",
     "EncoderConfig",
+    "EstimatorConfig",
+    "GatingConfig",
+    "InitialPoseConfig",
     "KinematicControllerConfig",
     "LoopConfig",
     "MotorConfig",
+    "OdometryCalibrationConfig",
+    "OdometryNoiseConfig",
     "PointStabilisationConfig",
     "ProtocolConfig",
     "RacbotdConfig",
     "RobotGeometryConfig",
+    "VisionClockConfig",
+    "VisionNoiseConfig",
 ]
 
 
@@ -390,6 +400,255 @@ class ControlConfig(_Frozen):
         return self
 
 
+class OdometryNoiseConfig(_Frozen):
+    """Process noise on the odometry inputs (dd, dh): variances grow with travel and turn.
+
+    var(dd) = distance_var * |dd| + distance_floor * dt,
+    var(dh) = heading_var_per_rad * |dh| + heading_var_per_m * |dd| + heading_floor * dt
+    (random-walk model, Thrun et al. "Probabilistic Robotics" 5.4; the floors keep P growing
+    when the robot is pushed while its wheels stand still).
+    """
+
+    distance_var_m2_per_m: float = Field(
+        1e-4,
+        ge=0.0,
+        description="Variance of the travelled distance per metre travelled [m^2/m] (1 cm "
+        "std after 1 m). Source: assumption: rubber wheels on carpet; calibrate on the field.",
+    )
+    heading_var_rad2_per_rad: float = Field(
+        4e-4,
+        ge=0.0,
+        description="Variance of the heading change per radian turned [rad^2/rad] (2 % std "
+        "after 1 rad). Source: assumption: wheel-base uncertainty and scrub in turns.",
+    )
+    heading_var_rad2_per_m: float = Field(
+        1e-4,
+        ge=0.0,
+        description="Variance of the heading change per metre travelled [rad^2/m] (0.6 deg "
+        "std after 1 m straight). Source: assumption: unequal wheel radii, carpet.",
+    )
+    distance_floor_m2_per_s: float = Field(
+        1e-7,
+        gt=0.0,
+        description="Time-proportional floor on var(dd) [m^2/s] so P never stalls (0.3 mm "
+        "after 1 s). Source: assumption.",
+    )
+    heading_floor_rad2_per_s: float = Field(
+        1e-7,
+        gt=0.0,
+        description="Time-proportional floor on var(dh) [rad^2/s]. Source: assumption.",
+    )
+
+
+class VisionNoiseConfig(_Frozen):
+    """Measurement noise R of one overhead-camera pose."""
+
+    position_std_m: float = Field(
+        0.003,
+        gt=0.0,
+        description="Std of x and y of a vision pose [m]. Source: assumption: overhead "
+        "camera, measure on the field (issue 4 range 1-5 mm).",
+    )
+    heading_std_rad: float = Field(
+        0.0262,
+        gt=0.0,
+        description="Std of the vision heading [rad] (1.5 deg). Source: assumption: "
+        "overhead camera, measure on the field (issue 4 range 1-2 deg).",
+    )
+    min_confidence: float = Field(
+        0.0,
+        ge=0.0,
+        le=1.0,
+        description="Observations with a confidence below this are not used [-]; an "
+        "observation without confidence counts as 1. Source: assumption: accept all.",
+    )
+
+
+class GatingConfig(_Frozen):
+    """Mahalanobis outlier gate and relocation (a robot lifted and put down)."""
+
+    probability: float = Field(
+        0.999,
+        gt=0.5,
+        lt=1.0,
+        description="Chi-square (3 dof) probability of the gate: a consistent frame is "
+        "rejected with probability 1 - p [-]. 0.999 gives d^2 < 16.27. Source: assumption.",
+    )
+    relocation_frames: int = Field(
+        5,
+        ge=2,
+        le=100,
+        description="Consecutive rejected, mutually consistent frames that re-initialise the "
+        "filter from vision [frames] (83 ms at 60 Hz). Source: assumption.",
+    )
+    relocation_radius_m: float = Field(
+        0.1,
+        gt=0.0,
+        description="Rejected frames of one relocation lie within this distance of the "
+        "newest one [m]. Source: assumption: 1 m/s over 5 frames at 60 Hz.",
+    )
+    relocation_heading_rad: float = Field(
+        0.5,
+        gt=0.0,
+        description="... and within this heading of the newest one [rad]. Source: assumption.",
+    )
+
+
+class InitialPoseConfig(_Frozen):
+    """A known start pose (e.g. the kick-off spot); without it the robot waits for vision."""
+
+    x_m: float = Field(description="Start x in the field frame [m]. Source: field layout.")
+    y_m: float = Field(description="Start y in the field frame [m]. Source: field layout.")
+    heading_rad: float = Field(
+        ge=-math.pi,
+        le=math.pi,
+        description="Start heading, CCW from +x [rad]. Source: field layout.",
+    )
+    position_std_m: float = Field(
+        0.05,
+        gt=0.0,
+        description="Std of the start position [m]. Source: assumption: placed by hand.",
+    )
+    heading_std_rad: float = Field(
+        0.1,
+        gt=0.0,
+        description="Std of the start heading [rad]. Source: assumption: placed by hand.",
+    )
+
+
+class VisionClockConfig(_Frozen):
+    """Mapping of ``VisionFrame.capture_time_s`` (vision host clock) to the local clock."""
+
+    mode: Literal["fixed", "estimate"] = Field(
+        "estimate",
+        description="'fixed': local = capture + offset_s (hosts synchronised, e.g. chrony/PTP). "
+        "'estimate': offset = min over a window of (receive - capture) - min_latency_s. "
+        "Source: assumption: the protocol carries no clock exchange, only capture times.",
+    )
+    offset_s: float = Field(
+        0.0,
+        description="Fixed offset local - vision clock [s] (mode 'fixed'). Source: assumption.",
+    )
+    min_latency_s: float = Field(
+        0.02,
+        ge=0.0,
+        description="Latency of the least-delayed frame (exposure to reception) [s] (mode "
+        "'estimate'). An error here is a bias of the mapped capture times. Source: "
+        "assumption: ~1 camera frame of processing; measure once with synchronised clocks.",
+    )
+    window_frames: int = Field(
+        120,
+        ge=1,
+        le=10000,
+        description="Frames over which the minimum delay is taken [frames] (2 s at 60 Hz). "
+        "Source: assumption.",
+    )
+    jump_threshold_s: float = Field(
+        0.1,
+        gt=0.0,
+        description="A delay further than this from the current minimum is inconsistent "
+        "[s]. Source: assumption: above the latency jitter.",
+    )
+    jump_confirm_frames: int = Field(
+        5,
+        ge=1,
+        le=1000,
+        description="Consecutive inconsistent delays that restart the estimate (a clock "
+        "jump on either host) [frames]. Source: assumption.",
+    )
+
+
+class OdometryCalibrationConfig(_Frozen):
+    """Online wheel-scale calibration (Larsen et al. 2000, the paper's ref. [4])."""
+
+    enabled: bool = Field(
+        False,
+        description="Augment the state with multiplicative scales k_left, k_right of the wheel "
+        "travels [-]. Source: issue 4: off until the field scenarios show it helps.",
+    )
+    initial_scale_std: float = Field(
+        0.05,
+        gt=0.0,
+        description="Prior std of each scale around 1 [-]. Source: assumption: tyres within "
+        "5 % of the nominal radius.",
+    )
+    scale_random_walk_var_per_s: float = Field(
+        1e-8,
+        ge=0.0,
+        description="Random-walk variance of each scale [1/s] (tyre wear, carpet). Source: "
+        "assumption.",
+    )
+
+
+class EstimatorConfig(_Frozen):
+    """EKF fusing odometry and vision (ESTIMATION.md): noise, latency history, gating."""
+
+    prediction_interval_s: float = Field(
+        0.01,
+        gt=0.0,
+        le=0.1,
+        description="Odometry ticks are composed (exact SE(2) midpoint composition) into one "
+        "EKF predict per interval [s]; the pose given to the controller adds the open "
+        "interval exactly. Source: assumption: bounds the replay of a late frame.",
+    )
+    history_s: float = Field(
+        0.5,
+        gt=0.0,
+        le=5.0,
+        description="Odometry and states kept for late vision frames [s]; older frames are "
+        "dropped. Source: issue 4 (about 0.5 s; vision latency is 40-100 ms).",
+    )
+    max_history_records: int = Field(
+        256,
+        ge=8,
+        le=10000,
+        description="Hard cap on history records (intervals plus frame split points) "
+        "[records]; the oldest go first. Source: assumption: bounds memory under a frame "
+        "flood.",
+    )
+    max_replayed_frames: int = Field(
+        8,
+        ge=0,
+        le=100,
+        description="A frame that would re-apply more newer frames in its replay is dropped "
+        "as too old [frames]. Source: assumption: bounds the worst vision tick (ESTIMATION.md).",
+    )
+    future_tolerance_s: float = Field(
+        0.05,
+        ge=0.0,
+        description="A capture time up to this far ahead of the tick time is fused at the "
+        "tick time; further ahead the frame is dropped [s]. Source: assumption: clock jitter.",
+    )
+    vision_timeout_s: float = Field(
+        0.25,
+        gt=0.0,
+        description="No accepted frame for this long: status 'odometry_only' [s]. Source: "
+        "assumption: 15 frames at 60 Hz.",
+    )
+    max_position_std_m: float = Field(
+        0.3,
+        gt=0.0,
+        description="Position std (largest axis) beyond which the robot is 'lost' and not "
+        "localised [m]. Source: assumption: more than a robot diameter.",
+    )
+    odometry_noise: OdometryNoiseConfig = Field(default_factory=OdometryNoiseConfig)
+    vision_noise: VisionNoiseConfig = Field(default_factory=VisionNoiseConfig)
+    gating: GatingConfig = Field(default_factory=GatingConfig)
+    initial_pose: InitialPoseConfig | None = Field(
+        None,
+        description="Known start pose; None: not localised until the first vision frame. "
+        "Source: issue 4.",
+    )
+    clock: VisionClockConfig = Field(default_factory=VisionClockConfig)
+    calibration: OdometryCalibrationConfig = Field(default_factory=OdometryCalibrationConfig)
+
+    @model_validator(mode="after")
+    def _history_holds_intervals(self) -> EstimatorConfig:
+        if not self.history_s >= 2.0 * self.prediction_interval_s:
+            raise ValueError("history_s must hold at least two prediction intervals")
+        return self
+
+
 class ProtocolConfig(_Frozen):
     """Bounds the daemon's decoders enforce on every link (see protocol/PROTOCOL.md)."""
 
@@ -422,3 +681,4 @@ class RacbotdConfig(_Frozen):
 
     protocol: ProtocolConfig = Field(default_factory=ProtocolConfig)
     control: ControlConfig = Field(default_factory=ControlConfig)
+    estimator: EstimatorConfig = Field(default_factory=EstimatorConfig)

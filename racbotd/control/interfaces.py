@@ -1,8 +1,10 @@
 """Value types and the two plug-in interfaces of the control step.
 
-- :class:`PoseEstimator` is fed the odometry displacements (eqs. (30)-(31)) every tick and
-  returns the pose the controller uses. :class:`~racbotd.control.odometry.DeadReckoning`
-  implements it now; the EKF of a later issue implements it with vision updates.
+- :class:`PoseEstimator` is fed the two wheel travels (left, right) every tick and, when a
+  camera frame arrived, one :class:`VisionSample`; it returns the pose the controller uses.
+  :class:`~racbotd.control.odometry.DeadReckoning` implements it with odometry only;
+  :class:`racbotd.estimation.OdometryVisionEKF` fuses vision (see ESTIMATION.md). Per-wheel
+  travels (not (dd, dh)) so that an estimator can learn per-wheel scale errors.
 - :class:`ReferenceSource` is sampled at ``time_s`` and returns the active reference: a
   :class:`ReferenceSample` to track (setVelocity, setTrajectory), a :class:`PointTarget` to
   stabilise at (setPoint), or ``None`` (Halt: come to rest under the acceleration limits).
@@ -25,6 +27,7 @@ __all__ = [
     "ReferenceSample",
     "ReferenceSource",
     "StepOutput",
+    "VisionSample",
 ]
 
 
@@ -38,6 +41,19 @@ class Pose(NamedTuple):
 
 ORIGIN = Pose(0.0, 0.0, 0.0)
 """The zero pose q_0 of the paper."""
+
+
+class VisionSample(NamedTuple):
+    """One camera pose of this robot, its capture time already mapped to the local clock.
+
+    Built by :func:`racbotd.estimation.vision_sample` from a ``protocol.VisionFrame``; handed
+    to :meth:`ControlStep.step` as ``vision=`` so that one call carries every tick input.
+    """
+
+    time_s: float  # capture (exposure) time on the local clock [s]
+    x_m: float
+    y_m: float
+    h_rad: float
 
 
 class ReferenceSample(NamedTuple):
@@ -72,12 +88,21 @@ Reference = ReferenceSample | PointTarget | None
 class PoseEstimator(Protocol):
     """Pose estimator plugged into :class:`~racbotd.control.step.ControlStep`."""
 
-    def reset(self, pose: Pose, time_s: float) -> None:
-        """Set the estimate to ``pose`` at ``time_s`` (and its uncertainty to its prior)."""
+    def reset(self, pose: Pose | None, time_s: float) -> None:
+        """Restart at ``time_s``: at ``pose`` when given, else at the estimator's own start.
+
+        ``None`` means "the caller does not know the pose": dead reckoning starts at its
+        configured pose, the EKF at its configured initial pose or, without one, it waits
+        for vision and reports itself not localised.
+        """
         ...
 
-    def propagate(self, delta_d_m: float, delta_h_rad: float, time_s: float) -> Pose:
-        """Apply one tick's odometry displacement (eq. (31)) and return the new estimate."""
+    def propagate(self, d_left_m: float, d_right_m: float, time_s: float) -> Pose:
+        """Apply one tick's wheel travels [m] (left, right; eq. (30)), return the estimate."""
+        ...
+
+    def correct(self, vision: VisionSample) -> Pose:
+        """Fuse one camera pose (estimators without vision ignore it); return the estimate."""
         ...
 
     @property

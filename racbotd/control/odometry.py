@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 
 from racbotd.control.conventions import wrap_angle
-from racbotd.control.interfaces import ORIGIN, Pose
+from racbotd.control.interfaces import ORIGIN, Pose, VisionSample
 
 __all__ = [
     "DeadReckoning",
@@ -52,22 +52,39 @@ def integrate_midpoint(
 
 
 class DeadReckoning:
-    """Odometry-only :class:`~racbotd.control.interfaces.PoseEstimator`."""
+    """Odometry-only :class:`~racbotd.control.interfaces.PoseEstimator` (eqs. (30)-(34)).
 
-    __slots__ = ("_h", "_x", "_y")
+    Vision samples given to :meth:`correct` are ignored (and counted in
+    ``ignored_vision_samples``): this estimator is the baseline and the fallback.
+    """
 
-    def __init__(self, pose: Pose = ORIGIN) -> None:
+    __slots__ = ("_h", "_inv_b", "_start", "_x", "_y", "ignored_vision_samples")
+
+    def __init__(self, wheelbase_m: float, pose: Pose = ORIGIN) -> None:
+        self._inv_b = 1.0 / wheelbase_m
+        self._start = pose
         self._x, self._y, self._h = pose.x_m, pose.y_m, wrap_angle(pose.h_rad)
+        self.ignored_vision_samples = 0
 
-    def reset(self, pose: Pose, time_s: float) -> None:
-        """Set the pose; ``time_s`` is unused by dead reckoning."""
-        self._x, self._y, self._h = pose.x_m, pose.y_m, wrap_angle(pose.h_rad)
+    def reset(self, pose: Pose | None, time_s: float) -> None:
+        """Set the pose (the start pose when None); ``time_s`` is unused by dead reckoning."""
+        p = pose if pose is not None else self._start
+        self._x, self._y, self._h = p.x_m, p.y_m, wrap_angle(p.h_rad)
 
-    def propagate(self, delta_d_m: float, delta_h_rad: float, time_s: float) -> Pose:
-        """Integrate one displacement with the midpoint rule."""
+    def propagate(self, d_left_m: float, d_right_m: float, time_s: float) -> Pose:
+        """Integrate one tick's wheel travels with the midpoint rule."""
         self._x, self._y, self._h = integrate_midpoint(
-            self._x, self._y, self._h, delta_d_m, delta_h_rad
+            self._x,
+            self._y,
+            self._h,
+            0.5 * (d_left_m + d_right_m),
+            (d_right_m - d_left_m) * self._inv_b,
         )
+        return Pose(self._x, self._y, self._h)
+
+    def correct(self, vision: VisionSample) -> Pose:
+        """Ignore the camera (odometry only); count it."""
+        self.ignored_vision_samples += 1
         return Pose(self._x, self._y, self._h)
 
     @property

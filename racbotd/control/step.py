@@ -22,7 +22,6 @@ from racbotd.config import ControlConfig
 from racbotd.control.adaptive import AdaptiveDynamics
 from racbotd.control.encoders import WheelEncoders
 from racbotd.control.interfaces import (
-    ORIGIN,
     Mode,
     PointTarget,
     Pose,
@@ -30,6 +29,7 @@ from racbotd.control.interfaces import (
     Reference,
     ReferenceSample,
     StepOutput,
+    VisionSample,
 )
 from racbotd.control.kinematic import KanayamaController, VelocityLimiter
 from racbotd.control.motor import MotorDriver
@@ -48,7 +48,9 @@ class ControlStep:
 
     Args:
         config: the validated control configuration (read once here).
-        estimator: a :class:`PoseEstimator`; dead reckoning when omitted.
+        estimator: a :class:`PoseEstimator`; dead reckoning when omitted. The
+            :class:`racbotd.estimation.OdometryVisionEKF` fuses the ``vision`` of
+            :meth:`step`.
 
     Lifecycle: :meth:`reset` latches the counters, the time and the initial pose; the first
     :meth:`step` without a prior reset does that itself and returns a zero command
@@ -57,7 +59,9 @@ class ControlStep:
 
     def __init__(self, config: ControlConfig, estimator: PoseEstimator | None = None) -> None:
         self.config = config
-        self.estimator: PoseEstimator = estimator if estimator is not None else DeadReckoning()
+        self.estimator: PoseEstimator = (
+            estimator if estimator is not None else DeadReckoning(config.geometry.wheelbase_m)
+        )
         self._b = config.geometry.wheelbase_m
         self._inv_r = 1.0 / config.geometry.wheel_radius_m
         self._max_dt = config.loop.max_tick_period_s
@@ -78,10 +82,14 @@ class ControlStep:
         counts_left: int,
         counts_right: int,
         time_s: float,
-        pose: Pose = ORIGIN,
+        pose: Pose | None = None,
         reset_adaptation: bool = True,
     ) -> None:
-        """Latch counters and time, set the pose; controller state back to rest."""
+        """Latch counters and time, set the pose; controller state back to rest.
+
+        ``pose=None`` lets the estimator start as configured (dead reckoning: its start pose,
+        ORIGIN by default; the EKF: its configured pose, or wait for vision).
+        """
         self.encoders.reset(counts_left, counts_right)
         self.estimator.reset(pose, time_s)
         self.limiter.reset()
@@ -94,9 +102,21 @@ class ControlStep:
         self._initialised = True
 
     def step(
-        self, counts_left: int, counts_right: int, time_s: float, reference: Reference
+        self,
+        counts_left: int,
+        counts_right: int,
+        time_s: float,
+        reference: Reference,
+        *,
+        vision: VisionSample | None = None,
     ) -> StepOutput:
-        """Run one tick: raw counter reads (left, right), the tick time and the reference."""
+        """Run one tick: raw counter reads (left, right), the tick time and the reference.
+
+        ``vision``: the camera pose that arrived since the last tick (capture time on the
+        local clock), fused after this tick's odometry and before the control law; None
+        (the usual tick) changes nothing. On the very first call it is dropped (no odometry
+        origin yet).
+        """
         if not self._initialised:
             self.reset(counts_left, counts_right, time_s)
             return self._zero_output(time_s, 0.0, Mode.INIT, fault=False)
@@ -109,7 +129,9 @@ class ControlStep:
             counts_left, counts_right, dt if time_ok else None, self._acc_v - hb, self._acc_v + hb
         )
         self._acc_v = self._acc_w = 0.0
-        pose = self.estimator.propagate(0.5 * (d_l + d_r), (d_r - d_l) / b, time_s)
+        pose = self.estimator.propagate(d_l, d_r, time_s)
+        if vision is not None:
+            pose = self.estimator.correct(vision)
         if _isfinite(time_s) and time_s > self._t:  # the clock only moves forward
             self._t = time_s
         if not time_ok:

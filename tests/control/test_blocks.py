@@ -264,11 +264,13 @@ def test_kinematics_hand_values():
 
 
 def test_dead_reckoning_closes_a_circle():
-    dr = DeadReckoning()
+    b = 0.15
+    dr = DeadReckoning(b)
     assert isinstance(dr, PoseEstimator)
     dr.reset(Pose(0.5, 0.0, math.pi / 2), 0.0)
     n, radius = 1000, 0.5
     for _ in range(n):
-        dr.propagate(2 * math.pi * radius / n, 2 * math.pi / n, 0.0)
+        dtheta = 2 * math.pi / n  # wheels at radius -+ b/2 of the circle's centre
+        dr.propagate((radius - b / 2) * dtheta, (radius + b / 2) * dtheta, 0.0)
     x, y, h = dr.pose
     assert math.hypot(x - 0.5, y) < 1e-5 and abs(angle_diff(h, math.pi / 2)) < 1e-9
