@@ -12,14 +12,24 @@ from racbotd._cli_common import dispatch, make_parser
 
 def _bench(args: argparse.Namespace) -> int:
     from racbotd.control._timing import measure_step_us
+    from racbotd.estimation._timing import measure_estimator_us
     from sim import bench
 
     frames, batches = (5_000, 5) if args.quick else (20_000, 9)
     step = measure_step_us(20_000 if args.quick else 100_000)
+    ekf = measure_estimator_us(1_000 if args.quick else 5_000)
+
+    def percentiles(figures: dict[str, float]) -> dict[str, float]:
+        return {"p50": figures["median_us"], "p99": figures["p99_us"]}
+
     results: dict[str, object] = {
         "machine": {"python": platform.python_version(), "cpu": platform.machine()},
         **bench.decode_rate(frames_per_batch=frames, batches=batches),
-        "step_no_ekf_us": {"p50": step["median_us"], "p99": step["p99_us"]},
+        "step_no_ekf_us": percentiles(step),
+        "ekf_predict_us": percentiles(ekf["predict"]),
+        "ekf_update_us": percentiles(ekf["update"]),
+        "ekf_floor_us": percentiles(ekf["filterpy_floor"]),
+        "ekf_late_frame_us": percentiles(ekf["frame_latent"]),
     }
     if args.json:
         print(json.dumps(results))

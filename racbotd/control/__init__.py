@@ -16,6 +16,7 @@ from racbotd.control.interfaces import (
     ReferenceSample,
     ReferenceSource,
     StepOutput,
+    VisionSample,
 )
 from racbotd.control.kinematic import KanayamaController, VelocityLimiter, kanayama_law
 from racbotd.control.motor import (
@@ -66,6 +67,7 @@ __all__ = [
     "ReferenceSample",
     "ReferenceSource",
     "StepOutput",
+    "VisionSample",
     "VelocityLimiter",
     "WheelEncoders",
     "aicardi_law",

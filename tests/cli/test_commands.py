@@ -92,4 +92,6 @@ def test_bench_quick_json_emits_its_figures():
     figures = json.loads(result.stdout)
     for key in ("decode_msgs_per_s", "unpack_floor_msgs_per_s"):
         assert figures[key] > 0
-    assert 0 < figures["step_no_ekf_us"]["p50"] <= figures["step_no_ekf_us"]["p99"]
+    for key in ("step_no_ekf_us", "ekf_predict_us", "ekf_update_us", "ekf_floor_us",
+                "ekf_late_frame_us"):
+        assert 0 < figures[key]["p50"] <= figures[key]["p99"], key
