@@ -20,12 +20,14 @@ from protocol import DEFAULT_MAX_FRAME_BYTES, DEFAULT_MAX_WAYPOINTS, CodecLimits
 from protocol._messages import MAX_WAYPOINTS_HARD
 
 __all__ = [
+    "HOSTMOT4_WINDOW_MIN_BYTES",
     "AdaptiveConfig",
     "ControlConfig",
     "DrivetrainConfig",
     "DynamicsConfig",
     "EncoderConfig",
     "EstimatorConfig",
+    "FpgaConfig",
     "GatingConfig",
     "InitialPoseConfig",
     "KinematicControllerConfig",
@@ -672,13 +674,115 @@ class ProtocolConfig(_Frozen):
         return CodecLimits(max_frame_bytes=self.max_frame_bytes, max_waypoints=self.max_waypoints)
 
 
+HOSTMOT4_WINDOW_MIN_BYTES = 0xD0
+"""The HOSTMOT-4 register map ends with LEDView at 0xCC..0xCD; a window must cover it."""
+
+
+class FpgaConfig(_Frozen):
+    """Backend, where the card's registers are, and how the motors and kicker are wired.
+
+    Channel numbers and polarities describe how the robot is WIRED; the simulator's robot
+    model takes the same values so that a mismatch shows up in tests.
+    """
+
+    backend: Literal["sim", "hostmot4"] = Field(
+        "sim",
+        description="Register window backend [-]: 'sim' = the simulator's HOSTMOT-4 register "
+        "model in the daemon's process, 'hostmot4' = mmap of the real card. Source: DESIGN.md "
+        "(backends behind one interface). Default sim so that a laptop never touches /dev/mem.",
+    )
+    device_path: str = Field(
+        "/sys/bus/pci/devices/0000:00:0c.0/resource5",
+        min_length=1,
+        description="Device file mapped for backend 'hostmot4' [path]: the card's BAR5 "
+        "resource file, or /dev/mem with window_offset_bytes = the BAR's physical address. "
+        "Source: hostmot4-registers.md (LinuxCNC hostmot2 maps BAR5 of PLX 9030 cards); the PCI "
+        "address is an assumption: find it with `lspci -d 10b5:9030`.",
+    )
+    window_offset_bytes: int = Field(
+        0,
+        ge=0,
+        description="Offset of the register window in device_path [bytes]; must be page "
+        "aligned. Source: 0 for a resource file; the BAR address for /dev/mem.",
+    )
+    window_size_bytes: int = Field(
+        256,
+        ge=HOSTMOT4_WINDOW_MIN_BYTES,
+        le=1 << 20,
+        multiple_of=4,
+        description="Length of the mapped window [bytes]. Source: hostmot4-registers.md: the "
+        "map ends at 0xCE; 256 covers it (mmap rounds up to a page).",
+    )
+    pwm_channel_left: int = Field(
+        0, ge=0, le=3, description="PWM generator driving the left motor [0..3]. Source: wiring."
+    )
+    pwm_channel_right: int = Field(
+        1, ge=0, le=3, description="PWM generator driving the right motor [0..3]. Source: wiring."
+    )
+    counter_channel_left: int = Field(
+        0, ge=0, le=3, description="Primary counter of the left encoder [0..3]. Source: wiring."
+    )
+    counter_channel_right: int = Field(
+        1, ge=0, le=3, description="Primary counter of the right encoder [0..3]. Source: wiring."
+    )
+    pwm_invert_left: bool = Field(
+        False,
+        description="Negate the left PWM word so that positive means the wheel drives the "
+        "robot forward [-]. Source: wiring (a mirrored motor turns the other way).",
+    )
+    pwm_invert_right: bool = Field(
+        False, description="Negate the right PWM word [-]. Source: wiring (see left)."
+    )
+    counter_invert_left: bool = Field(
+        False,
+        description="Negate the left counter (mod 2**32) so that counts rise when the wheel "
+        "drives forward [-]. Source: wiring (a mirrored motor's encoder counts down).",
+    )
+    counter_invert_right: bool = Field(
+        False, description="Negate the right counter [-]. Source: wiring (see left)."
+    )
+    watchdog_timeout_us: int = Field(
+        20000,
+        ge=100,
+        le=0xFFFF,
+        description="WDTimeOut: time without a reload after which the card cuts the PWMs "
+        "[us] (about 1 us per count, 16-bit register). Source: assumption: 20 ms = 20 missed "
+        "1 kHz ticks, the same bound as control.loop.max_tick_period_s: long enough to ride "
+        "out a GC pause or scheduler hiccup (DESIGN.md measures ~0.6 ms overshoot), short "
+        "enough that a robot at 1 m/s coasts only ~2 cm before the bridge is cut.",
+    )
+    pwm_rate_register: int = Field(
+        40672,
+        ge=1,
+        le=0xFFFF,
+        description="RATE register [-]: PWM frequency = 33 MHz / 1024 * RATE / 65536. Source: "
+        "hostmot4-registers.md; assumption: 40672 gives 20.0 kHz, above hearing and with a "
+        "period (50 us) comparable to the armature's L/R, so the current ripple stays small.",
+    )
+    kicker_port: Literal["A", "B"] = Field(
+        "A", description="I/O port carrying the kicker output [-]. Source: wiring (assumption)."
+    )
+    kicker_bit: int = Field(
+        0, ge=0, le=23, description="Bit of kicker_port driving the kicker [0..23]. Source: wiring."
+    )
+
+    @model_validator(mode="after")
+    def _distinct_channels(self) -> FpgaConfig:
+        if self.pwm_channel_left == self.pwm_channel_right:
+            raise ValueError("pwm_channel_left and pwm_channel_right must differ")
+        if self.counter_channel_left == self.counter_channel_right:
+            raise ValueError("counter_channel_left and counter_channel_right must differ")
+        return self
+
+
 class RacbotdConfig(_Frozen):
     """The daemon's one configuration file (TOML), section by section.
 
-    Every section is optional: an empty file is the embedded default. The daemon issue adds
-    the sections for links, backend, rates and timeouts.
+    Every section is optional: an empty file is the embedded default (sim backend). The
+    daemon issue adds the sections for links, rates and timeouts.
     """
 
     protocol: ProtocolConfig = Field(default_factory=ProtocolConfig)
     control: ControlConfig = Field(default_factory=ControlConfig)
     estimator: EstimatorConfig = Field(default_factory=EstimatorConfig)
+    fpga: FpgaConfig = Field(default_factory=FpgaConfig)

@@ -14,6 +14,7 @@ def _bench(args: argparse.Namespace) -> int:
     from racbotd.control._timing import measure_step_us
     from racbotd.estimation._timing import measure_estimator_us
     from sim import bench
+    from sim.lockstep import measure_sim_speed_x
 
     frames, batches = (5_000, 5) if args.quick else (20_000, 9)
     step = measure_step_us(20_000 if args.quick else 100_000)
@@ -30,6 +31,7 @@ def _bench(args: argparse.Namespace) -> int:
         "ekf_update_us": percentiles(ekf["update"]),
         "ekf_floor_us": percentiles(ekf["filterpy_floor"]),
         "ekf_late_frame_us": percentiles(ekf["frame_latent"]),
+        "sim_speed_x": measure_sim_speed_x(3.0 if args.quick else 10.0),
     }
     if args.json:
         print(json.dumps(results))
@@ -49,14 +51,14 @@ def _demo(args: argparse.Namespace) -> int:
     from sim.demo import run_demo
 
     if args.json:
-        summary = run_demo(duration_s=args.duration)
+        summary = run_demo(duration_s=args.duration, seed=args.seed)
         print(json.dumps({k: v for k, v in asdict(summary).items() if k != "progress"}))
         return 0
     print(
-        "racbot-sim demo: lock-step run of the control step on a simulated robot "
-        f"({args.duration:g} s of simulated time)"
+        "racbot-sim demo: lock-step run of the daemon's control step, EKF and HOSTMOT-4 "
+        f"driver on the simulated robot ({args.duration:g} s of simulated time)"
     )
-    summary = run_demo(duration_s=args.duration, on_progress=print)
+    summary = run_demo(duration_s=args.duration, seed=args.seed, on_progress=print)
     print(
         f"commands sent / acked / errors: {summary.commands_sent} / "
         f"{summary.commands_acked} / {summary.errors}"
@@ -67,11 +69,16 @@ def _demo(args: argparse.Namespace) -> int:
             f"final setPoint error: {summary.final_pose_error_m * 100:.2f} cm"
             + (f", heading {heading:.3f} rad" if heading is not None else "")
         )
-    print(f"estimate error (dead reckoning vs true): {summary.estimate_error_m * 1000:.2f} mm")
+    print(
+        f"estimate error (EKF vs true): final {summary.estimate_error_m * 1000:.1f} mm, "
+        f"max {summary.estimate_error_max_m * 1000:.1f} mm; "
+        f"{summary.vision_frames_fused} camera frames"
+    )
     print(
         f"adaptive mass estimate {summary.final_mass_estimate_kg:.2f} kg "
-        f"(true {summary.true_mass_kg:.2f} kg); max |duty| {summary.max_abs_duty:.1%}; "
-        f"fault ticks {summary.faults}"
+        f"(true {summary.true_mass_kg:.2f} kg); max |duty| {summary.max_abs_duty:.1%}, "
+        f"saturated ticks {summary.saturated_ticks}; fault ticks {summary.faults}; "
+        f"{summary.sim_speed_x:.0f}x real time"
     )
     return 0
 
@@ -90,7 +97,9 @@ def build_parser() -> argparse.ArgumentParser:
         "demo",
         help="scripted brain drives the control step on a simulated robot",
         description="Lock-step demo: setVelocity, setVelocity at 1.3 rad, Halt, setPoint to "
-        "(0, 0); prints progress and a summary.",
+        "(0, 0), through the codec, the control step with the EKF on an 80 ms late camera, "
+        "the HOSTMOT-4 driver and the simulated card and motors; prints progress and a "
+        "summary.",
     )
     demo.add_argument(
         "--duration",
@@ -98,6 +107,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=14.0,
         help="simulated seconds to run (default 14)",
     )
+    demo.add_argument("--seed", type=int, default=1, help="camera noise seed (default 1)")
     demo.add_argument("--json", action="store_true", help="one JSON object on stdout")
     demo.set_defaults(handler=_demo)
     bench = commands.add_parser("bench", help="measure speed figures next to their floors")

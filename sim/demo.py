@@ -1,11 +1,13 @@
-"""Lock-step demo: a scripted brain drives the real control step on a simulated robot.
+"""Lock-step demo: a scripted brain drives the daemon's code on the simulated robot.
 
-Everything on the command path is the real code: the brain's commands are encoded to frames,
-cut into chunks and decoded by the sans-IO codec; each command is answered with an encoded
-``Ack``; the daemon's ``ControlStep`` runs at the configured rate on the counts of a
-simulated robot whose true mass and inertia differ from the configured ones (so the adaptive
-layer has work to do). No sockets and no wall clock: the run is deterministic and faster than
-real time. The daemon issue turns this into separate processes on loopback.
+Everything on the robot's side is the real code: the brain's commands are encoded to frames,
+cut into small chunks and decoded by the sans-IO codec, each answered with an encoded
+``Ack``; the ``ControlStep`` runs at 1 kHz with the EKF fusing a noisy, 80 ms late camera;
+its PWM words go through the real HOSTMOT-4 driver into the simulated card, whose outputs
+drive the motor plant. The true robot is 20 % heavier and has 25 % more inertia than the
+configuration says, so the adaptive layer has work to do. No sockets and no wall clock: the
+run is deterministic (seeded) and faster than real time. The daemon issue turns this into
+separate processes on loopback.
 """
 
 from __future__ import annotations
@@ -15,22 +17,27 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import protocol
-from racbotd.config import ControlConfig
-from racbotd.control import ControlStep
-from racbotd.control.interfaces import Pose, ReferenceSource
+from racbotd.config import RacbotdConfig
+from racbotd.control import Pose, Reference, ReferenceSource, StepOutput, VisionSample
 from racbotd.control.references import ConstantTwistReference, FixedPointTarget, HaltReference
-from sim.rigid_body import PlantParameters, PlantState, advance, encoder_counts
+from racbotd.estimation import OdometryVisionEKF
+from sim.lockstep import LockstepSim
+from sim.plant import PlantState
+from sim.plant_config import plant_config_from_control
+from sim.vision_model import VisionModel
 
 DEMO_TICK_HZ = 1000.0
 """Control rate of the demo [Hz]: the daemon's 1 kHz target."""
-DEMO_START = PlantState(x_m=-1.0, y_m=-0.6, h_rad=0.3)
+DEMO_START = Pose(-1.0, -0.6, 0.3)
 """Where the simulated robot starts on the field [m, m, rad]."""
-DEMO_TRUE_ROBOT = PlantParameters(mass_kg=1.8, inertia_kgm2=0.0075)
-"""The simulated robot: 20 % heavier and 25 % more inertia than the configured nominal."""
-COUNTER_POWER_UP = 2**32 - 5000
-"""Counter value at power-up: close to 2**32, so the demo crosses the counters' wraparound."""
+DEMO_MASS_FACTOR = 1.2
+DEMO_INERTIA_FACTOR = 1.25
+"""True mass and inertia relative to the configured nominal values."""
+DEMO_CAMERA_LATENCY_S = 0.08
+"""Camera latency [s]: the issue's 40-100 ms range."""
 CHUNK_BYTES = 7
 """The brain's bytes reach the decoder in chunks this small, as a slow link would cut them."""
+PROGRESS_PERIOD_TICKS = 1000
 
 
 @dataclass(frozen=True)
@@ -50,7 +57,8 @@ DEMO_SCRIPT: tuple[ScriptedCommand, ...] = (
     ),
     ScriptedCommand(6.0, lambda s, t: protocol.Halt(seq=s, stamp_s=t)),
     ScriptedCommand(
-        7.0, lambda s, t: protocol.SetPoint(seq=s, stamp_s=t, x_m=0.0, y_m=0.0, heading_rad=0.0)
+        7.0,
+        lambda s, t: protocol.SetPoint(seq=s, stamp_s=t, x_m=0.0, y_m=0.0, heading_rad=0.0),
     ),
 )
 """setVelocity along +x, then at 1.3 rad (the paper's Fig. 8 angle), Halt, setPoint (0, 0)."""
@@ -68,45 +76,78 @@ class DemoSummary:
     final_pose_error_m: float | None = None  # None: the run ended before the setPoint
     final_heading_error_rad: float | None = None
     estimate_error_m: float = math.nan
+    estimate_error_max_m: float = 0.0
+    vision_frames_fused: int = 0
     max_abs_duty: float = 0.0
+    saturated_ticks: int = 0
     faults: int = 0
     final_mass_estimate_kg: float = math.nan
-    true_mass_kg: float = DEMO_TRUE_ROBOT.mass_kg
+    true_mass_kg: float = math.nan
+    sim_speed_x: float = math.nan
     progress: list[str] = field(default_factory=list)
 
 
-def _reference_for(command: protocol.Command, pose: Pose, time_s: float) -> ReferenceSource:
-    """Turn one command into the reference source the control step follows."""
-    if isinstance(command, protocol.SetVelocity):
-        # Virtual points along the commanded direction, anchored at the robot (paper II.A).
-        start = Pose(pose.x_m, pose.y_m, command.angle_rad)
-        return ConstantTwistReference(start, command.speed_mps, 0.0, t0_s=time_s)
-    if isinstance(command, protocol.SetPoint):
-        return FixedPointTarget(command.x_m, command.y_m, command.heading_rad)
-    return HaltReference()
+class _CommandedReference:
+    """The reference the brain's latest command set (virtual points along setVelocity)."""
+
+    def __init__(self) -> None:
+        self.source: ReferenceSource = HaltReference()
+
+    def sample(self, time_s: float) -> Reference:
+        return self.source.sample(time_s)
+
+    def follow(self, command: protocol.Command, pose: Pose, time_s: float) -> None:
+        if isinstance(command, protocol.SetVelocity):
+            # Virtual points along the commanded direction, anchored at the robot (II.A).
+            start = Pose(pose.x_m, pose.y_m, command.angle_rad)
+            self.source = ConstantTwistReference(start, command.speed_mps, 0.0, t0_s=time_s)
+        elif isinstance(command, protocol.SetPoint):
+            self.source = FixedPointTarget(command.x_m, command.y_m, command.heading_rad)
+        else:
+            self.source = HaltReference()
 
 
 def run_demo(
     duration_s: float = 14.0,
-    config: ControlConfig | None = None,
+    config: RacbotdConfig | None = None,
+    seed: int = 1,
     on_progress: Callable[[str], None] | None = None,
 ) -> DemoSummary:
     """Run the scripted demo for ``duration_s`` of simulated time and summarise it."""
-    config = config if config is not None else ControlConfig()
-    dt = 1.0 / DEMO_TICK_HZ
-    ticks = round(duration_s * DEMO_TICK_HZ)
-    summary = DemoSummary(duration_s=duration_s, ticks=ticks)
+    config = config if config is not None else RacbotdConfig()
+    plant = plant_config_from_control(
+        config.control, mass_factor=DEMO_MASS_FACTOR, inertia_factor=DEMO_INERTIA_FACTOR
+    )
+    summary = DemoSummary(
+        duration_s=duration_s,
+        ticks=round(duration_s * DEMO_TICK_HZ),
+        true_mass_kg=plant.body.mass_kg,
+    )
+    camera = VisionModel(seed, latency_s=DEMO_CAMERA_LATENCY_S)
+    estimator = OdometryVisionEKF(config.estimator, config.control.geometry)
+    reference = _CommandedReference()
     robot_decoder, brain_decoder = protocol.FrameDecoder(), protocol.FrameDecoder()
-    step = ControlStep(config)
-    plant = DEMO_START
-    counts = encoder_counts(DEMO_TRUE_ROBOT, plant, COUNTER_POWER_UP, COUNTER_POWER_UP)
-    step.reset(*counts, 0.0, pose=Pose(plant.x_m, plant.y_m, plant.h_rad))
-    reference: ReferenceSource = HaltReference()
     pending = list(DEMO_SCRIPT)
     robot_seq = 0
     last_point: protocol.SetPoint | None = None
-    for tick in range(1, ticks + 1):
-        now = tick * dt
+
+    def observe(time_s: float, truth: PlantState, _step: object) -> VisionSample | None:
+        camera.capture(time_s, truth.x_m, truth.y_m, truth.h_rad)
+        frames = camera.arrived(time_s)
+        if not frames:
+            return None
+        newest = max(frames, key=lambda f: f.capture_time_s)
+        summary.vision_frames_fused += 1
+        return VisionSample(newest.capture_time_s, newest.x_m, newest.y_m, newest.h_rad)
+
+    def on_tick(tick: int, out: StepOutput, truth: PlantState) -> None:
+        nonlocal robot_seq, last_point
+        now = tick / DEMO_TICK_HZ
+        summary.max_abs_duty = max(summary.max_abs_duty, abs(out.duty_left), abs(out.duty_right))
+        summary.saturated_ticks += out.saturated
+        summary.faults += out.fault
+        error = math.hypot(out.x_m - truth.x_m, out.y_m - truth.y_m)
+        summary.estimate_error_max_m = max(summary.estimate_error_max_m, error)
         # Brain -> robot: encode due commands, deliver their bytes in small chunks.
         while pending and pending[0].at_s <= now:
             command = pending.pop(0).build(summary.commands_sent, now)
@@ -115,7 +156,7 @@ def run_demo(
             for offset in range(0, len(frame), CHUNK_BYTES):
                 robot_decoder.feed(frame[offset : offset + CHUNK_BYTES])
                 while (received := robot_decoder.next_message()) is not None:
-                    reference = _reference_for(received, step.estimator.pose, now)
+                    reference.follow(received, Pose(out.x_m, out.y_m, out.h_rad), now)
                     if isinstance(received, protocol.SetPoint):
                         last_point = received
                     reply = protocol.Ack(seq=robot_seq, in_reply_to=received.seq)
@@ -126,33 +167,41 @@ def run_demo(
                 summary.commands_acked += 1
             else:
                 summary.errors += 1
-        # Robot: one control tick on the simulated counts, then the plant moves.
-        out = step.step(
-            *encoder_counts(DEMO_TRUE_ROBOT, plant, COUNTER_POWER_UP, COUNTER_POWER_UP),
-            now,
-            reference.sample(now),
-        )
-        summary.max_abs_duty = max(summary.max_abs_duty, abs(out.duty_left), abs(out.duty_right))
-        summary.faults += out.fault
-        plant = advance(DEMO_TRUE_ROBOT, plant, out.torque_left_nm, out.torque_right_nm, dt)
-        if tick % round(DEMO_TICK_HZ) == 0:
+        if tick % PROGRESS_PERIOD_TICKS == 0:
             line = (
-                f"t={now:5.1f} s  {out.mode.name:8s} true=({plant.x_m:+.3f}, "
-                f"{plant.y_m:+.3f}, {math.remainder(plant.h_rad, math.tau):+.2f})  "
-                f"v={plant.v_mps:.2f} m/s  m_hat={out.mass_kg:.2f} kg"
+                f"t={now:5.1f} s  {out.mode.name:8s} true=({truth.x_m:+.3f}, "
+                f"{truth.y_m:+.3f}, {math.remainder(truth.h_rad, math.tau):+.2f})  "
+                f"est.err={error * 1000:4.1f} mm  v={truth.v_mps:.2f} m/s  "
+                f"m_hat={out.mass_kg:.2f} kg"
             )
             summary.progress.append(line)
             if on_progress is not None:
                 on_progress(line)
-    estimate = step.estimator.pose
-    summary.estimate_error_m = math.hypot(estimate.x_m - plant.x_m, estimate.y_m - plant.y_m)
-    summary.final_mass_estimate_kg = step.dynamics.m_hat
+
+    sim = LockstepSim(
+        reference,
+        control=config.control,
+        plant=plant,
+        fpga=config.fpga,
+        start=DEMO_START,
+        seed=seed,
+        tick_hz=DEMO_TICK_HZ,
+        estimator=estimator,
+        observe=observe,
+        on_tick=on_tick,
+    )
+    result = sim.run(duration_s, record=False)
+    truth = result.final_truth
+    estimate = estimator.pose
+    summary.sim_speed_x = result.sim_speed_x
+    summary.estimate_error_m = math.hypot(estimate.x_m - truth.x_m, estimate.y_m - truth.y_m)
+    summary.final_mass_estimate_kg = sim.step.dynamics.m_hat
     if last_point is not None:
         summary.final_pose_error_m = math.hypot(
-            plant.x_m - last_point.x_m, plant.y_m - last_point.y_m
+            truth.x_m - last_point.x_m, truth.y_m - last_point.y_m
         )
         if last_point.heading_rad is not None:
             summary.final_heading_error_rad = abs(
-                math.remainder(plant.h_rad - last_point.heading_rad, math.tau)
+                math.remainder(truth.h_rad - last_point.heading_rad, math.tau)
             )
     return summary

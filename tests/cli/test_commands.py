@@ -83,6 +83,8 @@ def test_demo_drives_the_robot_to_its_setpoint_and_answers_every_command():
     assert summary["errors"] == 0 and summary["faults"] == 0
     assert summary["final_pose_error_m"] < 0.01  # the setPoint goal: under 1 cm
     assert summary["final_heading_error_rad"] < 0.1
+    assert summary["vision_frames_fused"] > 500  # 60 Hz camera over 14 s
+    assert summary["estimate_error_max_m"] < 0.02
     assert summary["max_abs_duty"] <= 1.0
 
 
@@ -90,8 +92,13 @@ def test_bench_quick_json_emits_its_figures():
     result = run("racbot-sim", "bench", "--quick", "--json")
     assert result.returncode == 0, result.stderr
     figures = json.loads(result.stdout)
-    for key in ("decode_msgs_per_s", "unpack_floor_msgs_per_s"):
+    for key in ("decode_msgs_per_s", "unpack_floor_msgs_per_s", "sim_speed_x"):
         assert figures[key] > 0
-    for key in ("step_no_ekf_us", "ekf_predict_us", "ekf_update_us", "ekf_floor_us",
-                "ekf_late_frame_us"):
+    for key in (
+        "step_no_ekf_us",
+        "ekf_predict_us",
+        "ekf_update_us",
+        "ekf_floor_us",
+        "ekf_late_frame_us",
+    ):
         assert 0 < figures[key]["p50"] <= figures[key]["p99"], key
