@@ -3,9 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
+import logging
+import math
 import platform
+import signal
 import sys
+from collections.abc import Awaitable, Callable
+from typing import NoReturn
 
 from racbotd._cli_common import dispatch, make_parser
 
@@ -90,6 +96,426 @@ def _positive_seconds(text: str) -> float:
     return value
 
 
+# --- fake services: vision and brain ----------------------------------------------------------
+
+SERVICE_LOG_FORMAT = "%(asctime)s %(name)s %(levelname)s %(message)s"
+
+
+def _one_line_errors(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Make ``parser`` report a bad argument as one line (no usage block), exit status 2."""
+
+    def error(message: str) -> NoReturn:
+        parser.exit(2, f"{parser.prog}: error: {message}\n")
+
+    parser.error = error  # type: ignore[method-assign]
+    return parser
+
+
+def _loopback_host(text: str) -> str:
+    from sim._link import require_loopback
+
+    try:
+        return require_loopback(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _port(text: str) -> int:
+    if not text.isdigit() or not 0 <= int(text) <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be an integer in 0..65535, got {text!r}")
+    return int(text)
+
+
+def _number(low: float, high: float, unit: str = "") -> Callable[[str], float]:
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        if not (math.isfinite(value) and low <= value <= high):
+            raise argparse.ArgumentTypeError(f"must be in [{low:g}, {high:g}]{unit}, got {text}")
+        return value
+
+    return parse
+
+
+def _robot_ids(text: str) -> tuple[int, ...]:
+    try:
+        ids = tuple(int(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected ids like 0,1,2, got {text!r}") from None
+    if not all(0 <= i <= 255 for i in ids) or len(set(ids)) != len(ids) or len(ids) > 64:
+        raise argparse.ArgumentTypeError(
+            f"robot ids must be 1..64 distinct values in 0..255: {text}"
+        )
+    return ids
+
+
+def _robot_id(text: str) -> int:
+    if not text.isdigit() or not 0 <= int(text) <= 255:
+        raise argparse.ArgumentTypeError(f"robot id must be an integer in 0..255, got {text!r}")
+    return int(text)
+
+
+def _truth(text: str) -> str:
+    from sim.truth import SCRIPTED_KINDS, parse_truth_url
+
+    if text in SCRIPTED_KINDS:
+        return text
+    try:
+        parse_truth_url(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def _blackout(text: str) -> tuple[float, float]:
+    start, sep, end = text.partition(":")
+    try:
+        window = (float(start), float(end))
+    except ValueError:
+        window = (math.nan, math.nan)
+    if not sep or not (math.isfinite(window[0]) and 0.0 <= window[0] < window[1] < math.inf):
+        raise argparse.ArgumentTypeError(
+            f"expected START:END seconds with 0 <= START < END: {text}"
+        )
+    return window
+
+
+def _emit(args: argparse.Namespace, event: str, fields: dict[str, object], text: str) -> None:
+    """One stdout line: JSON with ``--json``, else ``text``; flushed (tests read it live)."""
+    if args.json:
+        print(json.dumps({"event": event, **fields}), flush=True)
+    else:
+        print(text, flush=True)
+
+
+def _run_service(body: Callable[[asyncio.Event], Awaitable[int]], duration_s: float | None) -> int:
+    """Run ``body(stop)`` on the project's event loop; ``stop`` is set by SIGINT, SIGTERM or
+    the end of ``duration_s``. ``body`` starts its service, awaits ``stop``, shuts down."""
+    from racbotd.eventloop import loop_factory
+
+    async def main() -> int:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(signum, stop.set)
+        if duration_s is not None:
+            loop.call_later(duration_s, stop.set)
+        try:
+            return await body(stop)
+        finally:
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                loop.remove_signal_handler(signum)
+
+    factory, _name = loop_factory()
+    with asyncio.Runner(loop_factory=factory) as runner:
+        return runner.run(main())
+
+
+def _vision(args: argparse.Namespace) -> int:
+    from sim.truth import (
+        SCRIPTED_KINDS,
+        ScriptedTruth,
+        TruthSubscriber,
+        parse_truth_url,
+        scripted_poses,
+    )
+    from sim.vision_service import VisionService, VisionSettings
+
+    try:
+        settings = VisionSettings(
+            rate_hz=args.rate_hz,
+            position_std_m=args.noise_mm / 1000.0,
+            heading_std_rad=math.radians(args.heading_noise_deg),
+            latency_s=args.latency_ms / 1000.0,
+            latency_jitter_s=args.jitter_ms / 1000.0,
+            drop_probability=args.drop,
+            blackouts=tuple(args.blackout),
+            outlier_probability=args.outlier,
+            outlier_magnitude_m=args.outlier_m,
+            clock_offset_s=args.clock_offset_s,
+            seed=args.seed,
+            robot_ids=args.robots,
+        )
+    except ValueError as exc:
+        print(f"racbot-sim vision: error: {exc}", file=sys.stderr)
+        return 2
+    if args.no_tcp and args.no_udp:
+        print(
+            "racbot-sim vision: error: --no-tcp and --no-udp leave nothing to serve",
+            file=sys.stderr,
+        )
+        return 2
+    logging.basicConfig(level=logging.INFO, format=SERVICE_LOG_FORMAT, stream=sys.stderr)
+
+    async def body(stop: asyncio.Event) -> int:
+        subscriber = None
+        if args.truth in SCRIPTED_KINDS:
+            truth = ScriptedTruth(scripted_poses(args.truth, args.robots or (0, 1, 2)))
+        else:
+            subscriber = TruthSubscriber(*parse_truth_url(args.truth))
+            await subscriber.start()
+            truth = subscriber
+        service = VisionService(
+            truth,
+            settings,
+            host=args.host,
+            tcp_port=None if args.no_tcp else args.tcp_port,
+            udp_port=None if args.no_udp else args.udp_port,
+        )
+        try:
+            await service.start()
+            tcp, udp = service.tcp_address, service.udp_address
+            urls = [f"tcp://{tcp[0]}:{tcp[1]}"] if tcp else []
+            urls += [f"udp://{udp[0]}:{udp[1]}"] if udp else []
+            _emit(
+                args,
+                "listening",
+                {"tcp": list(tcp) if tcp else None, "udp": list(udp) if udp else None},
+                f"racbot-sim vision: listening on {' '.join(urls)} (truth {args.truth})",
+            )
+            await stop.wait()
+        finally:
+            await service.stop()
+            if subscriber is not None:
+                await subscriber.stop()
+        stats = service.stats().as_dict()
+        _emit(args, "summary", stats, "vision summary: " + json.dumps(stats))
+        return 0
+
+    try:
+        return _run_service(body, args.duration)
+    except OSError as exc:
+        print(f"racbot-sim vision: error: {exc}", file=sys.stderr)
+        return 1
+
+
+def _brain(args: argparse.Namespace) -> int:
+    from sim.brain_service import BrainService, start_stdin_reader
+    from sim.scenario import ScenarioError, demo_scenario_path, load_scenario
+
+    try:
+        scenario = load_scenario(args.scenario or demo_scenario_path())
+    except ScenarioError as exc:
+        print(f"racbot-sim brain: error: {exc}", file=sys.stderr)
+        return 2
+    logging.basicConfig(level=logging.INFO, format=SERVICE_LOG_FORMAT, stream=sys.stderr)
+
+    async def body(stop: asyncio.Event) -> int:
+        service = BrainService(
+            scenario,
+            host=args.host,
+            port=args.port,
+            robot_id=args.robot_id,
+            accept_robot_id=args.expect_robot_id,
+            reply_timeout_s=args.reply_timeout,
+        )
+        try:
+            host, port = await service.start()
+            _emit(
+                args,
+                "listening",
+                {"tcp": [host, port], "scenario": scenario.path},
+                f"racbot-sim brain: listening on tcp://{host}:{port} "
+                f"(scenario {scenario.path}, {len(scenario.commands)} commands)",
+            )
+            if args.stdin:
+                start_stdin_reader(service.inject)
+            await stop.wait()
+        finally:
+            await service.stop()
+        summary = service.summary().as_dict()
+        errors = ", ".join(f"{k} {v}" for k, v in summary["errors"].items()) or "none"
+        _emit(
+            args,
+            "summary",
+            summary,
+            f"brain summary: {summary['connections']} connection(s); commands sent "
+            f"{summary['commands_sent']}, acked {summary['acked']}, errors {errors}, "
+            f"unanswered {summary['unanswered']}; status {summary['status_replies']}, "
+            f"telemetry {summary['telemetry']}, unmatched {summary['unmatched_replies']}",
+        )
+        return 0
+
+    try:
+        return _run_service(body, args.duration)
+    except OSError as exc:
+        print(f"racbot-sim brain: error: {exc}", file=sys.stderr)
+        return 1
+
+
+def _add_service_parsers(commands: argparse._SubParsersAction) -> None:
+    from sim.brain_service import DEFAULT_BRAIN_PORT
+    from sim.truth import DEFAULT_TRUTH_PORT
+    from sim.vision_service import DEFAULT_VISION_PORT
+
+    vision = _one_line_errors(
+        commands.add_parser(
+            "vision",
+            help="fake vision service: noisy, late, lossy VisionFrames over TCP and UDP",
+            description="Photographs a truth source (scripted robots, or the plant's truth "
+            f"feed at tcp://127.0.0.1:{DEFAULT_TRUTH_PORT}) and serves VisionFrames over TCP "
+            "and UDP (PROTOCOL.md §6). Loopback addresses only.",
+        )
+    )
+    vision.add_argument("--host", type=_loopback_host, default="127.0.0.1", help="loopback IP")
+    vision.add_argument(
+        "--tcp-port",
+        type=_port,
+        default=DEFAULT_VISION_PORT,
+        help=f"default {DEFAULT_VISION_PORT}; 0: any free port",
+    )
+    vision.add_argument(
+        "--udp-port",
+        type=_port,
+        default=DEFAULT_VISION_PORT,
+        help=f"default {DEFAULT_VISION_PORT}; 0: any free port",
+    )
+    vision.add_argument("--no-tcp", action="store_true", help="serve UDP only")
+    vision.add_argument("--no-udp", action="store_true", help="serve TCP only")
+    vision.add_argument(
+        "--truth",
+        type=_truth,
+        default="circle",
+        help="circle, line, static, or tcp://127.0.0.1:PORT (a truth publisher); default circle",
+    )
+    vision.add_argument(
+        "--robots",
+        type=_robot_ids,
+        default=None,
+        help="robot ids reported, e.g. 0,1,2 (scripted default 0,1,2; feed default all)",
+    )
+    vision.add_argument(
+        "--noise-mm",
+        type=_number(0.0, 1000.0, " mm"),
+        default=3.0,
+        help="position noise std (default 3)",
+    )
+    vision.add_argument(
+        "--heading-noise-deg",
+        type=_number(0.0, 180.0, " deg"),
+        default=1.5,
+        help="heading noise std (default 1.5)",
+    )
+    vision.add_argument(
+        "--latency-ms",
+        type=_number(0.0, 2000.0, " ms"),
+        default=80.0,
+        help="exposure to send (default 80)",
+    )
+    vision.add_argument(
+        "--jitter-ms",
+        type=_number(0.0, 2000.0, " ms"),
+        default=0.0,
+        help="plus uniform [0, jitter] per frame (default 0)",
+    )
+    vision.add_argument(
+        "--rate-hz", type=_number(1.0, 1000.0, " Hz"), default=60.0, help="frame rate (default 60)"
+    )
+    vision.add_argument(
+        "--drop",
+        type=_number(0.0, 1.0),
+        default=0.0,
+        help="probability a robot is missed in a frame (default 0)",
+    )
+    vision.add_argument(
+        "--blackout",
+        type=_blackout,
+        action="append",
+        default=[],
+        metavar="START:END",
+        help="no frames in [START, END) seconds of service time (repeatable)",
+    )
+    vision.add_argument(
+        "--outlier",
+        type=_number(0.0, 1.0),
+        default=0.0,
+        help="probability a detection jumps (default 0)",
+    )
+    vision.add_argument(
+        "--outlier-m",
+        type=_number(0.0, 10.0, " m"),
+        default=0.5,
+        help="size of an outlier's jump (default 0.5)",
+    )
+    vision.add_argument(
+        "--clock-offset-s",
+        type=_number(-1e6, 1e6, " s"),
+        default=0.0,
+        help="vision host clock minus monotonic clock (default 0)",
+    )
+    vision.add_argument("--seed", type=int, default=1, help="noise seed (default 1)")
+    vision.add_argument(
+        "--duration",
+        type=_positive_seconds,
+        default=None,
+        help="stop after S seconds (default: until Ctrl-C)",
+    )
+    vision.add_argument(
+        "--json", action="store_true", help="stdout: JSON lines (listening, summary)"
+    )
+    vision.set_defaults(handler=_vision)
+
+    brain = _one_line_errors(
+        commands.add_parser(
+            "brain",
+            help="fake brain service: plays a scenario of timed commands to a daemon",
+            description="TCP server the daemon connects to; plays a scenario file (TOML, see "
+            "SIMULATOR.md; default: the built-in demo) from the daemon's Hello on, logs every "
+            "reply, Status and Telemetry, prints a summary. Loopback addresses only.",
+        )
+    )
+    brain.add_argument("--host", type=_loopback_host, default="127.0.0.1", help="loopback IP")
+    brain.add_argument(
+        "--port",
+        type=_port,
+        default=DEFAULT_BRAIN_PORT,
+        help=f"default {DEFAULT_BRAIN_PORT}; 0: any free port",
+    )
+    brain.add_argument(
+        "--scenario",
+        default=None,
+        metavar="FILE",
+        help="scenario file (default: the built-in demo)",
+    )
+    brain.add_argument(
+        "--stdin",
+        action="store_true",
+        help='operator commands from stdin, one per line, e.g. type = "Halt"',
+    )
+    brain.add_argument(
+        "--robot-id",
+        type=_robot_id,
+        default=0,
+        metavar="N",
+        help="robot_id of our Hello (default 0)",
+    )
+    brain.add_argument(
+        "--expect-robot-id",
+        type=_robot_id,
+        default=None,
+        metavar="N",
+        help="refuse a daemon with another robot_id",
+    )
+    brain.add_argument(
+        "--reply-timeout",
+        type=_number(0.01, 60.0, " s"),
+        default=2.0,
+        help="seconds before a command counts as unanswered (default 2)",
+    )
+    brain.add_argument(
+        "--duration",
+        type=_positive_seconds,
+        default=None,
+        help="stop after S seconds (default: until Ctrl-C)",
+    )
+    brain.add_argument(
+        "--json", action="store_true", help="stdout: JSON lines (listening, summary)"
+    )
+    brain.set_defaults(handler=_brain)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of racbot-sim (exposed for tests and docs)."""
     parser, commands = make_parser("racbot-sim", "Simulator, fake services, demo and benchmarks.")
@@ -114,6 +540,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--quick", action="store_true", help="fewer repetitions")
     bench.add_argument("--json", action="store_true", help="one JSON object on stdout")
     bench.set_defaults(handler=_bench)
+    _add_service_parsers(commands)
     return parser
 
 

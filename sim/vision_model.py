@@ -6,6 +6,15 @@ use the same model. Call :meth:`VisionModel.capture` every tick with the true po
 which arrives ``latency_s`` (+ uniform jitter, so frames may overtake each other) later;
 :meth:`arrived` returns what has arrived by ``now``. Times are on one clock (the local one);
 a clock offset is the caller's business.
+
+Outliers (``outlier_probability`` > 0): a measurement jumps by ``outlier_magnitude_m`` in a
+uniformly random direction (a mis-identified marker, a reflection); such frames carry
+``outlier=True`` so tests can tell them apart. With the default probability 0 no extra random
+numbers are drawn, so seeded runs made before outliers existed stay bit-identical.
+
+:meth:`measure` is the unscheduled, undelayed half: one detection now (noise, drop, blackout,
+outlier), for a caller that keeps its own frame schedule and latency (the fake vision
+service, where one camera frame carries several robots and has one latency).
 """
 
 from __future__ import annotations
@@ -26,6 +35,7 @@ class CapturedFrame(NamedTuple):
     y_m: float
     h_rad: float
     arrival_time_s: float
+    outlier: bool = False
 
 
 class VisionModel:
@@ -40,6 +50,8 @@ class VisionModel:
         latency_jitter_s: float = 0.0,
         frame_period_s: float = 1.0 / 60.0,
         drop_probability: float = 0.0,
+        outlier_probability: float = 0.0,
+        outlier_magnitude_m: float = 0.5,
     ) -> None:
         self._rng = random.Random(seed)
         self.position_std_m = position_std_m
@@ -48,6 +60,8 @@ class VisionModel:
         self.latency_jitter_s = latency_jitter_s
         self.frame_period_s = frame_period_s
         self.drop_probability = drop_probability
+        self.outlier_probability = outlier_probability
+        self.outlier_magnitude_m = outlier_magnitude_m
         self.blackout: tuple[float, float] | None = None  # capture times [start, end) lost
         self._next_capture_s = 0.0
         self._queue: list[tuple[float, int, CapturedFrame]] = []
@@ -58,23 +72,42 @@ class VisionModel:
         if time_s + 1e-12 < self._next_capture_s:
             return
         self._next_capture_s += self.frame_period_s
+        frame = self._measure(time_s, x_m, y_m, h_rad, delayed=True)
+        if frame is None:
+            return
+        heapq.heappush(self._queue, (frame.arrival_time_s, self._n, frame))
+        self._n += 1
+
+    def measure(self, time_s: float, x_m: float, y_m: float, h_rad: float) -> CapturedFrame | None:
+        """One detection of the true pose at ``time_s``, now: None when dropped or blacked out.
+
+        No frame schedule and no latency (``arrival_time_s == time_s``): the caller owns both.
+        """
+        return self._measure(time_s, x_m, y_m, h_rad, delayed=False)
+
+    def _measure(
+        self, time_s: float, x_m: float, y_m: float, h_rad: float, *, delayed: bool
+    ) -> CapturedFrame | None:
+        """Noise, drop, blackout and outlier; the draw order is that of the original model."""
         rng = self._rng
         if rng.random() < self.drop_probability:
-            return
+            return None
         if self.blackout is not None and self.blackout[0] <= time_s < self.blackout[1]:
-            return
+            return None
         h = h_rad + rng.gauss(0.0, self.heading_std_rad)
         h = math.atan2(math.sin(h), math.cos(h))
-        arrival = time_s + self.latency_s + rng.uniform(0.0, self.latency_jitter_s)
-        frame = CapturedFrame(
-            time_s,
-            x_m + rng.gauss(0.0, self.position_std_m),
-            y_m + rng.gauss(0.0, self.position_std_m),
-            h,
-            arrival,
-        )
-        heapq.heappush(self._queue, (arrival, self._n, frame))
-        self._n += 1
+        arrival = time_s
+        if delayed:
+            arrival += self.latency_s + rng.uniform(0.0, self.latency_jitter_s)
+        x = x_m + rng.gauss(0.0, self.position_std_m)
+        y = y_m + rng.gauss(0.0, self.position_std_m)
+        outlier = False
+        if self.outlier_probability > 0.0 and rng.random() < self.outlier_probability:
+            direction = rng.uniform(-math.pi, math.pi)
+            x += self.outlier_magnitude_m * math.cos(direction)
+            y += self.outlier_magnitude_m * math.sin(direction)
+            outlier = True
+        return CapturedFrame(time_s, x, y, h, arrival, outlier)
 
     def arrived(self, now_s: float) -> list[CapturedFrame]:
         """Frames that arrived by ``now_s``, in arrival order."""
