@@ -10,6 +10,7 @@ Public names::
     codec      FrameDecoder encode_frame encode_payload decode_payload decode_datagram
                CodecLimits
     errors     ProtocolError and one subclass per kind of bad input, each with a stable code
+    session    Session (Hello exchange, seq) SubscriptionTable (UDP vision) error_for
 """
 
 from protocol._codec import (
@@ -70,6 +71,15 @@ from protocol._messages import (
     VisionFrame,
     Waypoint,
 )
+from protocol._session import (
+    HELLO_EXPECTED,
+    SESSION_ERROR_CODES,
+    UDP_SUBSCRIPTION_TIMEOUT_S,
+    UNEXPECTED_ROLE,
+    Session,
+    SubscriptionTable,
+    error_for,
+)
 
 __all__ = [
     "ALL_ERROR_CLASSES",
@@ -77,8 +87,12 @@ __all__ = [
     "DEFAULT_MAX_FRAME_BYTES",
     "DEFAULT_MAX_WAYPOINTS",
     "HEADER_BYTES",
+    "HELLO_EXPECTED",
     "MESSAGE_CLASSES",
     "PROTOCOL_VERSION",
+    "SESSION_ERROR_CODES",
+    "UDP_SUBSCRIPTION_TIMEOUT_S",
+    "UNEXPECTED_ROLE",
     "Ack",
     "CodecLimits",
     "Command",
@@ -104,11 +118,13 @@ __all__ = [
     "Pose",
     "ProtocolError",
     "Role",
+    "Session",
     "SetPoint",
     "SetTrajectory",
     "SetVelocity",
     "Status",
     "StatusRequest",
+    "SubscriptionTable",
     "Telemetry",
     "TooManyItems",
     "TrackingError",
@@ -124,4 +140,5 @@ __all__ = [
     "decode_payload",
     "encode_frame",
     "encode_payload",
+    "error_for",
 ]

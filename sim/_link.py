@@ -1,8 +1,6 @@
 """Pieces shared by the fake services' links: handshake, seq, bounded queues, stream reading.
 
-Sans-IO first: :class:`Session` (Hello exchange and the per-connection seq counter) and
-:class:`SubscriptionTable` (UDP vision subscribers with expiry) take time as an argument and
-touch no socket, so their rules are tested exactly. The asyncio helpers below them are thin:
+The asyncio helpers here are thin around the protocol's sans-IO session rules:
 :class:`StreamMessages` turns a ``StreamReader`` into messages through the protocol's
 ``FrameDecoder``; :func:`server_handshake` runs the Hello exchange of a server side.
 
@@ -13,10 +11,8 @@ peer always gets the newest). Rates here are tens to hundreds of small frames pe
 from where a hand-written ``asyncio.Protocol`` would pay off. UDP uses a
 ``DatagramProtocol`` (asyncio has no datagram streams).
 
-Service error codes (PROTOCOL.md §7 lets a peer define its own beside the stable ones):
-``hello_expected`` (the first message was not a ``Hello``, or none came in time) and
-``unexpected_role`` (a ``Hello`` whose ``role`` this link does not take). A wrong version is
-the stable ``unsupported_version``. All three end the connection.
+The sans-IO session rules (Hello exchange, seq counters, UDP subscriptions, session error
+codes) live in ``protocol`` (``protocol._session``), shared with the daemon.
 """
 
 from __future__ import annotations
@@ -26,23 +22,28 @@ import collections
 import ipaddress
 import logging
 import socket
-from collections.abc import Awaitable, Callable, Coroutine, Hashable, Iterable
+from collections.abc import Awaitable, Callable, Coroutine
 from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
 import protocol
-from protocol import CodecLimits, Error, FrameDecoder, Hello, Message, ProtocolError
+from protocol import (
+    CodecLimits,
+    Error,
+    FrameDecoder,
+    Message,
+    ProtocolError,
+    Session,
+    error_for,
+)
 
 __all__ = [
     "HELLO_TIMEOUT_S",
     "LatestQueue",
-    "Session",
     "StreamMessages",
     "StreamServer",
-    "SubscriptionTable",
     "close_writer",
     "drain_input",
-    "error_for",
     "first_completed",
     "peer_name",
     "require_loopback",
@@ -57,8 +58,6 @@ READ_CHUNK_BYTES = 64 * 1024
 """One transport read; the decoder holds at most one partial frame plus one read."""
 CLOSE_TIMEOUT_S = 1.0
 """Bound on waiting for a closing socket (a peer that never reads must not hang shutdown)."""
-MAX_SEQ = 2**32 - 1
-MAX_REASON_CHARS = 1024
 
 
 def require_loopback(host: str) -> str:
@@ -77,160 +76,6 @@ def require_loopback(host: str) -> str:
     if not address.is_loopback:
         raise ValueError(f"host {host} is not a loopback address (127.0.0.0/8 or ::1)")
     return host
-
-
-# --- sans-IO: handshake and sequence numbers --------------------------------------------------
-
-
-class Session:
-    """One connection's Hello exchange and outgoing seq counter (PROTOCOL.md §5, §6).
-
-    ``hello()`` builds this side's Hello (send it first, without waiting); ``check_hello``
-    judges the peer's first message and returns None when the link is up, else the ``Error``
-    to send before closing. ``next_seq()`` numbers every message this side sends: from 0, +1
-    each, wrapping after 2^32 - 1.
-    """
-
-    def __init__(
-        self,
-        role: protocol.Role,
-        robot_id: int,
-        accept_roles: Iterable[str],
-        accept_robot_id: int | None = None,
-    ) -> None:
-        self.role: protocol.Role = role
-        self.robot_id = robot_id
-        self.accept_roles = frozenset(accept_roles)
-        self.accept_robot_id = accept_robot_id
-        self.peer: Hello | None = None
-        self._seq = 0
-
-    @property
-    def up(self) -> bool:
-        """True once the peer's Hello was accepted."""
-        return self.peer is not None
-
-    def next_seq(self) -> int:
-        """The seq of the next message this side sends."""
-        seq = self._seq
-        self._seq = 0 if seq == MAX_SEQ else seq + 1
-        return seq
-
-    def hello(self) -> Hello:
-        """This side's Hello, numbered."""
-        return Hello(
-            seq=self.next_seq(),
-            version=protocol.PROTOCOL_VERSION,
-            role=self.role,
-            robot_id=self.robot_id,
-        )
-
-    def error(self, code: str, reason: str, in_reply_to: int | None = None) -> Error:
-        """A numbered Error message (reason cut to the protocol's bound)."""
-        return Error(
-            seq=self.next_seq(),
-            in_reply_to=in_reply_to,
-            code=code,
-            reason=reason[:MAX_REASON_CHARS],
-        )
-
-    def check_hello(self, message: Message) -> Error | None:
-        """Judge the peer's first message: None (link up) or the Error to send, then close."""
-        if not isinstance(message, Hello):
-            return self.error(
-                "hello_expected",
-                f"first message must be a Hello, got {message.type}",
-                in_reply_to=message.seq,
-            )
-        if message.role not in self.accept_roles:
-            expected = ", ".join(sorted(self.accept_roles))
-            return self.error(
-                "unexpected_role",
-                f"role {message.role!r} is not accepted on this link (expected {expected})",
-                in_reply_to=message.seq,
-            )
-        if self.accept_robot_id is not None and message.robot_id != self.accept_robot_id:
-            return self.error(
-                "out_of_range",
-                f"robot_id {message.robot_id} does not match {self.accept_robot_id}",
-                in_reply_to=message.seq,
-            )
-        self.peer = message
-        return None
-
-
-def error_for(session: Session, exc: ProtocolError) -> Error:
-    """The Error answering a decoding failure (stable code, in_reply_to when seq was read)."""
-    return session.error(exc.code, str(exc), in_reply_to=exc.seq)
-
-
-# --- sans-IO: UDP subscriptions ---------------------------------------------------------------
-
-Address = Hashable
-
-
-@dataclass
-class _Subscriber:
-    last_hello_s: float
-    seq: int = 0
-
-
-class SubscriptionTable:
-    """UDP vision subscribers (PROTOCOL.md §6): an address is subscribed by its Hello datagrams.
-
-    A subscriber is forgotten once ``timeout_s`` (3 s by the spec) have passed since its last
-    Hello, i.e. at ``now - last_hello >= timeout_s``. At most ``max_subscribers`` at once:
-    a Hello from a new address while the table is full is refused (the caller drops it and
-    counts), so a flood of spoofed source ports cannot grow the table. Each subscriber has its
-    own seq counter (the seq of a datagram "connection").
-    """
-
-    def __init__(self, timeout_s: float = 3.0, max_subscribers: int = 16) -> None:
-        if timeout_s <= 0.0 or max_subscribers < 1:
-            raise ValueError("timeout_s must be > 0 and max_subscribers >= 1")
-        self.timeout_s = timeout_s
-        self.max_subscribers = max_subscribers
-        self._subscribers: dict[Address, _Subscriber] = {}
-
-    def __len__(self) -> int:
-        return len(self._subscribers)
-
-    def __contains__(self, address: Address) -> bool:
-        return address in self._subscribers
-
-    def hello(self, address: Address, now_s: float) -> str:
-        """Record a Hello from ``address``: ``"new"``, ``"renewed"`` or ``"refused"`` (full)."""
-        self.expire(now_s)
-        subscriber = self._subscribers.get(address)
-        if subscriber is not None:
-            subscriber.last_hello_s = now_s
-            return "renewed"
-        if len(self._subscribers) >= self.max_subscribers:
-            return "refused"
-        self._subscribers[address] = _Subscriber(now_s)
-        return "new"
-
-    def expire(self, now_s: float) -> list[Address]:
-        """Forget the subscribers silent for ``timeout_s``; returns their addresses."""
-        gone = [
-            address
-            for address, subscriber in self._subscribers.items()
-            if now_s - subscriber.last_hello_s >= self.timeout_s
-        ]
-        for address in gone:
-            del self._subscribers[address]
-        return gone
-
-    def active(self) -> list[Address]:
-        """Current subscribers (call :meth:`expire` first to apply the timeout)."""
-        return list(self._subscribers)
-
-    def next_seq(self, address: Address) -> int:
-        """The seq of the next datagram to ``address`` (which must be subscribed)."""
-        subscriber = self._subscribers[address]
-        seq = subscriber.seq
-        subscriber.seq = 0 if seq == MAX_SEQ else seq + 1
-        return seq
 
 
 # --- bounded queue where the newest item wins -------------------------------------------------

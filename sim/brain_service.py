@@ -37,12 +37,10 @@ from dataclasses import asdict, dataclass, field
 from typing import Any, TextIO
 
 import protocol
-from protocol import Ack, Error, Message, ProtocolError, Status, Telemetry
+from protocol import Ack, Error, Message, ProtocolError, Session, Status, Telemetry, error_for
 from sim._link import (
-    Session,
     StreamMessages,
     StreamServer,
-    error_for,
     first_completed,
     peer_name,
     server_handshake,

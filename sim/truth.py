@@ -32,10 +32,9 @@ from collections.abc import Callable, Sequence
 from typing import Protocol
 
 import protocol
-from protocol import Observation, ProtocolError, VisionFrame
+from protocol import Observation, ProtocolError, Session, VisionFrame
 from sim._link import (
     LatestQueue,
-    Session,
     StreamMessages,
     StreamServer,
     close_writer,

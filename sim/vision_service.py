@@ -36,13 +36,11 @@ from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 
 import protocol
-from protocol import Hello, Observation, ProtocolError, VisionFrame
+from protocol import Hello, Observation, ProtocolError, Session, SubscriptionTable, VisionFrame
 from sim._link import (
     LatestQueue,
-    Session,
     StreamMessages,
     StreamServer,
-    SubscriptionTable,
     drain_input,
     first_completed,
     peer_name,

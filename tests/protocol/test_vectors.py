@@ -61,3 +61,9 @@ def test_spec_message_tables_name_every_field_of_every_message():
         for field in cls.model_fields:
             if field != "type":
                 assert f"`{field}`" in section, f"{name}.{field} is not documented"
+
+
+def test_spec_handshake_section_names_every_session_error_code():
+    section = SPEC[SPEC.index("## 6. Handshake") : SPEC.index("## 7.")]
+    for code in p.SESSION_ERROR_CODES:
+        assert f"`{code}`" in section, code

@@ -9,7 +9,8 @@ import struct
 import time
 
 import protocol
-from sim._link import Session, StreamMessages
+from protocol import Session
+from sim._link import StreamMessages
 
 WAIT_S = 10.0
 """Generous bound on any single wait (a loaded 2-core machine)."""

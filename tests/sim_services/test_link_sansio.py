@@ -8,7 +8,8 @@ import statistics
 import pytest
 
 import protocol
-from sim._link import LatestQueue, Session, SubscriptionTable, require_loopback
+from protocol import Session, SubscriptionTable
+from sim._link import LatestQueue, require_loopback
 from sim.vision_service import Camera, VisionSettings
 
 
