@@ -30,8 +30,10 @@ __all__ = [
     "FpgaConfig",
     "GatingConfig",
     "InitialPoseConfig",
+    "KickerConfig",
     "KinematicControllerConfig",
     "LoopConfig",
+    "MotionConfig",
     "MotorConfig",
     "OdometryCalibrationConfig",
     "OdometryNoiseConfig",
@@ -775,6 +777,124 @@ class FpgaConfig(_Frozen):
         return self
 
 
+class MotionConfig(_Frozen):
+    """Commands into motion (MOTION.md): virtual points, trajectories, hand-overs.
+
+    The speed and acceleration limits themselves are ``control.kinematic``'s (one constant,
+    one place); the planner plans against ``limit_fraction`` of them so that the envelope of
+    the control step keeps headroom for the feedback terms of the tracking law.
+    """
+
+    limit_fraction: float = Field(
+        0.8,
+        gt=0.0,
+        le=1.0,
+        description="Fraction of control.kinematic's speed, angular speed, wheel speed and "
+        "acceleration limits the planned references may use [-]. Source: assumption: 20 % "
+        "headroom for Kanayama's K_x x_e and K_h sin h_e corrections (CONTROL.md: the "
+        "envelope must sit above what the references need).",
+    )
+    min_tracking_speed_mps: float = Field(
+        0.03,
+        gt=0.0,
+        description="Reference speed below which tracking hands over to a point target [m/s] "
+        "(Kanayama's convergence needs v_r > 0; its lateral correction K_y v_r y_e vanishes "
+        "as v_r -> 0). Also the lowest start speed of a setVelocity ramp and the waypoint "
+        "speed below which a waypoint counts as a stop. Source: assumption: 10 % of the "
+        "paper's 0.3 m/s.",
+    )
+    turn_rate_radps: float = Field(
+        2.0,
+        gt=0.0,
+        description="Planned average rate of an in-place turn at a stop [rad/s]: a stop lasts "
+        "stop_settle_s + |heading change| / turn_rate_radps. Source: assumption: the point "
+        "law's 4 /s alignment from pi to 0.02 rad takes about 1.3 s, i.e. about 2.4 rad/s.",
+    )
+    stop_settle_s: float = Field(
+        0.3,
+        ge=0.0,
+        description="Time held at a zero-velocity waypoint before the turn budget [s] (the "
+        "robot comes to rest on the point). Source: assumption: about three velocity-loop "
+        "and point-law time constants.",
+    )
+    velocity_max_heading_error_rad: float = Field(
+        2.0,
+        gt=0.0,
+        le=math.pi,
+        description="setVelocity: a commanded direction further than this from the robot's "
+        "heading is preceded by a stop and an in-place turn [rad]; closer ones are anchored "
+        "at the robot and the tracking law turns while driving. Source: tests/motion "
+        "(Kanayama's Lyapunov function leaves h_e = pi as an unstable equilibrium where the "
+        "robot would reverse along the line).",
+    )
+    duration_search_factor: float = Field(
+        1.06,
+        gt=1.0,
+        le=2.0,
+        description="Ratio between successive candidate segment durations of the time "
+        "parametrisation search [-]: the chosen duration is at most this factor above the "
+        "shortest feasible one. Source: assumption.",
+    )
+    duration_search_steps: int = Field(
+        80,
+        ge=1,
+        le=10000,
+        description="Candidate durations tried per segment before the trajectory is refused "
+        "[-] (1.06**80 spans a factor 105 above the lower bound; slower segments are refused "
+        "rather than crawled along). Source: assumption.",
+    )
+    segment_check_samples: int = Field(
+        48,
+        ge=4,
+        le=10000,
+        description="Samples per segment at which speed, angular speed, wheel speeds and "
+        "angular acceleration are checked [-] (the speed check adds the exact inter-sample "
+        "bound, see MOTION.md). Source: assumption.",
+    )
+    max_trajectory_duration_s: float = Field(
+        300.0,
+        gt=0.0,
+        description="Longest planned trajectory accepted [s] (bounds the plan). Source: "
+        "assumption: a few times a game half's useful horizon.",
+    )
+    virtual_point_spacing_s: float = Field(
+        0.1,
+        gt=0.0,
+        description="Time between the virtual points reported for telemetry and the "
+        "visualiser [s]. Source: assumption: 3 cm apart at 0.3 m/s.",
+    )
+
+
+class KickerConfig(_Frozen):
+    """Solenoid kicker on an FPGA output bit (the bit itself is fpga.kicker_port/bit)."""
+
+    min_pulse_s: float = Field(
+        0.002,
+        gt=0.0,
+        description="Pulse width for Kick power 0 [s]. Source: assumption: a soft tap; "
+        "typical small-size solenoid kickers use 1-10 ms pulses.",
+    )
+    max_pulse_s: float = Field(
+        0.010,
+        gt=0.0,
+        le=1.0,
+        description="Pulse width for Kick power 1 [s]. Source: assumption: full charge "
+        "dumped in about 10 ms; measure the kick speed on the robot.",
+    )
+    recharge_s: float = Field(
+        2.0,
+        ge=0.0,
+        description="Time after the end of a pulse before the next kick is accepted [s]. "
+        "Source: assumption: capacitor recharge time of the kicker board.",
+    )
+
+    @model_validator(mode="after")
+    def _ordered(self) -> KickerConfig:
+        if not self.min_pulse_s <= self.max_pulse_s:
+            raise ValueError("min_pulse_s must not exceed max_pulse_s")
+        return self
+
+
 class RacbotdConfig(_Frozen):
     """The daemon's one configuration file (TOML), section by section.
 
@@ -786,3 +906,5 @@ class RacbotdConfig(_Frozen):
     control: ControlConfig = Field(default_factory=ControlConfig)
     estimator: EstimatorConfig = Field(default_factory=EstimatorConfig)
     fpga: FpgaConfig = Field(default_factory=FpgaConfig)
+    motion: MotionConfig = Field(default_factory=MotionConfig)
+    kicker: KickerConfig = Field(default_factory=KickerConfig)

@@ -522,16 +522,16 @@ def build_parser() -> argparse.ArgumentParser:
     demo = commands.add_parser(
         "demo",
         help="scripted brain drives the control step on a simulated robot",
-        description="Lock-step demo: setVelocity, setVelocity at 1.3 rad, Halt, setPoint to "
-        "(0, 0), through the codec, the control step with the EKF on an 80 ms late camera, "
-        "the HOSTMOT-4 driver and the simulated card and motors; prints progress and a "
-        "summary.",
+        description="Lock-step demo: setVelocity, setVelocity at 1.3 rad, Halt, Kick, "
+        "setTrajectory, setPoint to (0, 0), through the codec and the motion planner, the "
+        "control step with the EKF on an 80 ms late camera, the HOSTMOT-4 driver and the "
+        "simulated card and motors; prints progress and a summary.",
     )
     demo.add_argument(
         "--duration",
         type=_positive_seconds,
-        default=14.0,
-        help="simulated seconds to run (default 14)",
+        default=16.0,
+        help="simulated seconds to run (default 16)",
     )
     demo.add_argument("--seed", type=int, default=1, help="camera noise seed (default 1)")
     demo.add_argument("--json", action="store_true", help="one JSON object on stdout")

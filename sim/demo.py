@@ -18,9 +18,9 @@ from dataclasses import dataclass, field
 
 import protocol
 from racbotd.config import RacbotdConfig
-from racbotd.control import Pose, Reference, ReferenceSource, StepOutput, VisionSample
-from racbotd.control.references import ConstantTwistReference, FixedPointTarget, HaltReference
+from racbotd.control import Pose, StepOutput, VisionSample
 from racbotd.estimation import OdometryVisionEKF
+from racbotd.motion import Accepted, Kicker, KickPulse, MotionPlanner
 from sim.lockstep import LockstepSim
 from sim.plant import PlantState
 from sim.plant_config import plant_config_from_control
@@ -48,20 +48,36 @@ class ScriptedCommand:
     build: Callable[[int, float], protocol.Command]  # (seq, stamp_s) -> message
 
 
+def _set_velocity(angle_rad: float, speed_mps: float) -> Callable[[int, float], protocol.Command]:
+    return lambda s, t: protocol.SetVelocity(
+        seq=s, stamp_s=t, angle_rad=angle_rad, speed_mps=speed_mps
+    )
+
+
+DEMO_TRAJECTORY = (
+    protocol.Waypoint(x_m=-0.25, y_m=0.25, vx_mps=-0.3, vy_mps=0.0),
+    protocol.Waypoint(x_m=-0.5, y_m=0.05, vx_mps=0.0, vy_mps=-0.3),
+    protocol.Waypoint(x_m=-0.25, y_m=-0.05, vx_mps=0.0, vy_mps=0.0),
+)
+"""A left-hand loop with the velocity vector prescribed at each point, ending at rest west of
+the setPoint goal."""
+
 DEMO_SCRIPT: tuple[ScriptedCommand, ...] = (
+    ScriptedCommand(0.5, _set_velocity(0.0, 0.3)),
+    ScriptedCommand(3.0, _set_velocity(1.3, 0.3)),
+    ScriptedCommand(4.5, lambda s, t: protocol.Halt(seq=s, stamp_s=t)),
+    ScriptedCommand(4.8, lambda s, t: protocol.Kick(seq=s, stamp_s=t, power=0.8)),
     ScriptedCommand(
-        0.5, lambda s, t: protocol.SetVelocity(seq=s, stamp_s=t, angle_rad=0.0, speed_mps=0.3)
+        5.2,
+        lambda s, t: protocol.SetTrajectory(seq=s, stamp_s=t, waypoints=list(DEMO_TRAJECTORY)),
     ),
     ScriptedCommand(
-        3.5, lambda s, t: protocol.SetVelocity(seq=s, stamp_s=t, angle_rad=1.3, speed_mps=0.3)
-    ),
-    ScriptedCommand(6.0, lambda s, t: protocol.Halt(seq=s, stamp_s=t)),
-    ScriptedCommand(
-        7.0,
+        10.0,
         lambda s, t: protocol.SetPoint(seq=s, stamp_s=t, x_m=0.0, y_m=0.0, heading_rad=0.0),
     ),
 )
-"""setVelocity along +x, then at 1.3 rad (the paper's Fig. 8 angle), Halt, setPoint (0, 0)."""
+"""setVelocity along +x, then at 1.3 rad (the paper's Fig. 8 angle), Halt, Kick, a
+setTrajectory through three points, setPoint (0, 0)."""
 
 
 @dataclass
@@ -84,31 +100,12 @@ class DemoSummary:
     final_mass_estimate_kg: float = math.nan
     true_mass_kg: float = math.nan
     sim_speed_x: float = math.nan
+    kicker_pulses: list[tuple[float, float]] = field(default_factory=list)  # (start, end) [s]
     progress: list[str] = field(default_factory=list)
 
 
-class _CommandedReference:
-    """The reference the brain's latest command set (virtual points along setVelocity)."""
-
-    def __init__(self) -> None:
-        self.source: ReferenceSource = HaltReference()
-
-    def sample(self, time_s: float) -> Reference:
-        return self.source.sample(time_s)
-
-    def follow(self, command: protocol.Command, pose: Pose, time_s: float) -> None:
-        if isinstance(command, protocol.SetVelocity):
-            # Virtual points along the commanded direction, anchored at the robot (II.A).
-            start = Pose(pose.x_m, pose.y_m, command.angle_rad)
-            self.source = ConstantTwistReference(start, command.speed_mps, 0.0, t0_s=time_s)
-        elif isinstance(command, protocol.SetPoint):
-            self.source = FixedPointTarget(command.x_m, command.y_m, command.heading_rad)
-        else:
-            self.source = HaltReference()
-
-
 def run_demo(
-    duration_s: float = 14.0,
+    duration_s: float = 16.0,
     config: RacbotdConfig | None = None,
     seed: int = 1,
     on_progress: Callable[[str], None] | None = None,
@@ -125,7 +122,8 @@ def run_demo(
     )
     camera = VisionModel(seed, latency_s=DEMO_CAMERA_LATENCY_S)
     estimator = OdometryVisionEKF(config.estimator, config.control.geometry)
-    reference = _CommandedReference()
+    planner = MotionPlanner(config.motion, config.control.kinematic, config.control.geometry)
+    kicker = Kicker(config.kicker)
     robot_decoder, brain_decoder = protocol.FrameDecoder(), protocol.FrameDecoder()
     pending = list(DEMO_SCRIPT)
     robot_seq = 0
@@ -156,12 +154,29 @@ def run_demo(
             for offset in range(0, len(frame), CHUNK_BYTES):
                 robot_decoder.feed(frame[offset : offset + CHUNK_BYTES])
                 while (received := robot_decoder.next_message()) is not None:
-                    reference.follow(received, Pose(out.x_m, out.y_m, out.h_rad), now)
-                    if isinstance(received, protocol.SetPoint):
-                        last_point = received
-                    reply = protocol.Ack(seq=robot_seq, in_reply_to=received.seq)
+                    if isinstance(received, protocol.Kick):
+                        result = kicker.request(received.power, now)
+                    else:
+                        pose = Pose(out.x_m, out.y_m, out.h_rad)
+                        velocity = (out.v_mps, out.w_radps) if math.isfinite(out.v_mps) else (0, 0)
+                        result = planner.command(received, pose, now, velocity)
+                    if isinstance(result, Accepted | KickPulse):
+                        if isinstance(received, protocol.SetPoint):
+                            last_point = received
+                        reply: protocol.Ack | protocol.Error = protocol.Ack(
+                            seq=robot_seq, in_reply_to=received.seq
+                        )
+                    else:
+                        reply = protocol.Error(
+                            seq=robot_seq,
+                            in_reply_to=received.seq,
+                            code=result.code,
+                            reason=result.reason,
+                        )
                     robot_seq += 1
                     brain_decoder.feed(protocol.encode_frame(reply))
+        # The kicker bit as the daemon writes it every tick (takes effect from this tick on).
+        sim.driver.set_kicker(kicker.output(now))
         while (answer := brain_decoder.next_message()) is not None:
             if isinstance(answer, protocol.Ack):
                 summary.commands_acked += 1
@@ -179,7 +194,7 @@ def run_demo(
                 on_progress(line)
 
     sim = LockstepSim(
-        reference,
+        planner,
         control=config.control,
         plant=plant,
         fpga=config.fpga,
@@ -194,6 +209,7 @@ def run_demo(
     truth = result.final_truth
     estimate = estimator.pose
     summary.sim_speed_x = result.sim_speed_x
+    summary.kicker_pulses = result.kicker_pulses
     summary.estimate_error_m = math.hypot(estimate.x_m - truth.x_m, estimate.y_m - truth.y_m)
     summary.final_mass_estimate_kg = sim.step.dynamics.m_hat
     if last_point is not None:

@@ -79,11 +79,12 @@ def test_demo_drives_the_robot_to_its_setpoint_and_answers_every_command():
     result = run("racbot-sim", "demo", "--json")
     assert result.returncode == 0, result.stderr
     summary = json.loads(result.stdout)
-    assert summary["commands_sent"] == summary["commands_acked"] >= 4
+    assert summary["commands_sent"] == summary["commands_acked"] >= 6
+    assert len(summary["kicker_pulses"]) == 1
     assert summary["errors"] == 0 and summary["faults"] == 0
     assert summary["final_pose_error_m"] < 0.01  # the setPoint goal: under 1 cm
     assert summary["final_heading_error_rad"] < 0.1
-    assert summary["vision_frames_fused"] > 500  # 60 Hz camera over 14 s
+    assert summary["vision_frames_fused"] > 500  # 60 Hz camera over 16 s
     assert summary["estimate_error_max_m"] < 0.02
     assert summary["max_abs_duty"] <= 1.0
 

@@ -1,0 +1,422 @@
+"""MotionPlanner: the brain's motion commands turned into the reference the step tracks.
+
+Functional core: no I/O, no clock; ``time_s`` and the robot's pose/velocity are arguments,
+the same inputs give the same references. The daemon calls :meth:`MotionPlanner.command` from
+the callback that received a command (and answers ``Ack``/``Error`` from its result) and
+:meth:`MotionPlanner.sample` once per control tick.
+
+A command is compiled into a short list of *phases*, each valid from its start time until the
+next one starts (the last one forever):
+
+- ``_Hold``: a constant reference (a :class:`PointTarget` or ``None``),
+- ``_Line``: virtual points along a world direction with a speed ramp (setVelocity, and the
+  run-out after a trajectory that ends moving),
+- ``_Curve``: one cubic Hermite segment (setTrajectory), with point-target hand-overs where
+  its speed is below ``min_tracking_speed_mps`` (next to a zero-velocity end).
+
+Everything is computed at command time; :meth:`sample` finds the phase by a cursor (bisect
+when time jumps) and evaluates one closed form, allocating only the returned tuple. The rules
+and their justifications are in MOTION.md.
+"""
+
+from __future__ import annotations
+
+import math
+from bisect import bisect_right
+from typing import Literal
+
+import protocol
+from racbotd.config import KinematicControllerConfig, MotionConfig, RobotGeometryConfig
+from racbotd.control.conventions import wrap_angle
+from racbotd.control.interfaces import PointTarget, Pose, Reference, ReferenceSample
+from racbotd.motion.hermite import HermiteSegment, PlanLimits, choose_duration
+from racbotd.motion.results import (
+    EXCEEDS_LIMIT,
+    INFEASIBLE_TRAJECTORY,
+    TRAJECTORY_TOO_LONG,
+    UNSUPPORTED_COMMAND,
+    Accepted,
+    Refused,
+)
+
+__all__ = ["MotionMode", "MotionPlanner"]
+
+MotionMode = Literal["idle", "velocity", "trajectory", "point", "halted"]
+"""The protocol ``Mode`` strings the planner can be in (``fault`` is the daemon's)."""
+
+_cos = math.cos
+_sin = math.sin
+_hypot = math.hypot
+_atan2 = math.atan2
+
+_SAME_POINT_M = 1e-6
+"""Waypoints closer than this (and with equal velocities) are one point: the segment is
+dropped (a brain repeating the robot's position as the first waypoint)."""
+
+
+class _Hold:
+    """A constant reference: a point target, or None (halt)."""
+
+    __slots__ = ("target",)
+
+    def __init__(self, target: PointTarget | None) -> None:
+        self.target = target
+
+    def sample(self, time_s: float) -> Reference:
+        return self.target
+
+
+class _Line:
+    """Virtual points from (x0, y0) along heading h, speed ramped from v0 to v1 at |a|."""
+
+    __slots__ = ("a", "c", "d_ramp", "h", "s", "t0", "t_ramp", "v0", "v1", "x0", "y0")
+
+    def __init__(
+        self,
+        t0_s: float,
+        x0_m: float,
+        y0_m: float,
+        h_rad: float,
+        v0_mps: float,
+        v1_mps: float,
+        accel_mps2: float,
+    ) -> None:
+        self.t0, self.x0, self.y0, self.h = t0_s, x0_m, y0_m, h_rad
+        self.c, self.s = _cos(h_rad), _sin(h_rad)
+        self.v0, self.v1 = v0_mps, v1_mps
+        self.a = math.copysign(accel_mps2, v1_mps - v0_mps)
+        self.t_ramp = abs(v1_mps - v0_mps) / accel_mps2
+        self.d_ramp = 0.5 * (v0_mps + v1_mps) * self.t_ramp
+
+    def sample(self, time_s: float) -> ReferenceSample:
+        tau = time_s - self.t0
+        if tau < 0.0:
+            tau = 0.0
+        if tau < self.t_ramp:
+            a = self.a
+            v = self.v0 + a * tau
+            d = tau * (self.v0 + 0.5 * a * tau)
+        else:
+            a = 0.0
+            v = self.v1
+            d = self.d_ramp + v * (tau - self.t_ramp)
+        return ReferenceSample(self.x0 + d * self.c, self.y0 + d * self.s, self.h, v, 0.0, a, 0.0)
+
+
+class _Curve:
+    """A Hermite segment from ``t0``; point targets where its speed is below v_min."""
+
+    __slots__ = ("end_target", "seg", "start_target", "t0", "tau_a", "tau_b")
+
+    def __init__(
+        self,
+        t0_s: float,
+        seg: HermiteSegment,
+        tau_a_s: float,
+        tau_b_s: float,
+        start_target: PointTarget | None,
+        end_target: PointTarget | None,
+    ) -> None:
+        self.t0, self.seg, self.tau_a, self.tau_b = t0_s, seg, tau_a_s, tau_b_s
+        self.start_target, self.end_target = start_target, end_target
+
+    def sample(self, time_s: float) -> Reference:
+        tau = time_s - self.t0
+        if tau < self.tau_a:
+            return self.start_target
+        if tau > self.tau_b:
+            if self.end_target is not None:
+                return self.end_target
+            tau = self.tau_b
+        return ReferenceSample(*self.seg.reference(tau))
+
+
+_Phase = _Hold | _Line | _Curve
+_HALT = _Hold(None)
+
+
+class MotionPlanner:
+    """Commands in, references out (a :class:`~racbotd.control.ReferenceSource`).
+
+    Args:
+        motion: planner settings (``RacbotdConfig.motion``).
+        kinematic: the control step's envelope (``RacbotdConfig.control.kinematic``); the
+            planner uses ``motion.limit_fraction`` of each of its limits.
+        geometry: the robot's wheelbase, for the wheel-speed limit of curved segments.
+
+    State: the phases of the command being executed and its :attr:`mode`. A new command
+    replaces the current one (PROTOCOL.md section 5: commands are not queued); a refused
+    command changes nothing.
+    """
+
+    def __init__(
+        self,
+        motion: MotionConfig,
+        kinematic: KinematicControllerConfig,
+        geometry: RobotGeometryConfig,
+    ) -> None:
+        f = motion.limit_fraction
+        self.limits = PlanLimits(
+            speed_mps=f * kinematic.max_speed_mps,
+            accel_mps2=f * kinematic.max_accel_mps2,
+            angular_speed_radps=f * kinematic.max_angular_speed_radps,
+            angular_accel_radps2=f * kinematic.max_angular_accel_radps2,
+            wheel_speed_mps=f * kinematic.max_wheel_speed_mps,
+            half_wheelbase_m=0.5 * geometry.wheelbase_m,
+            min_tracking_speed_mps=motion.min_tracking_speed_mps,
+        )
+        self.config = motion
+        self._starts: list[float] = [-math.inf]
+        self._phases: list[_Phase] = [_HALT]
+        self._cursor = 0
+        self._mode: MotionMode = "idle"
+        self._duration_s: float | None = None
+        self._waypoint_times: tuple[float, ...] = ()
+
+    # --- queries ----------------------------------------------------------------------------
+    @property
+    def mode(self) -> MotionMode:
+        """What the planner executes: idle (no command yet), velocity, trajectory, point,
+        halted."""
+        return self._mode
+
+    @property
+    def planned_duration_s(self) -> float | None:
+        """Planned duration of the current trajectory (None for other commands)."""
+        return self._duration_s
+
+    @property
+    def waypoint_times_s(self) -> tuple[float, ...]:
+        """Planned time [s] at which the reference passes each waypoint of the current
+        trajectory (empty for other commands)."""
+        return self._waypoint_times
+
+    def sample(self, time_s: float) -> Reference:
+        """The reference at ``time_s`` (called every control tick; O(1) while time moves on)."""
+        starts = self._starts
+        i = self._cursor
+        n = len(starts)
+        if not (starts[i] <= time_s and (i + 1 == n or time_s < starts[i + 1])):
+            i = bisect_right(starts, time_s) - 1
+            if i < 0:
+                i = 0
+            self._cursor = i
+        return self._phases[i].sample(time_s)
+
+    def virtual_points(self, time_s: float, n: int) -> list[ReferenceSample | PointTarget]:
+        """The next ``n`` references from ``time_s``, ``virtual_point_spacing_s`` apart (for
+        telemetry and the visualiser); halted or idle: an empty list. Does not move the
+        cursor of :meth:`sample`."""
+        out: list[ReferenceSample | PointTarget] = []
+        starts, phases = self._starts, self._phases
+        dt = self.config.virtual_point_spacing_s
+        for k in range(n):
+            t = time_s + k * dt
+            ref = phases[max(bisect_right(starts, t) - 1, 0)].sample(t)
+            if ref is not None:
+                out.append(ref)
+        return out
+
+    # --- commands ---------------------------------------------------------------------------
+    def halt(self, time_s: float) -> None:
+        """Abort everything: the reference is None (halt) from ``time_s`` on."""
+        self._install([(time_s, _HALT)], "halted", None)
+
+    def command(
+        self,
+        message: object,
+        pose: Pose,
+        time_s: float,
+        velocity: tuple[float, float] = (0.0, 0.0),
+    ) -> Accepted | Refused:
+        """Execute ``message`` from ``time_s`` on, the robot being at ``pose`` with the measured
+        twist ``velocity = (v_mps, w_radps)``; returns what to answer (Ack or Error).
+
+        SetVelocity, SetTrajectory, SetPoint and Halt are executed; anything else (Kick goes
+        to the :class:`~racbotd.motion.Kicker`) is refused with ``unsupported_command``.
+        """
+        if isinstance(message, protocol.Halt):
+            self.halt(time_s)
+            return Accepted()
+        if isinstance(message, protocol.SetVelocity):
+            return self._set_velocity(message, pose, time_s, velocity[0])
+        if isinstance(message, protocol.SetTrajectory):
+            return self._set_trajectory(message, pose, time_s, velocity[0])
+        if isinstance(message, protocol.SetPoint):
+            h = None if message.heading_rad is None else wrap_angle(message.heading_rad)
+            self._install([(time_s, _Hold(PointTarget(message.x_m, message.y_m, h)))], "point")
+            return Accepted()
+        kind = getattr(message, "type", type(message).__name__)
+        return Refused(UNSUPPORTED_COMMAND, f"the motion planner does not execute {kind}")
+
+    # --- setVelocity ------------------------------------------------------------------------
+    def _set_velocity(
+        self, msg: protocol.SetVelocity, pose: Pose, time_s: float, v_mps: float
+    ) -> Accepted:
+        lim = self.limits
+        a = lim.accel_mps2
+        angle = wrap_angle(msg.angle_rad)
+        speed = msg.speed_mps
+        clamped = speed > lim.speed_mps
+        note = ""
+        if clamped:
+            note = f"speed {speed:g} m/s clamped to the limit {lim.speed_mps:g} m/s"
+            speed = lim.speed_mps
+        x, y, h = pose
+        if speed == 0.0:
+            # Come to rest where braking at the planning deceleration ends, and hold it.
+            d = v_mps * abs(v_mps) / (2.0 * a)
+            target = PointTarget(x + d * _cos(h), y + d * _sin(h), None)
+            self._install([(time_s, _Hold(target))], "velocity")
+            return Accepted(clamped, note)
+        v_min = min(lim.min_tracking_speed_mps, speed)
+        delta = wrap_angle(angle - h)
+        if abs(delta) <= self.config.velocity_max_heading_error_rad:
+            # Anchored at the robot; the ramp starts at the robot's speed along the new
+            # direction so the first virtual points do not run away from it.
+            v_start = min(max(v_mps * _cos(delta), v_min), lim.speed_mps)
+            line = _Line(time_s, x, y, angle, v_start, speed, a)
+            self._install([(time_s, line)], "velocity")
+            return Accepted(clamped, note)
+        # Nearly opposite: stop, turn in place towards the new direction, then go.
+        v_fwd = max(v_mps, 0.0)
+        d = v_fwd * v_fwd / (2.0 * a)
+        xs, ys = x + d * _cos(h), y + d * _sin(h)
+        t_turn = time_s + v_fwd / a + self.config.stop_settle_s * (v_fwd > 0.0)
+        t_go = t_turn + abs(delta) / self.config.turn_rate_radps
+        phases: list[tuple[float, _Phase]] = []
+        if t_turn > time_s:
+            phases.append((time_s, _Hold(PointTarget(xs, ys, None))))
+        phases.append((t_turn, _Hold(PointTarget(xs, ys, angle))))
+        phases.append((t_go, _Line(t_go, xs, ys, angle, v_min, speed, a)))
+        self._install(phases, "velocity")
+        return Accepted(clamped, note)
+
+    # --- setTrajectory ----------------------------------------------------------------------
+    def _set_trajectory(
+        self, msg: protocol.SetTrajectory, pose: Pose, time_s: float, v_mps: float
+    ) -> Accepted | Refused:
+        lim = self.limits
+        cfg = self.config
+        v_min = lim.min_tracking_speed_mps
+        x, y, h = pose
+        points = [(x, y)]
+        v0 = (v_mps * _cos(h), v_mps * _sin(h)) if v_mps >= v_min else (0.0, 0.0)
+        vels = [v0]
+        for i, wp in enumerate(msg.waypoints):
+            speed = _hypot(wp.vx_mps, wp.vy_mps)
+            if speed > lim.speed_mps:
+                return Refused(
+                    EXCEEDS_LIMIT,
+                    f"waypoint {i} at ({wp.x_m:g}, {wp.y_m:g}): speed {speed:.3g} m/s is above "
+                    f"the limit {lim.speed_mps:.3g} m/s (motion.limit_fraction * "
+                    "control.kinematic.max_speed_mps)",
+                )
+            points.append((wp.x_m, wp.y_m))
+            vels.append((wp.vx_mps, wp.vy_mps) if speed >= v_min else (0.0, 0.0))
+
+        phases: list[tuple[float, _Phase]] = []
+        t = time_s
+        if v0 != (0.0, 0.0) and len(points) > 1:
+            seg, _ = choose_duration(
+                points[0],
+                v0,
+                points[1],
+                vels[1],
+                lim,
+                cfg.duration_search_factor,
+                cfg.duration_search_steps,
+                cfg.segment_check_samples,
+            )
+            if seg is None:
+                # Cannot bend from the current motion into the first segment (e.g. the path
+                # starts behind the robot): brake to a stop first, then plan from rest.
+                d = v_mps * v_mps / (2.0 * lim.accel_mps2)
+                points[0] = (x + d * _cos(h), y + d * _sin(h))
+                vels[0] = (0.0, 0.0)
+                phases.append((t, _Hold(PointTarget(*points[0], None))))
+                t += v_mps / lim.accel_mps2 + cfg.stop_settle_s
+        h_prev = h  # heading the robot has when a stop's turn begins
+        times: list[float] = []
+        for k in range(len(points) - 1):
+            p0, p1, w0, w1 = points[k], points[k + 1], vels[k], vels[k + 1]
+            if _hypot(p1[0] - p0[0], p1[1] - p0[1]) < _SAME_POINT_M and w0 == w1:
+                times.append(t)
+                continue
+            seg, check = choose_duration(
+                p0,
+                w0,
+                p1,
+                w1,
+                lim,
+                cfg.duration_search_factor,
+                cfg.duration_search_steps,
+                cfg.segment_check_samples,
+            )
+            if seg is None:
+                src = "robot" if k == 0 else f"waypoint {k - 1}"
+                return Refused(
+                    INFEASIBLE_TRAJECTORY,
+                    f"segment {k} ({src} at ({p0[0]:g}, {p0[1]:g}) -> waypoint {k} at "
+                    f"({p1[0]:g}, {p1[1]:g})): {check.violation} for every duration up to "
+                    f"{check.handover_end_s:.3g} s",
+                )
+            start_target = None
+            if w0 == (0.0, 0.0):
+                h_dep = seg.reference(check.handover_start_s)[2]
+                start_target = PointTarget(p0[0], p0[1], h_dep)
+                # At the start the robot is already at rest; at a waypoint it arrives.
+                settle = 0.0 if k == 0 else cfg.stop_settle_s
+                dwell = settle + abs(wrap_angle(h_dep - h_prev)) / cfg.turn_rate_radps
+                if dwell > 0.0:
+                    phases.append((t, _Hold(start_target)))
+                    t += dwell
+            end_target = None
+            if w1 == (0.0, 0.0):
+                end_target = PointTarget(p1[0], p1[1], None)
+                h_prev = seg.reference(check.handover_end_s)[2]
+            phases.append(
+                (
+                    t,
+                    _Curve(
+                        t,
+                        seg,
+                        check.handover_start_s,
+                        check.handover_end_s,
+                        start_target,
+                        end_target,
+                    ),
+                )
+            )
+            t += seg.duration_s
+            times.append(t)
+        w_last = vels[-1]
+        if w_last == (0.0, 0.0):
+            phases.append((t, _Hold(PointTarget(*points[-1], None))))
+        else:
+            speed = _hypot(*w_last)
+            heading = _atan2(w_last[1], w_last[0])
+            phases.append((t, _Line(t, *points[-1], heading, speed, speed, lim.accel_mps2)))
+        duration = t - time_s
+        if duration > cfg.max_trajectory_duration_s:
+            return Refused(
+                TRAJECTORY_TOO_LONG,
+                f"planned duration {duration:.1f} s exceeds motion.max_trajectory_duration_s "
+                f"= {cfg.max_trajectory_duration_s:g} s",
+            )
+        self._install(phases, "trajectory", duration)
+        self._waypoint_times = tuple(times)
+        return Accepted(duration_s=duration)
+
+    # --- internals --------------------------------------------------------------------------
+    def _install(
+        self, phases: list[tuple[float, _Phase]], mode: MotionMode, duration_s: float | None = None
+    ) -> None:
+        """Replace the current command by ``phases`` (the first one also covers all earlier
+        times, so a late tick never sees the old command again)."""
+        self._starts = [-math.inf] + [t for t, _ in phases[1:]]
+        self._phases = [p for _, p in phases]
+        self._cursor = 0
+        self._mode = mode
+        self._duration_s = duration_s
+        self._waypoint_times = ()
