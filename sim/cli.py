@@ -101,6 +101,58 @@ def _positive_seconds(text: str) -> float:
 SERVICE_LOG_FORMAT = "%(asctime)s %(name)s %(levelname)s %(message)s"
 
 
+def _scenario(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from sim.scenarios_lib.registry import SCENARIOS, json_metrics, run_scenario
+
+    spec = SCENARIOS[args.name]
+    result = run_scenario(args.name, args.seed)
+    figures = []
+    if args.out is not None:
+        from sim.scenarios_lib.plots import write_figures
+
+        figures = [str(p) for p in write_figures(result, Path(args.out))]
+    if args.json:
+        payload = {"scenario": args.name, "seed": args.seed, **json_metrics(result.metrics)}
+        if args.out is not None:
+            payload["figures"] = figures
+        print(json.dumps(payload))
+        return 0
+    print(f"racbot-sim scenario {args.name} ({spec.figure}), seed {args.seed}: {spec.description}")
+    shown = json_metrics(result.metrics)
+    goals = {m.key: m for m in spec.metrics}
+    ordered = [m.key for m in spec.metrics] + [k for k in shown if k not in goals]
+    for key in ordered:
+        value = shown[key]
+        metric = goals.get(key)
+        goal = "" if metric is None or metric.goal is None else str(metric.goal)
+        met = "" if not goal else ("ok" if metric.goal.holds(result.metrics[key]) else "FAIL")
+        text = (
+            "null" if value is None else (str(value) if isinstance(value, bool) else f"{value:.5g}")
+        )
+        print(f"  {key:36s} {text:>12s}  {goal:>10s} {met}")
+    for note in result.notes:
+        print(f"  note: {note}")
+    for path in figures:
+        print(f"  figure: {path}")
+    return 0
+
+
+def _report(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from sim.scenarios_lib.report import write_report
+
+    path = write_report(
+        Path(args.out),
+        seeds=tuple(range(1, args.seeds + 1)),
+        on_progress=lambda line: print(f"running {line}", file=sys.stderr, flush=True),
+    )
+    print(f"racbot-sim report: wrote {path}")
+    return 0
+
+
 def _one_line_errors(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Make ``parser`` report a bad argument as one line (no usage block), exit status 2."""
 
@@ -516,6 +568,54 @@ def _add_service_parsers(commands: argparse._SubParsersAction) -> None:
     brain.set_defaults(handler=_brain)
 
 
+def _seed_count(text: str) -> int:
+    if not text.isdigit() or not 1 <= int(text) <= 20:
+        raise argparse.ArgumentTypeError(f"seed count must be an integer in 1..20, got {text!r}")
+    return int(text)
+
+
+def _add_scenario_parsers(commands: argparse._SubParsersAction) -> None:
+    from sim.scenarios_lib import SCENARIO_NAMES
+
+    scenario = _one_line_errors(
+        commands.add_parser(
+            "scenario",
+            help="run one of the paper's experiments in lock-step simulation",
+            description="Runs one paper-reproduction scenario (issue 8) with the daemon's "
+            "planner, control step, EKF and HOSTMOT-4 driver on the simulated robot; prints "
+            "its metrics, writes its figures (PNG) under --out. Scenarios: "
+            + ", ".join(SCENARIO_NAMES),
+        )
+    )
+    scenario.add_argument(
+        "name", choices=SCENARIO_NAMES, metavar="NAME", help=", ".join(SCENARIO_NAMES)
+    )
+    scenario.add_argument("--seed", type=int, default=1, help="noise seed (default 1)")
+    scenario.add_argument("--out", default=None, metavar="DIR", help="write figures here")
+    scenario.add_argument(
+        "--json", action="store_true", help="one JSON object on stdout (metrics, name, seed)"
+    )
+    scenario.set_defaults(handler=_scenario)
+    report = _one_line_errors(
+        commands.add_parser(
+            "report",
+            help="run every scenario and write a markdown report with figures",
+            description="Runs every scenario for seeds 1..N and writes REPORT.md (tables "
+            "next to the paper's figures, links to the PNGs) under --out.",
+        )
+    )
+    report.add_argument(
+        "--out", default="out/report", metavar="DIR", help="output directory (default out/report)"
+    )
+    report.add_argument(
+        "--seeds",
+        type=_seed_count,
+        default=3,
+        help="seeds 1..N per scenario (default 3)",
+    )
+    report.set_defaults(handler=_report)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of racbot-sim (exposed for tests and docs)."""
     parser, commands = make_parser("racbot-sim", "Simulator, fake services, demo and benchmarks.")
@@ -541,6 +641,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--json", action="store_true", help="one JSON object on stdout")
     bench.set_defaults(handler=_bench)
     _add_service_parsers(commands)
+    _add_scenario_parsers(commands)
     return parser
 
 

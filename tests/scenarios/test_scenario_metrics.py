@@ -1,0 +1,99 @@
+"""Each paper scenario meets its stated bounds, for several seeds (issue 8).
+
+The bounds are the goals in each scenario's metric specs (what the report prints as "goal")
+plus the issue's relational claims, asserted explicitly here. Seeds: 3 for the cheap
+scenarios, 2 for the expensive ones (setpoint, model-error, gain-tradeoff: ~3 s each).
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from sim.scenarios_lib import SCENARIOS
+
+CHEAP_SEEDS = (1, 2, 3)
+COSTLY_SEEDS = (1, 2)
+
+
+def _assert_goals(result):
+    """Every metric with a goal meets it; report the failures together."""
+    spec = SCENARIOS[result.name]
+    failed = {
+        m.key: (result.metrics[m.key], str(m.goal))
+        for m in spec.metrics
+        if m.goal is not None and not m.goal.holds(result.metrics[m.key])
+    }
+    assert not failed, f"{result.name} seed {result.seed}: {failed}"
+
+
+@pytest.mark.parametrize("seed", CHEAP_SEEDS)
+def test_filter_beats_raw_vision_and_odometry(scenario_run, seed):
+    r = scenario_run("filter-test", seed)
+    _assert_goals(r)
+    m = r.metrics
+    assert m["estimate_rms_m"] < 0.5 * m["vision_rms_m"]  # the filter beats raw vision
+    # The camera really is as noisy as configured (1 cm per axis: ~1.4 cm in 2-D).
+    assert 0.011 < m["vision_rms_m"] < 0.018
+    # Dead reckoning alone drifts (2 % wheel error); the fused estimate does not.
+    assert m["odometry_final_error_m"] > 0.02 > m["estimate_final_error_m"]
+
+
+@pytest.mark.parametrize("seed", COSTLY_SEEDS)
+def test_setpoint_within_a_centimetre_and_better_than_the_paper_with_the_cable(scenario_run, seed):
+    r = scenario_run("setpoint", seed)
+    _assert_goals(r)
+    m = r.metrics
+    assert m["final_error_m"] < 0.01  # the issue's goal without the cable
+    assert m["final_y_error_cable_m"] < 0.01  # paper: 1-2 cm of y error with the cable
+    assert m["final_error_cable_m"] < 0.012
+    assert m["final_error_cable_m"] > m["final_error_m"]  # the cable is felt
+    assert 0.0 < m["settle_time_s"] < 6.0
+
+
+@pytest.mark.parametrize("seed", CHEAP_SEEDS)
+def test_setvelocity_recovers_from_wheel_blocks_and_blackout(scenario_run, seed):
+    r = scenario_run("setvelocity-disturbed", seed)
+    _assert_goals(r)
+    m = r.metrics
+    assert m["recovered"] is True
+    # The blocks really disturb the robot (several cm), and it stays bounded.
+    assert 0.03 < m["max_lateral_deviation_m"] < 0.15
+    assert m["heading_rms_after_recovery_rad"] < 0.02
+    assert m["estimate_error_max_m"] < 0.02
+
+
+@pytest.mark.parametrize("seed", CHEAP_SEEDS)
+def test_setvelocity_sequence_settles_heading(scenario_run, seed):
+    r = scenario_run("setvelocity-sequence", seed)
+    _assert_goals(r)
+    m = r.metrics
+    assert math.isfinite(m["heading_settle_time_s"]) and m["heading_settle_time_s"] < 3.5
+    assert m["speed_error_rms_mps"] < 0.01
+
+
+@pytest.mark.parametrize("seed", COSTLY_SEEDS)
+def test_adaptation_clearly_beats_the_fixed_model(scenario_run, seed):
+    r = scenario_run("model-error", seed)
+    _assert_goals(r)
+    m = r.metrics
+    assert m["tracking_rms_adaptive_m"] < 0.7 * m["tracking_rms_fixed_m"]
+    # The heavy robot's estimates converge near the truth, and both inertias do; the light
+    # robot's mass estimate does not (about 1.7 kg for a true 0.75 kg: a known finding,
+    # reported, not asserted either way).
+    assert m["mass_final_kg_heavy"] == pytest.approx(m["mass_true_kg_heavy"], rel=0.1)
+    assert m["inertia_final_kgm2_heavy"] == pytest.approx(m["inertia_true_kgm2_heavy"], rel=0.2)
+    assert m["inertia_final_kgm2_light"] == pytest.approx(m["inertia_true_kgm2_light"], rel=0.3)
+
+
+@pytest.mark.parametrize("seed", COSTLY_SEEDS)
+def test_gain_tradeoff_larger_ky_smaller_error_larger_overshoot(scenario_run, seed):
+    r = scenario_run("gain-tradeoff", seed)
+    _assert_goals(r)
+    m = r.metrics
+    assert m["final_error_trend_holds"] is True and m["overshoot_trend_holds"] is True
+    # The trade-off at its ends, without tolerances: the softest gain leaves several cm and
+    # does not overshoot, the hardest leaves a few mm and overshoots by centimetres.
+    assert m["final_error_m_ky10"] > 0.02 > 0.008 > m["final_error_m_ky320"]
+    assert m["overshoot_m_ky10"] < 0.002 and m["overshoot_m_ky320"] > 0.015
