@@ -130,13 +130,9 @@ def run_demo(
     last_point: protocol.SetPoint | None = None
 
     def observe(time_s: float, truth: PlantState, _step: object) -> VisionSample | None:
-        camera.capture(time_s, truth.x_m, truth.y_m, truth.h_rad)
-        frames = camera.arrived(time_s)
-        if not frames:
-            return None
-        newest = max(frames, key=lambda f: f.capture_time_s)
-        summary.vision_frames_fused += 1
-        return VisionSample(newest.capture_time_s, newest.x_m, newest.y_m, newest.h_rad)
+        sample, _ = camera.observe(time_s, truth.x_m, truth.y_m, truth.h_rad)
+        summary.vision_frames_fused += sample is not None
+        return sample
 
     def on_tick(tick: int, out: StepOutput, truth: PlantState) -> None:
         nonlocal robot_seq, last_point

@@ -24,6 +24,8 @@ import math
 import random
 from typing import NamedTuple
 
+from racbotd.control.interfaces import VisionSample
+
 __all__ = ["CapturedFrame", "VisionModel"]
 
 
@@ -116,3 +118,19 @@ class VisionModel:
         while q and q[0][0] <= now_s:
             out.append(heapq.heappop(q)[2])
         return out
+
+    def observe(
+        self, time_s: float, x_m: float, y_m: float, h_rad: float
+    ) -> tuple[VisionSample | None, list[CapturedFrame]]:
+        """One control tick's camera: offer the true pose, collect what arrived by ``time_s``.
+
+        Returns the newest arrived frame as the step's ``VisionSample`` (the step takes one per
+        tick; at 60 Hz against 1 kHz two arrive together only with jitter) and every arrived
+        frame, for the caller's records.
+        """
+        self.capture(time_s, x_m, y_m, h_rad)
+        frames = self.arrived(time_s)
+        if not frames:
+            return None, frames
+        newest = max(frames, key=lambda f: f.capture_time_s)
+        return VisionSample(newest.capture_time_s, newest.x_m, newest.y_m, newest.h_rad), frames

@@ -124,13 +124,9 @@ def run_lockstep(
     def observe(time_s: float, truth: PlantState, _step: object) -> VisionSample | None:
         if model is None:
             return None
-        model.capture(time_s, truth.x_m, truth.y_m, truth.h_rad)
-        frames = model.arrived(time_s)
-        if not frames:
-            return None
+        sample, frames = model.observe(time_s, truth.x_m, truth.y_m, truth.h_rad)
         vision.extend((f.capture_time_s, f.x_m, f.y_m, f.h_rad) for f in frames)
-        newest = max(frames, key=lambda f: f.capture_time_s)
-        return VisionSample(newest.capture_time_s, newest.x_m, newest.y_m, newest.h_rad)
+        return sample
 
     def on_tick(tick: int, out: StepOutput, truth: PlantState) -> None:
         nonlocal refused, faults
