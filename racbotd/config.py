@@ -355,6 +355,35 @@ class AdaptiveConfig(_Frozen):
     friction_angular_max_nm_per_radps: float = Field(
         0.05, gt=0.0, description="Projection upper bound on c_w [N*m/(rad/s)]; lower bound 0."
     )
+    rate_bias_force: float = Field(
+        2.0,
+        ge=0.0,
+        description="gamma_dv in dd_v/dt = gamma_dv * e_v, the adaptive bias force that "
+        "stands for every slowly varying force the model lacks (Coulomb and castor drag, a "
+        "cable, back-EMF shortfall) [N/m]. Source: tuned in the model-error and setpoint "
+        "scenarios: 1 cm/s of persistent error builds 0.02 N/s; faster rates (10) track a bit "
+        "better but bias m further towards nominal. 0 disables it. Without it such a force "
+        "leaves a persistent e_v that dm/dt = gamma_m a_v e_v (a_v contains k_v e_v) turns "
+        "into an upward drift of m (CONTROL.md).",
+    )
+    rate_bias_torque: float = Field(
+        0.01,
+        ge=0.0,
+        description="gamma_dw in dd_w/dt = gamma_dw * e_w, the adaptive bias yaw torque "
+        "[N*m*s/rad / s]. Source: assumption, same time scale as the bias force.",
+    )
+    bias_force_max_n: float = Field(
+        1.0,
+        gt=0.0,
+        description="Projection bound |d_v| [N]. Source: half the 2 N the two wheels push at "
+        "I_MAX, so the bias can never take all of the actuator.",
+    )
+    bias_torque_max_nm: float = Field(
+        0.05,
+        gt=0.0,
+        description="Projection bound |d_w| [N*m]. Source: a third of the 0.15 N*m the wheels "
+        "produce at I_MAX.",
+    )
 
     @model_validator(mode="after")
     def _ordered(self) -> AdaptiveConfig:

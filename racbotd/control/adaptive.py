@@ -2,20 +2,24 @@
 
 Model (derived in CONTROL.md from (7)-(9) with the corrected input matrix, left first)::
 
-    m dv/dt = (tau_l + tau_r) / r - c_v v
-    I dw/dt = b (tau_r - tau_l) / (2 r) - c_w w
+    m dv/dt = (tau_l + tau_r) / r - c_v v - d_v
+    I dw/dt = b (tau_r - tau_l) / (2 r) - c_w w - d_w
+
+(d_v, d_w: slowly varying forces and torques the model lacks: Coulomb and castor drag, a
+cable, the back-EMF shortfall of the paper's duty mapping.)
 
 Reference model (the "virtual velocity" of Fig. 4): the velocity errors e_v = v_d - v and
 e_w = w_d - w should obey de/dt = -k e. The certainty-equivalence control is::
 
     a_v = dv_d/dt + k_v e_v          a_w = dw_d/dt + k_w e_w      (virtual accelerations)
-    F   = m^ a_v + c_v^ v            T   = I^ a_w + c_w^ w
+    F   = m^ a_v + c_v^ v + d_v^     T   = I^ a_w + c_w^ w + d_w^
     tau_l = r (F/2 - T/b)            tau_r = r (F/2 + T/b)
 
 and the Lyapunov adaptation law (replacing the sketched (17)-(20))::
 
     dm^/dt  = gamma_m  a_v e_v       dI^/dt  = gamma_I  a_w e_w
     dc_v^/dt = gamma_cv v  e_v       dc_w^/dt = gamma_cw w  e_w
+    dd_v^/dt = gamma_dv    e_v       dd_w^/dt = gamma_dw    e_w    (regressor 1: a bias)
 
 each projected onto its bounds, and frozen on ticks where the motor block saturated
 (anti-windup: the applied force was not F, so the error carries no information on m^).
@@ -33,7 +37,8 @@ class AdaptiveDynamics:
 
     Use: ``torques(...)`` with the current estimates, send them through the motor block,
     then ``adapt(dt, frozen)`` with the motor block's saturation flag. The estimates are
-    plain attributes ``m_hat``, ``i_hat``, ``cv_hat``, ``cw_hat`` for telemetry.
+    plain attributes ``m_hat``, ``i_hat``, ``cv_hat``, ``cw_hat``, ``dv_hat``, ``dw_hat`` for
+    telemetry.
     """
 
     __slots__ = (
@@ -42,11 +47,15 @@ class AdaptiveDynamics:
         "_b",
         "_cv_max",
         "_cw_max",
+        "_dv_max",
+        "_dw_max",
         "_e_v",
         "_e_w",
         "_enabled",
         "_g_cv",
         "_g_cw",
+        "_g_dv",
+        "_g_dw",
         "_g_i",
         "_g_m",
         "_i_max",
@@ -61,6 +70,8 @@ class AdaptiveDynamics:
         "_w",
         "cv_hat",
         "cw_hat",
+        "dv_hat",
+        "dw_hat",
         "i_hat",
         "m_hat",
     )
@@ -77,6 +88,10 @@ class AdaptiveDynamics:
         self._g_i = adaptive.rate_inertia
         self._g_cv = adaptive.rate_friction_linear
         self._g_cw = adaptive.rate_friction_angular
+        self._g_dv = adaptive.rate_bias_force
+        self._g_dw = adaptive.rate_bias_torque
+        self._dv_max = adaptive.bias_force_max_n
+        self._dw_max = adaptive.bias_torque_max_nm
         self._m_min, self._m_max = adaptive.mass_min_kg, adaptive.mass_max_kg
         self._i_min, self._i_max = adaptive.inertia_min_kgm2, adaptive.inertia_max_kgm2
         self._cv_max = adaptive.friction_linear_max_n_per_mps
@@ -92,6 +107,7 @@ class AdaptiveDynamics:
     def reset(self) -> None:
         """Back to the nominal model; forget the last errors."""
         self.m_hat, self.i_hat, self.cv_hat, self.cw_hat = self._nominal
+        self.dv_hat = self.dw_hat = 0.0
         self._a_v = self._a_w = self._e_v = self._e_w = self._v = self._w = 0.0
 
     def torques(
@@ -102,8 +118,8 @@ class AdaptiveDynamics:
         e_w = w_d - w
         a_v = dv_d + self._k_v * e_v
         a_w = dw_d + self._k_w * e_w
-        force = self.m_hat * a_v + self.cv_hat * v
-        moment = self.i_hat * a_w + self.cw_hat * w
+        force = self.m_hat * a_v + self.cv_hat * v + self.dv_hat
+        moment = self.i_hat * a_w + self.cw_hat * w + self.dw_hat
         self._a_v, self._a_w, self._e_v, self._e_w, self._v, self._w = a_v, a_w, e_v, e_w, v, w
         half_f = 0.5 * force
         t_b = moment / self._b
@@ -112,11 +128,11 @@ class AdaptiveDynamics:
 
     def expected_accel(self, scale: float) -> tuple[float, float]:
         """(dv/dt, dw/dt) the estimated model predicts when ``scale`` * the last torques act."""
-        force = self.m_hat * self._a_v + self.cv_hat * self._v
-        moment = self.i_hat * self._a_w + self.cw_hat * self._w
+        force = self.m_hat * self._a_v + self.cv_hat * self._v + self.dv_hat
+        moment = self.i_hat * self._a_w + self.cw_hat * self._w + self.dw_hat
         return (
-            (scale * force - self.cv_hat * self._v) / self.m_hat,
-            (scale * moment - self.cw_hat * self._w) / self.i_hat,
+            (scale * force - self.cv_hat * self._v - self.dv_hat) / self.m_hat,
+            (scale * moment - self.cw_hat * self._w - self.dw_hat) / self.i_hat,
         )
 
     def adapt(self, dt_s: float, frozen: bool) -> bool:
@@ -128,9 +144,13 @@ class AdaptiveDynamics:
         i = self.i_hat + self._g_i * self._a_w * e_w * dt_s
         cv = self.cv_hat + self._g_cv * self._v * e_v * dt_s
         cw = self.cw_hat + self._g_cw * self._w * e_w * dt_s
+        dv = self.dv_hat + self._g_dv * e_v * dt_s
+        dw = self.dw_hat + self._g_dw * e_w * dt_s
         # Projection onto the box: clipping the Euler step is the discrete projection operator.
         self.m_hat = min(max(m, self._m_min), self._m_max)
         self.i_hat = min(max(i, self._i_min), self._i_max)
         self.cv_hat = min(max(cv, 0.0), self._cv_max)
         self.cw_hat = min(max(cw, 0.0), self._cw_max)
+        self.dv_hat = min(max(dv, -self._dv_max), self._dv_max)
+        self.dw_hat = min(max(dw, -self._dw_max), self._dw_max)
         return True

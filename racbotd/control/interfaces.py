@@ -171,6 +171,8 @@ class StepOutput(NamedTuple):
     inertia_kgm2: float
     friction_linear_n_per_mps: float
     friction_angular_nm_per_radps: float
+    bias_force_n: float  # adaptive bias: unmodelled force (Coulomb, castor, cable) [N]
+    bias_torque_nm: float  # adaptive bias yaw torque [N*m]
     actuator_scale: float  # common factor applied to both currents (1.0: no saturation)
     velocity_limited: bool
     saturated: bool

@@ -52,9 +52,10 @@ METRICS = (
     MetricSpec(
         "final_error_cable_m",
         "m",
-        "As final_error_m, with the cable pulling 0.5 N backwards. The velocity loop has no "
-        "integral action, so a constant force leaves a velocity error F / (m k_v) that the "
-        "polar law balances at rho = F / (m k_v gamma), about 1 cm: above arrive_radius_m.",
+        "As final_error_m, with the cable pulling 0.5 N backwards. A constant force leaves a "
+        "velocity error F / (m k_v) that the polar law balances at rho = F / (m k_v gamma), "
+        "about 1 cm; the adaptive bias force (control.adaptive.rate_bias_force) learns the "
+        "pull only slowly from so small an error, so the robot stays near that distance.",
         Goal("<", 0.012),
         "1-2 cm (y) with the cable",
     ),
