@@ -229,6 +229,13 @@ class Telemetry(_Wire):
     pwm: list[Pwm16] = Field(min_length=2, max_length=2, description="PWMVAL words, left first")
     loop: LoopStats | None = None
     faults: list[Text] = Field(max_length=MAX_LIST_ITEMS)
+    links: dict[Text, LinkState] | None = Field(default=None, max_length=MAX_LIST_ITEMS)
+    estimator: Text | None = Field(
+        default=None, description="estimator state: fused, odometry_only, not_localised, lost"
+    )
+    vision_age_s: float | None = Field(
+        default=None, ge=0.0, description="age of the newest fused camera frame [s]"
+    )
 
 
 class Ack(_Wire):

@@ -8,16 +8,17 @@ from racbotd import __version__
 
 
 def make_parser(
-    prog: str, description: str
+    prog: str, description: str, required: bool = True
 ) -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
-    """A parser with ``--version`` and a required subcommand; returns (parser, subcommands).
+    """A parser with ``--version`` and a subcommand (``required`` unless the parser has a
+    default handler); returns (parser, subcommands).
 
     Each subcommand sets ``handler``: a function of the parsed namespace returning the exit
     status (see ``dispatch``).
     """
     parser = argparse.ArgumentParser(prog=prog, description=description)
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
-    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    commands = parser.add_subparsers(dest="command", required=required, metavar="COMMAND")
     return parser, commands
 
 

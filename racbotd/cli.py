@@ -3,9 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import asyncio
+import logging
+import os
+import signal
 import sys
 
+from racbotd import __version__
 from racbotd._cli_common import dispatch, make_parser
+from racbotd.config import RacbotdConfig
 
 
 def _check_config(args: argparse.Namespace) -> int:
@@ -21,9 +27,86 @@ def _check_config(args: argparse.Namespace) -> int:
     return 0
 
 
+SINGLE_THREAD_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+"""Set to 1 before numpy loads (numpy reads them once, at import)."""
+
+
+def setup_logging(level: str = "INFO", environ: dict[str, str] | None = None) -> None:
+    """One line per event on stderr; no timestamps under journald (it stamps each line)."""
+    env = os.environ if environ is None else environ
+    fmt = "%(levelname)s %(name)s: %(message)s"
+    if not env.get("JOURNAL_STREAM"):
+        fmt = "%(asctime)s " + fmt
+    logging.basicConfig(level=level, format=fmt, stream=sys.stderr, force=True)
+
+
+def run_daemon(config: RacbotdConfig, source: str) -> int:
+    """Run the daemon on ``config`` until SIGTERM/SIGINT (logging already set up).
+
+    Returns 0 after a clean stop, 1 when it cannot start (FPGA, sockets): the error is
+    logged with its cause and nothing was left running.
+    """
+    # 3x3 matrices gain nothing from BLAS threads, and idle spinning BLAS threads would
+    # compete with the control loop: one thread, unless the operator says otherwise.
+    for name in SINGLE_THREAD_ENV:
+        os.environ.setdefault(name, "1")
+    from racbotd.daemon.service import Daemon
+    from racbotd.eventloop import loop_factory
+    from racbotd.fpga import FpgaOpenError
+
+    log = logging.getLogger("racbotd")
+    factory, loop_name = loop_factory()
+    log.info("racbotd %s starting on %s (%s loop)", __version__, source, loop_name)
+
+    async def main() -> int:
+        daemon = Daemon(config)
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, daemon.request_stop)
+        return await daemon.run()
+
+    try:
+        with asyncio.Runner(loop_factory=factory) as runner:
+            return runner.run(main())
+    except FpgaOpenError as exc:
+        log.error("cannot open the FPGA: %s", exc)
+    except OSError as exc:
+        log.error("cannot start: %s", exc)
+    return 1
+
+
+def _run(args: argparse.Namespace) -> int:
+    from racbotd.config_file import ConfigError, load_config
+
+    setup_logging(args.log_level)
+    try:
+        config = load_config(args.config)
+    except ConfigError as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    return run_daemon(config, args.config or "the embedded default configuration")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of racbotd (exposed for tests and docs)."""
-    parser, commands = make_parser("racbotd", "Motion-control service of a soccer robot.")
+    parser, commands = make_parser(
+        "racbotd",
+        "Motion-control service of a soccer robot. Without a command it runs the daemon "
+        "(`racbotd --config PATH`; no --config: the embedded default, simulated robot).",
+        required=False,
+    )
+    parser.add_argument(
+        "--config", metavar="PATH", default=None, help="TOML configuration (default: embedded)"
+    )
+    parser.add_argument(
+        "--log-level",
+        default="INFO",
+        choices=("DEBUG", "INFO", "WARNING", "ERROR"),
+        help="logging threshold (default INFO)",
+    )
+    parser.set_defaults(handler=_run)
+    run = commands.add_parser("run", help="run the daemon (the default command)")
+    run.set_defaults(handler=_run)
     check = commands.add_parser(
         "check-config",
         help="validate a configuration file and print the effective configuration",

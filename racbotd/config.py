@@ -32,6 +32,7 @@ __all__ = [
     "InitialPoseConfig",
     "KickerConfig",
     "KinematicControllerConfig",
+    "LinksConfig",
     "LoopConfig",
     "MotionConfig",
     "MotorConfig",
@@ -40,7 +41,12 @@ __all__ = [
     "PointStabilisationConfig",
     "ProtocolConfig",
     "RacbotdConfig",
+    "RobotConfig",
     "RobotGeometryConfig",
+    "SafetyConfig",
+    "SchedulerConfig",
+    "SimBackendConfig",
+    "TelemetryConfig",
     "VisionClockConfig",
     "VisionNoiseConfig",
 ]
@@ -553,10 +559,14 @@ class VisionClockConfig(_Frozen):
     """Mapping of ``VisionFrame.capture_time_s`` (vision host clock) to the local clock."""
 
     mode: Literal["fixed", "estimate"] = Field(
-        "estimate",
-        description="'fixed': local = capture + offset_s (hosts synchronised, e.g. chrony/PTP). "
-        "'estimate': offset = min over a window of (receive - capture) - min_latency_s. "
-        "Source: assumption: the protocol carries no clock exchange, only capture times.",
+        "fixed",
+        description="'fixed': local = capture + offset_s (one host, or hosts synchronised by "
+        "chrony/PTP). 'estimate': offset = min over a window of (receive - capture) - "
+        "min_latency_s. Source: the protocol carries no clock exchange, only capture times; "
+        "default 'fixed' because the embedded default's vision runs on this host (one "
+        "CLOCK_MONOTONIC), and because a wrong fixed offset fails loudly (frames dropped, "
+        "not localised) where 'estimate' with a wrong min_latency_s is silently biased by the "
+        "difference (DAEMON.md, Links).",
     )
     offset_s: float = Field(
         0.0,
@@ -924,12 +934,229 @@ class KickerConfig(_Frozen):
         return self
 
 
+# --- the daemon: robot identity, links, scheduler, safety, telemetry, sim backend ----------
+
+DEFAULT_BRAIN_URL = "tcp://127.0.0.1:7410"
+DEFAULT_VISION_URL = "tcp://127.0.0.1:7411"
+DEFAULT_TRUTH_URL = "tcp://127.0.0.1:7412"
+"""Fixed default ports of the project (PROTOCOL.md section 1): brain 7410, vision 7411 (TCP
+and UDP), the simulator's ground-truth feed 7412."""
+
+
+def _check_url(value: str, schemes: tuple[str, ...], what: str) -> str:
+    from racbotd.daemon.links import parse_link_url
+
+    url = parse_link_url(value)
+    if url.scheme not in schemes:
+        raise ValueError(f"{what} must use {' or '.join(schemes)}, not {url.scheme}")
+    return value
+
+
+class RobotConfig(_Frozen):
+    """Which robot this daemon drives."""
+
+    id: int = Field(
+        0,
+        ge=0,
+        le=255,
+        description="robot_id sent in Hello and looked up in VisionFrame observations [-]. "
+        "Source: the team's numbering of its robots.",
+    )
+
+
+class LinksConfig(_Frozen):
+    """Where the daemon connects to and how it keeps its links (PROTOCOL.md sections 1, 5)."""
+
+    brain_url: str = Field(
+        DEFAULT_BRAIN_URL,
+        description="The brain's command server, tcp://HOST:PORT [url]. HOST must be a "
+        "loopback address here (the project never talks to another address). Source: "
+        "PROTOCOL.md section 1.",
+    )
+    vision_url: str = Field(
+        DEFAULT_VISION_URL,
+        description="The vision service, tcp://HOST:PORT or udp://HOST:PORT [url]. Source: "
+        "PROTOCOL.md section 1.",
+    )
+    control_socket_path: str = Field(
+        "",
+        description="Unix socket for racbotctl [path]; empty: $RUNTIME_DIRECTORY/control.sock "
+        "under systemd, else $XDG_RUNTIME_DIR/racbotd.sock, else /tmp/racbotd-UID.sock. "
+        "Source: assumption.",
+    )
+    control_socket_mode: int = Field(
+        0o660,
+        ge=0,
+        le=0o777,
+        description="File mode of the control socket (TOML: 0o660) [-]: owner and group may "
+        "command the robot, nobody else. Source: issue 6.",
+    )
+    max_control_clients: int = Field(
+        4, ge=1, le=64, description="racbotctl connections served at once [-]. Source: assumption."
+    )
+    hello_timeout_s: float = Field(
+        2.0,
+        gt=0.0,
+        le=60.0,
+        description="Wait for the peer's Hello before the connection is dropped [s]. Source: "
+        "assumption: far above a loopback or LAN round trip.",
+    )
+    reconnect_initial_s: float = Field(
+        0.1,
+        gt=0.0,
+        description="First reconnection delay after a link drops [s]; doubles per failed "
+        "attempt. Source: assumption: a restarted service is back within tenths of a second.",
+    )
+    reconnect_max_s: float = Field(
+        2.0,
+        gt=0.0,
+        le=60.0,
+        description="Cap on the reconnection delay [s]. Source: assumption: the robot is "
+        "blind or deaf at most this long after the peer is back.",
+    )
+    reconnect_jitter: float = Field(
+        0.2,
+        ge=0.0,
+        le=1.0,
+        description="Random fraction taken off each reconnection delay [-], so a team of "
+        "robots does not reconnect in lock-step. Source: assumption.",
+    )
+    send_queue_frames: int = Field(
+        64,
+        ge=1,
+        le=4096,
+        description="Frames queued per link towards a slow peer before the oldest is dropped "
+        "(and counted) [frames]. Source: assumption: several seconds of telemetry.",
+    )
+
+    @model_validator(mode="after")
+    def _urls(self) -> LinksConfig:
+        _check_url(self.brain_url, ("tcp",), "links.brain_url")
+        _check_url(self.vision_url, ("tcp", "udp"), "links.vision_url")
+        if not self.reconnect_initial_s <= self.reconnect_max_s:
+            raise ValueError("reconnect_initial_s must not exceed reconnect_max_s")
+        return self
+
+
+class SchedulerConfig(_Frozen):
+    """The periodic control task (README, "The control loop")."""
+
+    rate_hz: float = Field(
+        1000.0,
+        ge=100.0,
+        le=1000.0,
+        description="Control rate [Hz]: each tick latches the encoders, runs the control "
+        "step, writes PWM, reloads the watchdog. Source: `racbot-sim bench` (a tick takes "
+        "tens of us, a timerfd wake-up p99 well under a period at 1 kHz).",
+    )
+    mechanism: Literal["auto", "timerfd", "call_at"] = Field(
+        "auto",
+        description="Wake-up mechanism [-]: timerfd (Linux, absolute deadlines, missed ticks "
+        "counted by the kernel) or the event loop's call_at; auto = timerfd where available. "
+        "Source: DESIGN.md, measured by `racbot-sim bench`.",
+    )
+    stats_window_ticks: int = Field(
+        10000,
+        ge=100,
+        le=1_000_000,
+        description="Ticks over which jitter percentiles are reported [ticks]. Source: "
+        "assumption: 10 s at 1 kHz.",
+    )
+
+
+class SafetyConfig(_Frozen):
+    """Fail-safe timings: what stops the robot when its commander goes quiet."""
+
+    command_timeout_s: float = Field(
+        0.5,
+        gt=0.0,
+        le=60.0,
+        description="Deadman: no command from the brain for this long while in velocity "
+        "control -> controlled stop [s]. Source: assumption: a brain sends at 10-60 Hz; half "
+        "a second is 5-30 missed commands, about 0.15 m at 0.3 m/s.",
+    )
+    require_localised: bool = Field(
+        True,
+        description="Refuse motion commands (Error not_localised) until the estimator has a "
+        "pose [-]: world-frame commands need one. Halt and Kick are always taken. Source: "
+        "issue 4.",
+    )
+
+
+class TelemetryConfig(_Frozen):
+    """Periodic Telemetry to the brain and to racbotctl clients."""
+
+    rate_hz: float = Field(
+        10.0,
+        ge=0.0,
+        le=200.0,
+        description="Telemetry messages per second on each link [Hz]; 0 = none. Source: "
+        "assumption: a visualiser refreshes at 10 Hz; 200 Hz cap keeps the loop's share low.",
+    )
+    to_brain: bool = Field(
+        True, description="Send Telemetry to the brain too (not only to racbotctl) [-]."
+    )
+
+
+class SimBackendConfig(_Frozen):
+    """The simulated robot hosted by the daemon when fpga.backend = 'sim' (SIMULATOR.md)."""
+
+    start_x_m: float = Field(
+        0.0,
+        ge=-100.0,
+        le=100.0,
+        description="True start x [m]. Source: the built-in brain scenario (sim/scenarios/"
+        "demo.toml) starts at the origin.",
+    )
+    start_y_m: float = Field(0.0, ge=-100.0, le=100.0, description="True start y [m].")
+    start_heading_rad: float = Field(
+        0.0, ge=-math.tau, le=math.tau, description="True start heading [rad]."
+    )
+    mass_factor: float = Field(
+        1.2,
+        gt=0.0,
+        le=10.0,
+        description="True mass / control.dynamics.mass_kg [-]: the simulated robot differs "
+        "from the configured one so the adaptive layer has work to do. Source: demo.",
+    )
+    inertia_factor: float = Field(
+        1.25, gt=0.0, le=10.0, description="True inertia / control.dynamics.inertia_kgm2 [-]."
+    )
+    truth_url: str = Field(
+        DEFAULT_TRUTH_URL,
+        description="Where the plant publishes its ground truth for the fake vision, "
+        "tcp://HOST:PORT [url]; empty = no feed. Source: SIMULATOR.md.",
+    )
+    truth_rate_hz: float = Field(
+        250.0,
+        gt=0.0,
+        le=1000.0,
+        description="Ground-truth publishing rate [Hz]. Source: sim.truth (a 60 Hz camera "
+        "sees poses at most 4 ms old).",
+    )
+    seed: int = Field(
+        1, ge=0, description="Seeds the counters' power-up values [-]. Source: assumption."
+    )
+
+    @model_validator(mode="after")
+    def _url(self) -> SimBackendConfig:
+        if self.truth_url:
+            _check_url(self.truth_url, ("tcp",), "sim.truth_url")
+        return self
+
+
 class RacbotdConfig(_Frozen):
     """The daemon's one configuration file (TOML), section by section.
 
-    Every section is optional: an empty file is the embedded default (sim backend). The
-    daemon issue adds the sections for links, rates and timeouts.
+    Every section is optional: an empty file is the embedded default (sim backend, fake
+    brain and vision on their default loopback ports).
     """
+
+    robot: RobotConfig = Field(default_factory=RobotConfig)
+    links: LinksConfig = Field(default_factory=LinksConfig)
+    scheduler: SchedulerConfig = Field(default_factory=SchedulerConfig)
+    safety: SafetyConfig = Field(default_factory=SafetyConfig)
+    telemetry: TelemetryConfig = Field(default_factory=TelemetryConfig)
 
     protocol: ProtocolConfig = Field(default_factory=ProtocolConfig)
     control: ControlConfig = Field(default_factory=ControlConfig)
@@ -937,3 +1164,4 @@ class RacbotdConfig(_Frozen):
     fpga: FpgaConfig = Field(default_factory=FpgaConfig)
     motion: MotionConfig = Field(default_factory=MotionConfig)
     kicker: KickerConfig = Field(default_factory=KickerConfig)
+    sim: SimBackendConfig = Field(default_factory=SimBackendConfig)

@@ -1,15 +1,12 @@
-"""Pieces shared by the fake services' links: handshake, seq, bounded queues, stream reading.
+"""Pieces shared by the fake services' links: the server side of the handshake and serving.
 
-The asyncio helpers here are thin around the protocol's sans-IO session rules:
-:class:`StreamMessages` turns a ``StreamReader`` into messages through the protocol's
-``FrameDecoder``; :func:`server_handshake` runs the Hello exchange of a server side.
-
-Transports: asyncio *streams* for TCP. Each connection gets a reader and a writer task; the
-writer's ``drain()`` is the back-pressure that lets a slow peer stall only its own task, and
-the bounded :class:`LatestQueue` in front of it decides what to drop (the oldest frame, so the
-peer always gets the newest). Rates here are tens to hundreds of small frames per second, far
-from where a hand-written ``asyncio.Protocol`` would pay off. UDP uses a
-``DatagramProtocol`` (asyncio has no datagram streams).
+The generic asyncio helpers (:class:`StreamMessages`, :class:`LatestQueue`,
+:func:`close_writer`, :func:`first_completed`, :func:`peer_name`, :func:`require_loopback`)
+live in :mod:`racbotd.daemon.streams`, shared with the daemon's outgoing links, and are
+re-exported here so the services' imports stay short. This module adds the server-side
+pieces: :func:`server_handshake` runs the Hello exchange of a server, :class:`StreamServer`
+tracks its connections, :func:`drain_input` reads what a subscriber sends after its Hello.
+UDP uses a ``DatagramProtocol`` (asyncio has no datagram streams).
 
 The sans-IO session rules (Hello exchange, seq counters, UDP subscriptions, session error
 codes) live in ``protocol`` (``protocol._session``), shared with the daemon.
@@ -18,23 +15,23 @@ codes) live in ``protocol`` (``protocol._session``), shared with the daemon.
 from __future__ import annotations
 
 import asyncio
-import collections
-import ipaddress
 import logging
 import socket
-from collections.abc import Awaitable, Callable, Coroutine
-from dataclasses import dataclass, field
-from typing import Any, Generic, TypeVar
+from collections.abc import Awaitable, Callable
 
 import protocol
-from protocol import (
-    CodecLimits,
-    Error,
-    FrameDecoder,
-    Message,
-    ProtocolError,
-    Session,
-    error_for,
+from protocol import Error, ProtocolError, Session, error_for
+from racbotd.daemon.streams import (
+    CLOSE_TIMEOUT_S,
+    LatestQueue,
+    StreamMessages,
+    close_writer,
+    first_completed,
+    peer_name,
+    require_loopback,
+)
+from racbotd.daemon.streams import (
+    READ_CHUNK_BYTES as READ_CHUNK_BYTES,  # re-exported for old importers
 )
 
 __all__ = [
@@ -54,110 +51,6 @@ log = logging.getLogger(__name__)
 
 HELLO_TIMEOUT_S = 5.0
 """How long a server waits for the peer's Hello before refusing the connection."""
-READ_CHUNK_BYTES = 64 * 1024
-"""One transport read; the decoder holds at most one partial frame plus one read."""
-CLOSE_TIMEOUT_S = 1.0
-"""Bound on waiting for a closing socket (a peer that never reads must not hang shutdown)."""
-
-
-def require_loopback(host: str) -> str:
-    """Return ``host`` if it is a loopback IP literal (127.0.0.0/8 or ::1), else raise ValueError.
-
-    This project never binds to nor sends to another address: a fake service on a real
-    network could drive a real robot. Names (``localhost``) are refused too, since what they
-    resolve to is not ours to check.
-    """
-    try:
-        address = ipaddress.ip_address(host)
-    except ValueError:
-        raise ValueError(
-            f"host {host!r} is not an IP address; use a loopback address such as 127.0.0.1"
-        ) from None
-    if not address.is_loopback:
-        raise ValueError(f"host {host} is not a loopback address (127.0.0.0/8 or ::1)")
-    return host
-
-
-# --- bounded queue where the newest item wins -------------------------------------------------
-
-T = TypeVar("T")
-
-
-@dataclass
-class LatestQueue(Generic[T]):
-    """A bounded FIFO for one consumer task; when full, ``put`` drops the *oldest* item.
-
-    Used in front of each subscriber's writer: a slow peer gets the newest frames, the
-    producer never waits, memory stays at ``maxlen`` items. ``dropped`` counts what was lost.
-    """
-
-    maxlen: int = 8
-    dropped: int = 0
-    _items: collections.deque[T] = field(init=False)
-    _ready: asyncio.Event = field(init=False, default_factory=asyncio.Event)
-
-    def __post_init__(self) -> None:
-        if self.maxlen < 1:
-            raise ValueError("maxlen must be >= 1")
-        self._items = collections.deque(maxlen=self.maxlen)
-
-    def __len__(self) -> int:
-        return len(self._items)
-
-    def put(self, item: T) -> None:
-        """Append ``item`` (never blocks); drops and counts the oldest one when full."""
-        if len(self._items) == self.maxlen:
-            self.dropped += 1
-        self._items.append(item)
-        self._ready.set()
-
-    async def get(self) -> T:
-        """Wait for and remove the oldest item."""
-        while not self._items:
-            self._ready.clear()
-            await self._ready.wait()
-        return self._items.popleft()
-
-
-# --- asyncio helpers --------------------------------------------------------------------------
-
-
-class StreamMessages:
-    """Messages out of a ``StreamReader``, through the protocol's sans-IO ``FrameDecoder``.
-
-    ``await next()`` returns the next message, None at a clean end of stream, or raises the
-    ``ProtocolError`` of one bad frame (non-fatal: call again; fatal: close the stream).
-    """
-
-    def __init__(self, reader: asyncio.StreamReader, limits: CodecLimits | None = None) -> None:
-        self._reader = reader
-        self._decoder = FrameDecoder(limits or protocol.DEFAULT_LIMITS)
-        self._ended = False
-
-    async def next(self) -> Message | None:
-        """The next message, None at end of stream; raises ProtocolError for a bad frame."""
-        while True:
-            if self._ended:
-                return None
-            message = self._decoder.next_message()
-            if message is not None:
-                return message
-            data = await self._reader.read(READ_CHUNK_BYTES)
-            if not data:
-                self._ended = True
-                self._decoder.end_of_stream()  # raises TruncatedFrame inside a frame
-                return None
-            self._decoder.feed(data)
-
-
-async def close_writer(writer: asyncio.StreamWriter) -> None:
-    """Close a stream, waiting a bounded time (a peer that never reads cannot hang us)."""
-    writer.close()
-    try:
-        async with asyncio.timeout(CLOSE_TIMEOUT_S):
-            await writer.wait_closed()
-    except (TimeoutError, OSError):
-        writer.transport.abort()
 
 
 async def server_handshake(
@@ -194,31 +87,6 @@ async def server_handshake(
     except (TimeoutError, OSError):
         pass
     return False
-
-
-def peer_name(writer: asyncio.StreamWriter) -> str:
-    """``host:port`` of a stream's peer, for logs."""
-    peer = writer.get_extra_info("peername")
-    return f"{peer[0]}:{peer[1]}" if isinstance(peer, tuple) else str(peer)
-
-
-async def first_completed(*coroutines: Coroutine[Any, Any, None]) -> None:
-    """Run the coroutines (a connection's reader and writer) until one ends; cancel the rest.
-
-    Re-raises the first exception of a finished one, except connection errors (a peer that
-    goes away is the normal end of a connection).
-    """
-    tasks = [asyncio.ensure_future(coroutine) for coroutine in coroutines]
-    try:
-        done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
-    finally:
-        for task in tasks:
-            task.cancel()
-        await asyncio.gather(*tasks, return_exceptions=True)
-    for task in done:
-        exc = task.exception()
-        if exc is not None and not isinstance(exc, OSError):
-            raise exc
 
 
 Handler = Callable[[asyncio.StreamReader, asyncio.StreamWriter], Awaitable[None]]

@@ -18,6 +18,7 @@ from racbotd._cli_common import dispatch, make_parser
 
 def _bench(args: argparse.Namespace) -> int:
     from racbotd.control._timing import measure_step_us
+    from racbotd.daemon.timer import measure_timer_jitter
     from racbotd.estimation._timing import measure_estimator_us
     from sim import bench
     from sim.lockstep import measure_sim_speed_x
@@ -38,6 +39,7 @@ def _bench(args: argparse.Namespace) -> int:
         "ekf_floor_us": percentiles(ekf["filterpy_floor"]),
         "ekf_late_frame_us": percentiles(ekf["frame_latent"]),
         "sim_speed_x": measure_sim_speed_x(3.0 if args.quick else 10.0),
+        **_timer_figures(measure_timer_jitter(1000.0, 1.0 if args.quick else 3.0)),
     }
     if args.json:
         print(json.dumps(results))
@@ -46,25 +48,98 @@ def _bench(args: argparse.Namespace) -> int:
             if isinstance(value, dict) and "p50" in value:
                 shown = f"p50 {value['p50']:.1f}  p99 {value['p99']:.1f}"
             else:
-                shown = f"{value:,.0f}" if isinstance(value, float) else value
+                big = isinstance(value, float) and abs(value) >= 100.0
+                shown = (
+                    f"{value:,.0f}"
+                    if big
+                    else (f"{value:.2f}" if isinstance(value, float) else value)
+                )
             print(f"{key:28s} {shown}")
     return 0
 
 
+def _timer_figures(jitter: dict[str, float]) -> dict[str, object]:
+    """The 1 kHz start-jitter figures: the daemon's timer next to a bare timerfd floor."""
+
+    def pair(prefix: str) -> dict[str, float]:
+        return {"p50": jitter[f"{prefix}_p50_us"], "p99": jitter[f"{prefix}_p99_us"]}
+
+    return {
+        "timer_floor_jitter_us": pair("floor"),
+        "timer_jitter_us": pair("scheduler"),
+        "timer_sleep_jitter_us": pair("sleep"),
+        "timer_p99_vs_floor": jitter["ratio_p99"],
+        "timer_overruns_per_1000": 1000.0
+        * jitter["scheduler_overruns"]
+        / max(jitter["scheduler_ticks"] + jitter["scheduler_overruns"], 1.0),
+    }
+
+
 def _demo(args: argparse.Namespace) -> int:
+    if args.lockstep:
+        return _lockstep_demo(args)
+    from dataclasses import asdict
+    from pathlib import Path
+
+    from sim.live_demo import LiveDemoError, run_live_demo
+
+    if not args.json:
+        print(
+            "racbot-sim demo: fake vision, racbotd (sim backend) and the fake brain as "
+            "separate processes on loopback; the brain plays the built-in scenario"
+        )
+    try:
+        summary = run_live_demo(
+            args.duration,
+            on_progress=None if args.json else print,
+            keep_logs=Path(args.keep_logs) if args.keep_logs else None,
+        )
+    except LiveDemoError as exc:
+        print(f"racbot-sim demo: error: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(asdict(summary)))
+    else:
+        codes = ", ".join(f"{k} {v}" for k, v in summary.error_codes.items()) or "none"
+        print(
+            f"commands sent / acked / errors: {summary.commands_sent} / "
+            f"{summary.commands_acked} / {summary.errors} ({codes}); unanswered "
+            f"{summary.unanswered}"
+        )
+        if summary.final_pose_error_m is not None:
+            heading = summary.final_heading_error_rad
+            print(
+                f"final setPoint error (true robot): {summary.final_pose_error_m * 100:.2f} cm"
+                + (f", heading {heading:.3f} rad" if heading is not None else "")
+            )
+        for fault in summary.faults:
+            print(f"daemon fault: {fault}")
+        stop = f" (stopped {summary.halt_stop_s:.2f} s after it)" if summary.halt_stop_s else ""
+        print(f"Halt stopped the robot: {'yes' if summary.halt_ok else 'NO'}{stop}")
+        if summary.loop_overruns is not None:
+            print(
+                f"control loop: {summary.loop_rate_hz:.0f} Hz, start jitter p99 "
+                f"{summary.loop_jitter_p99_us:.0f} us, {summary.loop_overruns} overruns"
+            )
+    ok = summary.errors == 0 and summary.halt_ok and summary.unanswered == 0
+    return 0 if ok else 1
+
+
+def _lockstep_demo(args: argparse.Namespace) -> int:
     from dataclasses import asdict
 
     from sim.demo import run_demo
 
+    duration = args.duration if args.duration is not None else 16.0
     if args.json:
-        summary = run_demo(duration_s=args.duration, seed=args.seed)
+        summary = run_demo(duration_s=duration, seed=args.seed)
         print(json.dumps({k: v for k, v in asdict(summary).items() if k != "progress"}))
         return 0
     print(
-        "racbot-sim demo: lock-step run of the daemon's control step, EKF and HOSTMOT-4 "
-        f"driver on the simulated robot ({args.duration:g} s of simulated time)"
+        "racbot-sim demo --lockstep: lock-step run of the daemon's control step, EKF and "
+        f"HOSTMOT-4 driver on the simulated robot ({duration:g} s of simulated time)"
     )
-    summary = run_demo(duration_s=args.duration, seed=args.seed, on_progress=print)
+    summary = run_demo(duration_s=duration, seed=args.seed, on_progress=print)
     print(
         f"commands sent / acked / errors: {summary.commands_sent} / "
         f"{summary.commands_acked} / {summary.errors}"
@@ -87,6 +162,23 @@ def _demo(args: argparse.Namespace) -> int:
         f"{summary.sim_speed_x:.0f}x real time"
     )
     return 0
+
+
+def _robot(args: argparse.Namespace) -> int:
+    from racbotd.cli import run_daemon, setup_logging
+    from racbotd.config_file import ConfigError, load_config
+
+    setup_logging(args.log_level)
+    try:
+        config = load_config(args.config)
+    except ConfigError as exc:
+        print(f"racbot-sim robot: error: {exc}", file=sys.stderr)
+        return 2
+    if config.fpga.backend != "sim":
+        config = config.model_copy(
+            update={"fpga": config.fpga.model_copy(update={"backend": "sim"})}
+        )
+    return run_daemon(config, f"{args.config or 'the embedded default'} (sim backend forced)")
 
 
 def _positive_seconds(text: str) -> float:
@@ -621,21 +713,36 @@ def build_parser() -> argparse.ArgumentParser:
     parser, commands = make_parser("racbot-sim", "Simulator, fake services, demo and benchmarks.")
     demo = commands.add_parser(
         "demo",
-        help="scripted brain drives the control step on a simulated robot",
-        description="Lock-step demo: setVelocity, setVelocity at 1.3 rad, Halt, Kick, "
-        "setTrajectory, setPoint to (0, 0), through the codec and the motion planner, the "
-        "control step with the EKF on an 80 ms late camera, the HOSTMOT-4 driver and the "
-        "simulated card and motors; prints progress and a summary.",
+        help="the end-to-end demo: fake brain, fake vision and racbotd as processes",
+        description="Start the fake vision, racbotd on the sim backend and the fake brain "
+        "(built-in scenario: setVelocity, setTrajectory, Kick, Halt, setPoint) as separate "
+        "processes on loopback, show progress, stop everything and print a summary; exit "
+        "status 1 if a command was refused or unanswered, the Halt did not stop the robot, "
+        "or a process did not stop cleanly. --lockstep: the deterministic single-process "
+        "version in simulated time instead.",
     )
     demo.add_argument(
         "--duration",
         type=_positive_seconds,
-        default=16.0,
-        help="simulated seconds to run (default 16)",
+        default=None,
+        help="seconds to run after the brain starts (default: the scenario + 7 s; "
+        "--lockstep: 16 simulated seconds)",
     )
-    demo.add_argument("--seed", type=int, default=1, help="camera noise seed (default 1)")
     demo.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    demo.add_argument("--keep-logs", metavar="DIR", help="copy the three processes' logs here")
+    demo.add_argument("--lockstep", action="store_true", help="one process, simulated time")
+    demo.add_argument("--seed", type=int, default=1, help="--lockstep camera seed (default 1)")
     demo.set_defaults(handler=_demo)
+    robot = commands.add_parser(
+        "robot",
+        help="the simulated robot: racbotd on the sim backend",
+        description="Run racbotd with fpga.backend forced to 'sim': the simulated robot and "
+        "its HOSTMOT-4 card live in the daemon's process (DESIGN.md) and publish the ground "
+        "truth for `racbot-sim vision --truth`. Stop with Ctrl-C.",
+    )
+    robot.add_argument("--config", metavar="PATH", default=None, help="racbotd TOML file")
+    robot.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    robot.set_defaults(handler=_robot)
     bench = commands.add_parser("bench", help="measure speed figures next to their floors")
     bench.add_argument("--quick", action="store_true", help="fewer repetitions")
     bench.add_argument("--json", action="store_true", help="one JSON object on stdout")

@@ -19,6 +19,10 @@ Format (documented with an example in SIMULATOR.md)::
     vx_mps = 0.3
     vy_mps = 0.0
 
+Repetition: ``every_s = 0.1`` with ``until_s = 2.5`` re-sends the command every 0.1 s from
+``at_s`` while before ``until_s`` (a brain streams setVelocity at its own rate; the daemon's
+deadman stops a robot whose brain goes quiet). Copies are merged into the play order.
+
 Rules: ``at_s`` (>= 0, seconds; non-decreasing through the file: the file reads in the
 order it plays) and ``type`` are required; ``seq`` and ``stamp_s`` are the brain's to assign
 and refused here; every other key is a field of the message and is validated by the
@@ -177,10 +181,53 @@ def parse_scenario(text: str, path: str = "<scenario>") -> Scenario:
         locate = _Locator(lines, span)
         label = f"command {index + 1}"
         at_s = _check_at_s(table, path, locate, label, previous_at)
-        message = _validate(table, path, locate, label, allow=("at_s",))
-        commands.append(ScenarioCommand(at_s, message, span[0] + 1))
+        message = _validate(table, path, locate, label, allow=_TIMING_KEYS)
+        for copy_at_s in _repetitions(table, path, locate, label, at_s):
+            commands.append(ScenarioCommand(copy_at_s, message, span[0] + 1))
+        if len(commands) > MAX_COMMANDS:
+            raise ScenarioError(
+                path, span[0] + 1, f"{label}: more than {MAX_COMMANDS} commands after repetition"
+            )
         previous_at = at_s
+    commands.sort(key=lambda command: command.at_s)  # stable: file order among equal times
     return Scenario(path, tuple(commands), description)
+
+
+_TIMING_KEYS = ("at_s", "every_s", "until_s")
+
+
+def _repetitions(
+    table: dict[str, Any], path: str, locate: _Locator, label: str, at_s: float
+) -> list[float]:
+    """The send times of one command: ``at_s``, then every ``every_s`` before ``until_s``."""
+    if "every_s" not in table and "until_s" not in table:
+        return [at_s]
+    for key in ("every_s", "until_s"):
+        if key not in table:
+            other = "until_s" if key == "every_s" else "every_s"
+            raise ScenarioError(path, locate.field(other), f"{label}: {other} needs {key}")
+        value = table[key]
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ScenarioError(
+                path, locate.field(key), f"{label}: {key} must be a number, got {value!r}"
+            )
+    every_s, until_s = float(table["every_s"]), float(table["until_s"])
+    if not (math.isfinite(every_s) and every_s >= 0.01):
+        raise ScenarioError(
+            path, locate.field("every_s"), f"{label}: every_s must be >= 0.01 s, got {every_s}"
+        )
+    if not (math.isfinite(until_s) and at_s < until_s <= MAX_AT_S):
+        raise ScenarioError(
+            path,
+            locate.field("until_s"),
+            f"{label}: until_s must be after at_s ({at_s:g}) and <= {MAX_AT_S:g}, got {until_s}",
+        )
+    count = math.ceil((until_s - at_s) / every_s - 1e-9)
+    if count > MAX_COMMANDS:
+        raise ScenarioError(
+            path, locate.field("every_s"), f"{label}: {count} repetitions, at most {MAX_COMMANDS}"
+        )
+    return [at_s + k * every_s for k in range(count)]
 
 
 def parse_operator_line(text: str, source: str = "<stdin>", line_no: int = 1) -> ScenarioCommand:

@@ -38,6 +38,8 @@ def test_every_command_answers_version_and_help_with_subcommands(command):
     assert version.stdout.strip() == f"{command} {racbotd.__version__}"
     helped = run(command, "--help")
     assert helped.returncode == 0 and "COMMAND" in helped.stdout
+    if command == "racbotd":
+        return  # bare `racbotd` runs the daemon (tests/daemon/test_daemon_process.py)
     bare = run(command)
     assert bare.returncode == 2 and "required" in bare.stderr
 
@@ -75,8 +77,8 @@ def test_bad_input_gets_one_clear_line_and_a_nonzero_exit(args, status, needle):
     assert len(result.stderr.strip().splitlines()) == 1
 
 
-def test_demo_drives_the_robot_to_its_setpoint_and_answers_every_command():
-    result = run("racbot-sim", "demo", "--json")
+def test_lockstep_demo_drives_the_robot_to_its_setpoint_and_answers_every_command():
+    result = run("racbot-sim", "demo", "--lockstep", "--json")
     assert result.returncode == 0, result.stderr
     summary = json.loads(result.stdout)
     assert summary["commands_sent"] == summary["commands_acked"] >= 6
@@ -101,5 +103,8 @@ def test_bench_quick_json_emits_its_figures():
         "ekf_update_us",
         "ekf_floor_us",
         "ekf_late_frame_us",
+        "timer_floor_jitter_us",
+        "timer_jitter_us",
     ):
         assert 0 < figures[key]["p50"] <= figures[key]["p99"], key
+    assert figures["timer_p99_vs_floor"] > 0 and figures["timer_overruns_per_1000"] >= 0

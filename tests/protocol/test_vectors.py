@@ -50,8 +50,18 @@ def test_vector_decodes_to_its_map_and_encodes_to_its_bytes(number, name, size, 
 
 def test_spec_error_table_lists_exactly_the_codec_error_codes():
     section = SPEC[SPEC.index("## 7. Errors") : SPEC.index("## 8.")]
-    listed = set(re.findall(r"^\| `(\w+)` \|", section, re.MULTILINE))
+    listed = set(re.findall(r"^\| `(\w+)` \| (?:yes|no)", section, re.MULTILINE))
     assert listed == {cls.code for cls in p.ALL_ERROR_CLASSES}
+
+
+def test_spec_error_section_lists_exactly_the_daemons_refusal_codes():
+    from racbotd.daemon.core import DAEMON_REFUSAL_CODES
+    from racbotd.motion import REFUSAL_CODES
+
+    section = SPEC[SPEC.index("## 7. Errors") : SPEC.index("## 8.")]
+    daemon_table = section[section.index("of its own") :]
+    listed = set(re.findall(r"^\| `(\w+)` \| (?!yes|no)", daemon_table, re.MULTILINE))
+    assert listed == set(REFUSAL_CODES) | set(DAEMON_REFUSAL_CODES)
 
 
 def test_spec_message_tables_name_every_field_of_every_message():

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 
 from sim.scenario import (
@@ -40,10 +42,45 @@ vy_mps = 0.3
 def test_demo_scenario_is_packaged_and_plays_the_papers_commands():
     scenario = load_scenario(demo_scenario_path())
     types = [c.type for c in scenario.commands]
-    assert types[:3] == ["SetVelocity", "SetTrajectory", "Kick"]
+    distinct = [t for i, t in enumerate(types) if i == 0 or types[i - 1] != t]
+    assert distinct[:3] == ["SetVelocity", "SetTrajectory", "Kick"]
+    assert types.count("SetVelocity") >= 10  # streamed, as a brain does (deadman)
     assert "Halt" in types and types[-1] == "SetPoint"
     times = [c.at_s for c in scenario.commands]
     assert times == sorted(times)
+
+
+def test_every_s_repeats_a_command_until_until_s_in_play_order():
+    text = (
+        '[[command]]\nat_s = 0.5\nevery_s = 0.25\nuntil_s = 1.5\ntype = "SetVelocity"\n'
+        "angle_rad = 0.0\nspeed_mps = 0.3\n\n"
+        '[[command]]\nat_s = 1.0\ntype = "Kick"\npower = 0.5\n'
+    )
+    scenario = parse_scenario(text, "repeat.toml")
+    assert [(c.at_s, c.type) for c in scenario.commands] == [
+        (0.5, "SetVelocity"),
+        (0.75, "SetVelocity"),
+        (1.0, "SetVelocity"),
+        (1.0, "Kick"),
+        (1.25, "SetVelocity"),
+    ]
+    assert {c.line for c in scenario.commands if c.type == "SetVelocity"} == {1}
+
+
+@pytest.mark.parametrize(
+    ("timing", "needle"),
+    [
+        ("every_s = 0.1", "repeat.toml:3: command 1: every_s needs until_s"),
+        ("until_s = 2.0", "repeat.toml:3: command 1: until_s needs every_s"),
+        ("every_s = 0.001\nuntil_s = 2.0", "every_s must be >= 0.01 s"),
+        ("every_s = 0.1\nuntil_s = 0.2", "until_s must be after at_s"),
+        ('every_s = "fast"\nuntil_s = 2.0', "every_s must be a number"),
+    ],
+)
+def test_bad_repetition_is_one_clear_error(timing, needle):
+    text = f'[[command]]\nat_s = 0.5\n{timing}\ntype = "Halt"\n'
+    with pytest.raises(ScenarioError, match=re.escape(needle)):
+        parse_scenario(text, "repeat.toml")
 
 
 def test_good_scenario_builds_numbered_stamped_messages():

@@ -1,0 +1,572 @@
+"""The asyncio shell around :class:`~racbotd.daemon.core.RobotCore`: clock, sockets, systemd.
+
+One event loop (uvloop where available) runs everything; the control tick is a synchronous
+callback of the :class:`~racbotd.daemon.timer.PeriodicTimer` (timerfd, absolute deadlines),
+so nothing else can start while a tick runs and a tick never waits for I/O. Messages are
+handled synchronously in the reader task that decoded them: a Halt reaches the card in the
+same callback (no queue hop, no tick boundary).
+
+Start-up order (a bad step stops the start before anything moves):
+  backend opened -> card configured, counters latched -> control socket bound -> links
+  started -> ground-truth feed (sim) -> timer started -> first tick ran -> READY=1.
+Shutdown (SIGTERM/SIGINT or :meth:`Daemon.request_stop`): timer stopped -> PWM cleared and
+outputs disabled -> STOPPING=1 -> links and control clients closed -> backend closed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import os
+import random
+import socket
+import stat
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import protocol
+from protocol import Error, Message, ProtocolError, Session, error_for
+from racbotd import __version__
+from racbotd.config import RacbotdConfig
+from racbotd.daemon.backend import Backend, open_backend
+from racbotd.daemon.core import UNEXPECTED_MESSAGE, CommandSource, RobotCore
+from racbotd.daemon.links import Backoff, ClientLink, parse_link_url
+from racbotd.daemon.notify import Notifier
+from racbotd.daemon.streams import LatestQueue, StreamMessages, close_writer
+from racbotd.daemon.timer import PeriodicTimer, TickInfo
+from racbotd.motion import Refused
+
+__all__ = ["Daemon", "control_socket_path"]
+
+log = logging.getLogger("racbotd")
+
+CONTROL_QUEUE_FRAMES = 64
+"""Frames queued towards one racbotctl client (newest wins beyond it)."""
+STATUS_PERIOD_S = 1.0
+"""How often the systemd STATUS= line is refreshed [s]."""
+HEALTHY_TICK_AGE_S = 0.1
+"""A control loop whose last tick is older than this is not healthy (no WATCHDOG=1) [s]."""
+
+
+def control_socket_path(config: RacbotdConfig, environ: dict[str, str] | None = None) -> str:
+    """The control socket's path: the configured one, else a per-user runtime location."""
+    env = os.environ if environ is None else environ
+    configured = config.links.control_socket_path
+    if configured:
+        return configured
+    if env.get("RUNTIME_DIRECTORY"):
+        return os.path.join(env["RUNTIME_DIRECTORY"].split(":")[0], "control.sock")
+    if env.get("XDG_RUNTIME_DIR"):
+        return os.path.join(env["XDG_RUNTIME_DIR"], "racbotd.sock")
+    return f"/tmp/racbotd-{os.getuid()}.sock"
+
+
+@dataclass(eq=False)  # hashed by identity: kept in a set
+class _ControlClient:
+    """One racbotctl connection: its session and its bounded outgoing queue."""
+
+    session: Session
+    writer: asyncio.StreamWriter
+    queue: LatestQueue[bytes] = field(default_factory=lambda: LatestQueue(CONTROL_QUEUE_FRAMES))
+
+
+class Daemon:
+    """racbotd: one robot's control service (see the module docstring for the order of things).
+
+    Args:
+        config: the validated configuration.
+        notifier: systemd notification (default: from the environment).
+        clock: the daemon's clock (CLOCK_MONOTONIC: the timer's and the links' clock).
+    """
+
+    def __init__(
+        self,
+        config: RacbotdConfig,
+        notifier: Notifier | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.config = config
+        self.notifier = notifier if notifier is not None else Notifier.from_env()
+        self.clock = clock
+        self.backend: Backend | None = None
+        self.core: RobotCore | None = None
+        self.timer: PeriodicTimer | None = None
+        self.brain: ClientLink | None = None
+        self.vision: ClientLink | None = None
+        self.control_path = control_socket_path(config)
+        self.ready = asyncio.Event()
+        self.started_s = clock()
+        self._stop = asyncio.Event()
+        self._tasks: list[asyncio.Task[None]] = []
+        self._control_server: asyncio.AbstractServer | None = None
+        self._control_clients: set[_ControlClient] = set()
+        self._control_tasks: set[asyncio.Task[None]] = set()
+        self._last_tick_s = -1.0
+        self._watchdog_due_s = 0.0
+        self._exceptions_at_watchdog = 0
+        self._status_due_s = 0.0
+        self._brain_scratch = Session("robot", config.robot.id, accept_roles=())
+
+    # --- lifecycle ---------------------------------------------------------------------------
+    def request_stop(self) -> None:
+        """Ask :meth:`run` to shut down (signal handlers call this)."""
+        self._stop.set()
+
+    async def run(self) -> int:
+        """Start everything, serve until asked to stop, shut down safely; returns 0.
+
+        Raises what prevents a start (an FpgaOpenError, a control socket in use) before
+        the motors were ever enabled, after undoing what was already started.
+        """
+        try:
+            await self._start()
+            await self._stop.wait()
+        finally:
+            await self._shutdown()
+        return 0
+
+    async def _start(self) -> None:
+        config = self.config
+        self.backend = backend = open_backend(config)
+        log.info(
+            "backend %s opened%s",
+            backend.name,
+            f" ({config.fpga.device_path})" if backend.name == "hostmot4" else "",
+        )
+        self.core = core = RobotCore(config, backend.driver)
+        await self._start_control_socket()
+        links = config.links
+        backoff = Backoff(
+            initial_s=links.reconnect_initial_s,
+            max_s=links.reconnect_max_s,
+            jitter=links.reconnect_jitter,
+        )
+        common = {
+            "robot_id": config.robot.id,
+            "limits": config.protocol.codec_limits(),
+            "hello_timeout_s": links.hello_timeout_s,
+            "backoff": backoff,
+            "send_queue_frames": links.send_queue_frames,
+            "on_state": self._on_link_state,
+        }
+        self.brain = ClientLink(
+            "brain",
+            parse_link_url(links.brain_url),
+            accept_role="brain",
+            on_message=self._on_brain_message,
+            rng=random.Random(),
+            **common,  # type: ignore[arg-type]
+        )
+        self.vision = ClientLink(
+            "vision",
+            parse_link_url(links.vision_url),
+            accept_role="vision",
+            on_message=self._on_vision_message,
+            rng=random.Random(),
+            **common,  # type: ignore[arg-type]
+        )
+        for link in (self.brain, self.vision):
+            self._tasks.append(asyncio.create_task(link.run(), name=f"link-{link.name}"))
+        await backend.start_truth()
+        # The card is configured (watchdog armed) immediately before the first period starts.
+        now = self.clock()
+        backend.sync(now)
+        core.start(now)
+        self._drain_events()
+        self.timer = PeriodicTimer(
+            config.scheduler.rate_hz,
+            self._on_tick,
+            mechanism=config.scheduler.mechanism,
+            on_error=self._on_timer_error,
+            stats_capacity=config.scheduler.stats_window_ticks,
+        )
+        self.timer.start()
+        log.info(
+            "control loop at %.0f Hz (%s); brain %s, vision %s, control socket %s",
+            self.timer.rate_hz,
+            self.timer.mechanism,
+            links.brain_url,
+            links.vision_url,
+            self.control_path,
+        )
+        if config.telemetry.rate_hz > 0.0:
+            self._tasks.append(asyncio.create_task(self._telemetry_loop(), name="telemetry"))
+        async with asyncio.timeout(5.0):
+            await self.ready.wait()
+        log.info("ready")
+
+    async def _shutdown(self) -> None:
+        if self.timer is not None:
+            self.timer.stop()
+        if self.core is not None:
+            try:
+                self.core.shutdown()
+                log.info("PWM cleared, outputs disabled")
+            except Exception:
+                log.exception("fail-safe shutdown of the card failed")
+        self.notifier.stopping()
+        for task in self._tasks:
+            task.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+        self._tasks.clear()
+        await self._stop_control_socket()
+        if self.backend is not None:
+            await self.backend.close()
+        self.notifier.close()
+        if self.core is not None:
+            self._drain_events()
+            c = self.core.counters
+            log.info(
+                "stopped: %d ticks, %d commands (%d refused), %d halts, %d faults",
+                c.ticks,
+                c.commands,
+                c.refusals,
+                c.halts,
+                c.faults,
+            )
+
+    # --- the control tick ----------------------------------------------------------------------
+    def _on_tick(self, info: TickInfo) -> None:
+        core, backend = self.core, self.backend
+        assert core is not None and backend is not None
+        now = info.woke_s
+        backend.sync(now)
+        core.tick(now)
+        self._last_tick_s = now
+        if core.events:
+            self._drain_events()
+        if not self.ready.is_set():
+            # READY=1 from the first tick itself: the backend is open and the loop runs.
+            self.ready.set()
+            self.notifier.ready(self._status_line())
+            self._status_due_s = now + STATUS_PERIOD_S
+        elif now >= self._watchdog_due_s:
+            self._watchdog(now)
+
+    def _watchdog(self, now: float) -> None:
+        """WATCHDOG=1 only from a healthy loop: ticking, and no tick raised since the last."""
+        core = self.core
+        assert core is not None
+        interval = self.notifier.watchdog_interval_s
+        self._watchdog_due_s = now + (interval if interval is not None else STATUS_PERIOD_S)
+        exceptions = core.counters.tick_exceptions
+        healthy = exceptions == self._exceptions_at_watchdog and not core.card_dead
+        self._exceptions_at_watchdog = exceptions
+        if healthy and interval is not None:
+            self.notifier.watchdog()
+        if now >= self._status_due_s:
+            self._status_due_s = now + STATUS_PERIOD_S
+            self.notifier.status(self._status_line())
+
+    def _on_timer_error(self, exc: BaseException) -> None:
+        """The tick callback itself raised (the core never does): zero the motors, fault."""
+        log.error("control loop stopped by %s: %s", type(exc).__name__, exc)
+        if self.core is not None:
+            self.core.enter_fault(
+                f"control loop stopped: {type(exc).__name__}: {exc}", self.clock()
+            )
+            self._drain_events()
+        self.request_stop()
+
+    def _drain_events(self) -> None:
+        core = self.core
+        assert core is not None
+        while core.events:
+            event = core.events.popleft()
+            (log.error if event.startswith("FAULT") else log.info)("%s", event)
+
+    # --- messages ------------------------------------------------------------------------------
+    def _on_brain_message(self, message: Message, receive_s: float) -> None:
+        assert self.brain is not None
+        # ClientLink.send numbers every message with the connection's seq: the scratch
+        # session only builds the replies.
+        self._dispatch(message, "brain", receive_s, self._brain_scratch, self.brain.send)
+
+    def _on_vision_message(self, message: Message, receive_s: float) -> None:
+        core = self.core
+        assert core is not None
+        if isinstance(message, protocol.VisionFrame):
+            core.vision_frame(message, receive_s)
+        elif isinstance(message, protocol.Error):
+            log.warning("vision says %s: %s", message.code, message.reason)
+
+    def _dispatch(
+        self,
+        message: Message,
+        source: CommandSource,
+        receive_s: float,
+        session: Session,
+        send: Callable[[Message], object],
+    ) -> None:
+        """Answer one message from a commander (the brain or a control client)."""
+        core, backend = self.core, self.backend
+        assert core is not None and backend is not None
+        if isinstance(
+            message,
+            protocol.SetVelocity
+            | protocol.SetTrajectory
+            | protocol.SetPoint
+            | protocol.Halt
+            | protocol.Kick,
+        ):
+            now = self.clock()
+            backend.sync(now)
+            result = core.command(message, source, now)
+            if core.events:
+                self._drain_events()
+            if isinstance(result, Refused):
+                log.info(
+                    "%s %s seq %d refused: %s: %s",
+                    source,
+                    message.type,
+                    message.seq,
+                    result.code,
+                    result.reason,
+                )
+                send(session.error(result.code, result.reason, in_reply_to=message.seq))
+            else:
+                if isinstance(message, protocol.Halt):
+                    log.info("%s Halt seq %d: PWM cleared", source, message.seq)
+                send(protocol.Ack(seq=session.next_seq(), in_reply_to=message.seq))
+        elif isinstance(message, protocol.StatusRequest):
+            send(self.status(session.next_seq(), message.seq))
+        elif isinstance(message, protocol.Error):
+            log.warning("%s says %s: %s", source, message.code, message.reason)
+        elif isinstance(message, protocol.Ack):
+            pass
+        else:
+            send(
+                session.error(
+                    UNEXPECTED_MESSAGE,
+                    f"{message.type} is not taken on the {source} link",
+                    in_reply_to=getattr(message, "seq", None),
+                )
+            )
+
+    # --- reports -------------------------------------------------------------------------------
+    def loop_stats(self) -> protocol.LoopStats | None:
+        """The control loop's statistics as the wire's LoopStats (None before the timer)."""
+        if self.timer is None:
+            return None
+        snap = self.timer.stats.snapshot()
+
+        def f(value: float) -> float:
+            return value if value == value and value >= 0.0 else 0.0
+
+        return protocol.LoopStats(
+            rate_hz=f(snap.rate_hz),
+            ticks=snap.ticks,
+            overruns=snap.overruns,
+            jitter_p50_us=f(snap.jitter_p50_us),
+            jitter_p99_us=f(snap.jitter_p99_us),
+            jitter_max_us=f(snap.jitter_max_us),
+        )
+
+    def link_states(self) -> dict[str, protocol.LinkState]:
+        """State of every link, the control socket's as "up" while a client is connected."""
+        states: dict[str, protocol.LinkState] = {}
+        for link in (self.brain, self.vision):
+            if link is not None:
+                states[link.name] = link.state
+        states["control"] = "up" if self._control_clients else "down"
+        return states
+
+    def status(self, seq: int, in_reply_to: int) -> protocol.Status:
+        """The Status answering a StatusRequest."""
+        core = self.core
+        assert core is not None
+        counters = {k: v for k, v in vars(core.counters).items() if isinstance(v, int)}
+        if self.timer is not None:
+            counters["loop_overruns"] = self.timer.stats.overruns
+        est = core.estimator.status()
+        if est.last_vision_age_s < 1e9:
+            counters["vision_age_ms"] = round(est.last_vision_age_s * 1000.0)
+        counters["vision_frames_accepted"] = est.frames_accepted
+        counters["vision_frames_rejected"] = est.frames_rejected_outlier
+        for link in (self.brain, self.vision):
+            if link is not None:
+                counters[f"{link.name}_connects"] = link.stats.connects
+        return protocol.Status(
+            seq=seq,
+            in_reply_to=in_reply_to,
+            daemon_version=__version__,
+            uptime_s=max(self.clock() - self.started_s, 0.0),
+            mode=core.mode,
+            localised=est.localised,
+            pose=core.pose_message(),
+            links=self.link_states(),
+            loop=self.loop_stats(),
+            faults=core.faults + ([] if est.localised else [est.reason]),
+            counters=counters,
+        )
+
+    def _status_line(self) -> str:
+        core = self.core
+        if core is None:
+            return "starting"
+        links = " ".join(f"{k}={v}" for k, v in self.link_states().items())
+        loop = self.loop_stats()
+        timing = (
+            f"loop {loop.rate_hz:.0f} Hz p99 {loop.jitter_p99_us:.0f} us, {loop.overruns} overruns"
+            if loop is not None
+            else "loop starting"
+        )
+        est = core.estimator.status().mode
+        return f"{core.mode}; {timing}; {links}; estimator {est}"
+
+    async def _telemetry_loop(self) -> None:
+        """Telemetry to the brain (if enabled) and every control client at its rate."""
+        period = 1.0 / self.config.telemetry.rate_hz
+        to_brain = self.config.telemetry.to_brain
+        next_s = self.clock()
+        while True:
+            next_s += period
+            await asyncio.sleep(max(next_s - self.clock(), 0.0))
+            core = self.core
+            assert core is not None
+            telemetry = core.telemetry(0, self.clock(), self.loop_stats(), self.link_states())
+            if telemetry is None:
+                continue
+            brain = self.brain
+            if to_brain and brain is not None and brain.state == "up":
+                brain.send(telemetry)
+            for client in self._control_clients:
+                message = telemetry.model_copy(update={"seq": client.session.next_seq()})
+                client.queue.put(protocol.encode_frame(message))
+
+    def _on_link_state(self, name: str, state: protocol.LinkState) -> None:
+        log.info("link %s %s", name, state)
+
+    # --- the control socket ------------------------------------------------------------------
+    async def _start_control_socket(self) -> None:
+        path = self.control_path
+        with contextlib.suppress(FileNotFoundError):
+            if stat.S_ISSOCK(os.lstat(path).st_mode):
+                if _socket_in_use(path):
+                    raise OSError(f"control socket {path} is in use: is racbotd already running?")
+                os.unlink(path)
+        os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+        self._control_server = await asyncio.start_unix_server(self._serve_control, path)
+        os.chmod(path, self.config.links.control_socket_mode)
+
+    async def _stop_control_socket(self) -> None:
+        server = self._control_server
+        if server is None:
+            return
+        server.close()
+        for task in list(self._control_tasks):
+            task.cancel()
+        if self._control_tasks:
+            await asyncio.wait(self._control_tasks, timeout=2.0)
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(2.0):
+                await server.wait_closed()
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(self.control_path)
+        self._control_server = None
+
+    async def _serve_control(
+        self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
+    ) -> None:
+        task = asyncio.current_task()
+        assert task is not None
+        if len(self._control_clients) >= self.config.links.max_control_clients:
+            log.warning("control socket: refusing a client: too many connections")
+            writer.transport.abort()
+            return
+        self._control_tasks.add(task)
+        session = Session("robot", self.config.robot.id, accept_roles=("control",))
+        messages = StreamMessages(reader, self.config.protocol.codec_limits())
+        client = _ControlClient(session, writer)
+        writer_task: asyncio.Task[None] | None = None
+        try:
+            writer.write(protocol.encode_frame(session.hello()))
+            if not await self._control_handshake(messages, writer, session):
+                return
+            self._control_clients.add(client)
+            log.info("control client connected (%d)", len(self._control_clients))
+            writer_task = asyncio.create_task(self._control_writer(client))
+
+            def send(message: Message) -> None:
+                client.queue.put(protocol.encode_frame(message))
+
+            while True:
+                try:
+                    message = await messages.next()
+                except ProtocolError as exc:
+                    send(error_for(session, exc))
+                    if exc.fatal:
+                        break
+                    continue
+                if message is None:
+                    break
+                self._dispatch(message, "control", self.clock(), session, send)
+        except (asyncio.CancelledError, ConnectionError):
+            pass
+        except Exception:
+            log.exception("control client failed")
+        finally:
+            if writer_task is not None:
+                await _flush_then_cancel(writer_task, client)
+            if client in self._control_clients:
+                self._control_clients.discard(client)
+                log.info("control client disconnected (%d)", len(self._control_clients))
+            self._control_tasks.discard(task)
+            await close_writer(writer)
+
+    async def _control_handshake(
+        self, messages: StreamMessages, writer: asyncio.StreamWriter, session: Session
+    ) -> bool:
+        timeout_s = self.config.links.hello_timeout_s
+        error: Error | None
+        try:
+            async with asyncio.timeout(timeout_s):
+                first = await messages.next()
+        except TimeoutError:
+            error = session.error("hello_expected", f"no Hello within {timeout_s:g} s")
+        except ProtocolError as exc:
+            error = error_for(session, exc)
+        else:
+            if first is None:
+                return False
+            error = session.check_hello(first)
+        if error is None:
+            return True
+        log.info("control socket: refusing a client: %s: %s", error.code, error.reason)
+        writer.write(protocol.encode_frame(error))
+        with contextlib.suppress(TimeoutError, OSError):
+            async with asyncio.timeout(1.0):
+                await writer.drain()
+        return False
+
+    async def _control_writer(self, client: _ControlClient) -> None:
+        writer = client.writer
+        while True:
+            frame = await client.queue.get()
+            writer.write(frame)
+            await writer.drain()
+
+
+async def _flush_then_cancel(task: asyncio.Task[None], client: _ControlClient) -> None:
+    """Give the writer a moment to send what is queued (the last Ack), then stop it."""
+    with contextlib.suppress(TimeoutError):
+        async with asyncio.timeout(0.5):
+            while len(client.queue) and not task.done():
+                await asyncio.sleep(0.005)
+    task.cancel()
+    await asyncio.gather(task, return_exceptions=True)
+
+
+def _socket_in_use(path: str) -> bool:
+    """True when something accepts connections on the Unix socket ``path``."""
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    probe.settimeout(0.5)
+    try:
+        probe.connect(path)
+    except OSError:
+        return False
+    finally:
+        probe.close()
+    return True

@@ -1,0 +1,167 @@
+"""Generic asyncio helpers for the daemon's links (and the fake services, which import them).
+
+:class:`StreamMessages` turns a ``StreamReader`` into messages through the protocol's sans-IO
+``FrameDecoder``; :class:`LatestQueue` is the bounded drop-oldest queue in front of a
+connection's writer task; :func:`close_writer` closes a stream within a bounded time;
+:func:`first_completed` runs a connection's reader and writer until one ends;
+:func:`require_loopback` enforces that this project only talks to loopback addresses.
+
+Transports: asyncio *streams* for TCP. Each connection gets a reader and a writer task; the
+writer's ``drain()`` is the back-pressure that lets a slow peer stall only its own task, and
+the bounded :class:`LatestQueue` in front of it decides what to drop (the oldest frame, so the
+peer always gets the newest). Rates here are tens to hundreds of small frames per second, far
+from where a hand-written ``asyncio.Protocol`` would pay off.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import ipaddress
+from collections.abc import Coroutine
+from dataclasses import dataclass, field
+from typing import Any, Generic, TypeVar
+
+import protocol
+from protocol import CodecLimits, FrameDecoder, Message
+
+__all__ = [
+    "CLOSE_TIMEOUT_S",
+    "READ_CHUNK_BYTES",
+    "LatestQueue",
+    "StreamMessages",
+    "close_writer",
+    "first_completed",
+    "peer_name",
+    "require_loopback",
+]
+
+READ_CHUNK_BYTES = 64 * 1024
+"""One transport read; the decoder holds at most one partial frame plus one read."""
+CLOSE_TIMEOUT_S = 1.0
+"""Bound on waiting for a closing socket (a peer that never reads must not hang shutdown)."""
+
+
+def require_loopback(host: str) -> str:
+    """Return ``host`` if it is a loopback IP literal (127.0.0.0/8 or ::1), else raise ValueError.
+
+    This project never binds to nor sends to another address: a fake service on a real
+    network could drive a real robot. Names (``localhost``) are refused too, since what they
+    resolve to is not ours to check.
+    """
+    try:
+        address = ipaddress.ip_address(host)
+    except ValueError:
+        raise ValueError(
+            f"host {host!r} is not an IP address; use a loopback address such as 127.0.0.1"
+        ) from None
+    if not address.is_loopback:
+        raise ValueError(f"host {host} is not a loopback address (127.0.0.0/8 or ::1)")
+    return host
+
+
+# --- bounded queue where the newest item wins -------------------------------------------------
+
+T = TypeVar("T")
+
+
+@dataclass
+class LatestQueue(Generic[T]):
+    """A bounded FIFO for one consumer task; when full, ``put`` drops the *oldest* item.
+
+    Used in front of a connection's writer: a slow peer gets the newest frames, the producer
+    never waits, memory stays at ``maxlen`` items. ``dropped`` counts what was lost.
+    """
+
+    maxlen: int = 8
+    dropped: int = 0
+    _items: collections.deque[T] = field(init=False)
+    _ready: asyncio.Event = field(init=False, default_factory=asyncio.Event)
+
+    def __post_init__(self) -> None:
+        if self.maxlen < 1:
+            raise ValueError("maxlen must be >= 1")
+        self._items = collections.deque(maxlen=self.maxlen)
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def put(self, item: T) -> None:
+        """Append ``item`` (never blocks); drops and counts the oldest one when full."""
+        if len(self._items) == self.maxlen:
+            self.dropped += 1
+        self._items.append(item)
+        self._ready.set()
+
+    async def get(self) -> T:
+        """Wait for and remove the oldest item."""
+        while not self._items:
+            self._ready.clear()
+            await self._ready.wait()
+        return self._items.popleft()
+
+
+# --- asyncio helpers --------------------------------------------------------------------------
+
+
+class StreamMessages:
+    """Messages out of a ``StreamReader``, through the protocol's sans-IO ``FrameDecoder``.
+
+    ``await next()`` returns the next message, None at a clean end of stream, or raises the
+    ``ProtocolError`` of one bad frame (non-fatal: call again; fatal: close the stream).
+    """
+
+    def __init__(self, reader: asyncio.StreamReader, limits: CodecLimits | None = None) -> None:
+        self._reader = reader
+        self._decoder = FrameDecoder(limits or protocol.DEFAULT_LIMITS)
+        self._ended = False
+
+    async def next(self) -> Message | None:
+        """The next message, None at end of stream; raises ProtocolError for a bad frame."""
+        while True:
+            if self._ended:
+                return None
+            message = self._decoder.next_message()
+            if message is not None:
+                return message
+            data = await self._reader.read(READ_CHUNK_BYTES)
+            if not data:
+                self._ended = True
+                self._decoder.end_of_stream()  # raises TruncatedFrame inside a frame
+                return None
+            self._decoder.feed(data)
+
+
+async def close_writer(writer: asyncio.StreamWriter) -> None:
+    """Close a stream, waiting a bounded time (a peer that never reads cannot hang us)."""
+    writer.close()
+    try:
+        async with asyncio.timeout(CLOSE_TIMEOUT_S):
+            await writer.wait_closed()
+    except (TimeoutError, OSError):
+        writer.transport.abort()
+
+
+def peer_name(writer: asyncio.StreamWriter) -> str:
+    """``host:port`` of a stream's peer, for logs."""
+    peer = writer.get_extra_info("peername")
+    return f"{peer[0]}:{peer[1]}" if isinstance(peer, tuple) else str(peer)
+
+
+async def first_completed(*coroutines: Coroutine[Any, Any, None]) -> None:
+    """Run the coroutines (a connection's reader and writer) until one ends; cancel the rest.
+
+    Re-raises the first exception of a finished one, except connection errors (a peer that
+    goes away is the normal end of a connection).
+    """
+    tasks = [asyncio.ensure_future(coroutine) for coroutine in coroutines]
+    try:
+        done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        for task in tasks:
+            task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+    for task in done:
+        exc = task.exception()
+        if exc is not None and not isinstance(exc, OSError):
+            raise exc

@@ -1,0 +1,372 @@
+"""The README's main job: brain, vision and racbotd as separate processes on loopback.
+
+``racbot-sim demo`` starts, on free loopback ports and a private temporary directory:
+
+1. the fake vision (``racbot-sim vision``), photographing the daemon's ground-truth feed;
+2. ``racbotd`` on the sim backend (the simulated robot lives in its process and publishes
+   its true pose), configured by a generated TOML file;
+3. once the daemon reports itself localised on its control socket, the fake brain
+   (``racbot-sim brain``) with the built-in scenario: streamed setVelocity, setTrajectory,
+   Kick, Halt, StatusRequest, and a final setPoint.
+
+While it runs, this process watches the daemon's Telemetry on the control socket and the
+true pose on the truth feed and prints a line a second. At the end it asks for a Status
+(loop overruns), stops the brain, the daemon and the vision with SIGTERM (each must exit 0),
+reads the brain's JSON summary and reports: commands sent/acked/errors, the true distance to
+the final setPoint, whether the Halt stopped the robot, loop overruns.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import math
+import os
+import shutil
+import signal
+import socket
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import tomli_w
+
+import protocol
+from racbotd.control_client import ControlClient, ControlSocketError
+from sim.scenario import Scenario, demo_scenario_path, load_scenario
+from sim.truth import TruthSubscriber
+
+__all__ = ["LiveDemoError", "LiveDemoSummary", "run_live_demo"]
+
+START_TIMEOUT_S = 20.0
+"""Bound on each start-up wait (a process listening, the daemon localised)."""
+STOP_TIMEOUT_S = 10.0
+"""Bound on a process's exit after SIGTERM; then it is killed and the demo fails."""
+SETTLE_S = 7.0
+"""Run this long after the scenario's last command (the setPoint needs a few seconds)."""
+HALT_STOPPED_MPS = 0.02
+"""True speed below which the robot counts as stopped after the Halt."""
+HALT_STOP_WITHIN_S = 1.5
+"""The robot must be below HALT_STOPPED_MPS this soon after the daemon reports "halted"."""
+
+
+class LiveDemoError(RuntimeError):
+    """A piece of the demo did not start or did not stop cleanly (the message says which)."""
+
+
+@dataclass
+class LiveDemoSummary:
+    """What the demo reports; the JSON output is this object."""
+
+    duration_s: float = 0.0
+    commands_sent: int = 0
+    commands_acked: int = 0
+    errors: int = 0
+    error_codes: dict[str, int] = field(default_factory=dict)
+    unanswered: int = 0
+    final_pose_error_m: float | None = None
+    final_heading_error_rad: float | None = None
+    halt_ok: bool = False
+    halt_stop_s: float | None = None
+    loop_overruns: int | None = None
+    loop_rate_hz: float | None = None
+    loop_jitter_p99_us: float | None = None
+    telemetry_received: int = 0
+    estimate_error_max_m: float = 0.0
+    """Largest |EKF estimate - true position| over the Telemetry snapshots."""
+    faults: list[str] = field(default_factory=list)
+    """Distinct faults the daemon reported in Telemetry (a stall > 20 ms trips the card)."""
+    exit_codes: dict[str, int] = field(default_factory=dict)
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        return int(probe.getsockname()[1])
+
+
+@dataclass
+class _Process:
+    name: str
+    process: asyncio.subprocess.Process
+    stdout_lines: list[str] = field(default_factory=list)
+    reader: asyncio.Task[None] | None = None
+
+
+async def _spawn(name: str, args: list[str], log_path: Path) -> _Process:
+    log_file = open(log_path, "wb")  # noqa: SIM115 (closed with the process)
+    try:
+        process = await asyncio.create_subprocess_exec(
+            sys.executable,
+            *args,
+            stdout=asyncio.subprocess.PIPE,
+            stderr=log_file,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
+    finally:
+        log_file.close()
+    proc = _Process(name, process)
+
+    async def read_stdout() -> None:
+        assert process.stdout is not None
+        while line := await process.stdout.readline():
+            proc.stdout_lines.append(line.decode(errors="replace").rstrip())
+
+    proc.reader = asyncio.create_task(read_stdout())
+    return proc
+
+
+async def _stop(proc: _Process) -> int:
+    """SIGTERM, wait (bounded), SIGKILL if needed; returns the exit code."""
+    process = proc.process
+    if process.returncode is None:
+        with contextlib.suppress(ProcessLookupError):
+            process.send_signal(signal.SIGTERM)
+        try:
+            async with asyncio.timeout(STOP_TIMEOUT_S):
+                await process.wait()
+        except TimeoutError:
+            process.kill()
+            await process.wait()
+    if proc.reader is not None:
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(2.0):
+                await proc.reader
+    assert process.returncode is not None
+    return process.returncode
+
+
+def _last_setpoint(scenario: Scenario) -> protocol.SetPoint | None:
+    points = [c.message for c in scenario.commands if isinstance(c.message, protocol.SetPoint)]
+    return points[-1] if points else None
+
+
+async def _wait_for(predicate: Callable[[], bool], what: str, procs: list[_Process]) -> None:
+    try:
+        async with asyncio.timeout(START_TIMEOUT_S):
+            while not predicate():
+                for proc in procs:
+                    if proc.process.returncode is not None:
+                        raise LiveDemoError(
+                            f"{proc.name} exited with {proc.process.returncode} while waiting "
+                            f"for {what}"
+                        )
+                await asyncio.sleep(0.02)
+    except TimeoutError:
+        raise LiveDemoError(f"timed out after {START_TIMEOUT_S:g} s waiting for {what}") from None
+
+
+async def _run(
+    duration_s: float | None, on_progress: Callable[[str], None], keep_logs: Path | None
+) -> LiveDemoSummary:
+    scenario = load_scenario(demo_scenario_path())
+    goal = _last_setpoint(scenario)
+    run_s = duration_s if duration_s is not None else scenario.duration_s + SETTLE_S
+    tmp = Path(tempfile.mkdtemp(prefix="racbot-demo-"))
+    brain_port, vision_port, truth_port = _free_port(), _free_port(), _free_port()
+    control_path = str(tmp / "control.sock")
+    config: dict[str, Any] = {
+        "links": {
+            "brain_url": f"tcp://127.0.0.1:{brain_port}",
+            "vision_url": f"tcp://127.0.0.1:{vision_port}",
+            "control_socket_path": control_path,
+            "reconnect_max_s": 0.5,
+        },
+        "sim": {"truth_url": f"tcp://127.0.0.1:{truth_port}"},
+    }
+    config_path = tmp / "racbotd.toml"
+    config_path.write_text(tomli_w.dumps(config))
+    summary = LiveDemoSummary()
+    procs: list[_Process] = []
+    truth = TruthSubscriber("127.0.0.1", truth_port, reconnect_s=0.1)
+    control: ControlClient | None = None
+    watcher: asyncio.Task[None] | None = None
+    state: dict[str, Any] = {"mode": None, "localised": False, "halted_at": None}
+    speeds: list[tuple[float, float]] = []  # (time, true speed)
+    try:
+        vision = await _spawn(
+            "vision",
+            [
+                "-m",
+                "sim.cli",
+                "vision",
+                "--tcp-port",
+                str(vision_port),
+                "--no-udp",
+                "--truth",
+                f"tcp://127.0.0.1:{truth_port}",
+            ],
+            tmp / "vision.log",
+        )
+        procs.append(vision)
+        daemon = await _spawn(
+            "racbotd", ["-m", "racbotd.cli", "--config", str(config_path)], tmp / "racbotd.log"
+        )
+        procs.append(daemon)
+        await _wait_for(lambda: os.path.exists(control_path), "racbotd's control socket", procs)
+        await truth.start()
+        for _attempt in range(50):
+            try:
+                control = await ControlClient.connect(control_path)
+                break
+            except ControlSocketError:
+                await asyncio.sleep(0.1)
+        if control is None:
+            raise LiveDemoError(f"cannot connect to racbotd's control socket {control_path}")
+
+        async def watch(client: ControlClient) -> None:
+            while (message := await client.next()) is not None:
+                if isinstance(message, protocol.Telemetry):
+                    summary.telemetry_received += 1
+                    # The truth when the snapshot arrives (both at most a few ms old): the
+                    # estimate's error, not the age difference of two feeds.
+                    poses_now = truth.latest()
+                    if poses_now:
+                        est = message.pose
+                        state["estimate_error_m"] = math.hypot(
+                            est.x_m - poses_now[0].x_m, est.y_m - poses_now[0].y_m
+                        )
+                        summary.estimate_error_max_m = max(
+                            summary.estimate_error_max_m, state["estimate_error_m"]
+                        )
+                    if message.mode == "halted" and state["mode"] != "halted":
+                        state["halted_at"] = time.monotonic()
+                    state["mode"] = message.mode
+                    for fault in message.faults:
+                        if fault not in summary.faults and len(summary.faults) < 16:
+                            summary.faults.append(fault)
+                    state["localised"] = message.localised
+                    state["telemetry"] = message
+                elif isinstance(message, protocol.Status):
+                    state["status"] = message
+
+        watcher = asyncio.create_task(watch(control))
+        await _wait_for(lambda: state["localised"], "racbotd to be localised by vision", procs)
+        on_progress(
+            f"racbotd is up and localised; starting the brain ({len(scenario.commands)} "
+            f"commands over {scenario.duration_s:g} s), running {run_s:g} s"
+        )
+        brain = await _spawn(
+            "brain",
+            ["-m", "sim.cli", "brain", "--port", str(brain_port), "--json"],
+            tmp / "brain.log",
+        )
+        procs.append(brain)
+        t0 = time.monotonic()
+        last_pose: tuple[float, float, float] | None = None
+        next_line = t0 + 1.0
+        while (now := time.monotonic()) - t0 < run_s:
+            await asyncio.sleep(0.05)
+            for proc in procs:
+                if proc.process.returncode is not None:
+                    raise LiveDemoError(f"{proc.name} exited early ({proc.process.returncode})")
+            poses = truth.latest()
+            if poses:
+                pose = (poses[0].x_m, poses[0].y_m, time.monotonic())
+                if last_pose is not None and pose[2] > last_pose[2]:
+                    speed = math.hypot(pose[0] - last_pose[0], pose[1] - last_pose[1]) / (
+                        pose[2] - last_pose[2]
+                    )
+                    speeds.append((pose[2], speed))
+                last_pose = pose
+            if now >= next_line:
+                next_line += 1.0
+                on_progress(_progress_line(now - t0, state, poses))
+        seq = control.send(protocol.StatusRequest(seq=0))
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(5.0):
+                while getattr(state.get("status"), "in_reply_to", None) != seq:
+                    await asyncio.sleep(0.02)
+        summary.duration_s = time.monotonic() - t0
+        poses = truth.latest()
+        if goal is not None and poses:
+            summary.final_pose_error_m = math.hypot(
+                poses[0].x_m - goal.x_m, poses[0].y_m - goal.y_m
+            )
+            if goal.heading_rad is not None:
+                summary.final_heading_error_rad = abs(
+                    math.remainder(poses[0].heading_rad - goal.heading_rad, math.tau)
+                )
+        status = state.get("status")
+        if isinstance(status, protocol.Status) and status.loop is not None:
+            summary.loop_overruns = status.loop.overruns
+            summary.loop_rate_hz = status.loop.rate_hz
+            summary.loop_jitter_p99_us = status.loop.jitter_p99_us
+        halted_at = state["halted_at"]
+        if halted_at is not None:
+            stopped = [t for t, v in speeds if t >= halted_at and v < HALT_STOPPED_MPS]
+            if stopped and stopped[0] - halted_at <= HALT_STOP_WITHIN_S:
+                summary.halt_ok = True
+                summary.halt_stop_s = stopped[0] - halted_at
+    finally:
+        if watcher is not None:
+            watcher.cancel()
+            await asyncio.gather(watcher, return_exceptions=True)
+        if control is not None:
+            await control.close()
+        await truth.stop()
+        for proc in reversed(procs):  # brain, daemon, vision
+            summary.exit_codes[proc.name] = await _stop(proc)
+        if keep_logs is not None:
+            keep_logs.mkdir(parents=True, exist_ok=True)
+            for log in tmp.glob("*.log"):
+                shutil.copy(log, keep_logs / log.name)
+        failed = {name: code for name, code in summary.exit_codes.items() if code != 0}
+        logs = {p.name: (tmp / f"{p.name}.log").read_text(errors="replace")[-2000:] for p in procs}
+        shutil.rmtree(tmp, ignore_errors=True)
+    if failed:
+        details = "\n".join(f"--- {name} log tail ---\n{logs.get(name, '')}" for name in failed)
+        raise LiveDemoError(f"processes did not stop cleanly: {failed}\n{details}")
+    brain_summary = next(
+        (
+            json.loads(line)
+            for line in brain.stdout_lines
+            if line.startswith("{") and '"summary"' in line
+        ),
+        None,
+    )
+    if brain_summary is None:
+        raise LiveDemoError("the brain printed no summary")
+    summary.commands_sent = brain_summary["commands_sent"]
+    summary.commands_acked = brain_summary["acked"]
+    summary.error_codes = dict(brain_summary["errors"])
+    summary.errors = sum(summary.error_codes.values())
+    summary.unanswered = brain_summary["unanswered"]
+    return summary
+
+
+def _progress_line(t_s: float, state: dict[str, Any], poses: Any) -> str:
+    telemetry = state.get("telemetry")
+    true = f"({poses[0].x_m:+.3f}, {poses[0].y_m:+.3f})" if poses else "(no truth)"
+    if not isinstance(telemetry, protocol.Telemetry):
+        return f"t={t_s:5.1f} s  true={true}"
+    error = state.get("estimate_error_m", math.nan) * 1000
+    loop = telemetry.loop
+    timing = f"  loop p99 {loop.jitter_p99_us:.0f} us" if loop is not None else ""
+    return (
+        f"t={t_s:5.1f} s  {telemetry.mode:10s} true={true}  est.err={error:4.1f} mm  "
+        f"v={telemetry.v_mps:.2f} m/s  m_hat={telemetry.mass_kg:.2f} kg{timing}"
+    )
+
+
+def run_live_demo(
+    duration_s: float | None = None,
+    on_progress: Callable[[str], None] | None = None,
+    keep_logs: Path | None = None,
+) -> LiveDemoSummary:
+    """Run the demo (see the module docstring); raises LiveDemoError when a piece fails."""
+    from racbotd.eventloop import loop_factory
+
+    factory, _ = loop_factory()
+    with asyncio.Runner(loop_factory=factory) as runner:
+        return runner.run(_run(duration_s, on_progress or (lambda _line: None), keep_logs))
+
+
+def summary_dict(summary: LiveDemoSummary) -> dict[str, Any]:
+    """The JSON object of ``racbot-sim demo --json``."""
+    return asdict(summary)

@@ -1,0 +1,186 @@
+"""The files in systemd/: the unit verifies, the example config validates, they agree."""
+
+from __future__ import annotations
+
+import shlex
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from racbotd.config_file import load_config
+
+SYSTEMD_DIR = Path(__file__).resolve().parents[2] / "systemd"
+UNIT = SYSTEMD_DIR / "racbotd.service"
+EXAMPLE_CONFIG = SYSTEMD_DIR / "racbotd.toml"
+SYSUSERS = SYSTEMD_DIR / "racbotd.sysusers"
+UDEV_RULE = SYSTEMD_DIR / "99-racbot-fpga.rules"
+
+INSTALLED_BINARY = "/usr/local/bin/racbotd"
+
+
+def parse_unit(text: str) -> dict[str, list[tuple[str, str]]]:
+    """Sections of a unit file as (key, value) lists in file order (keys may repeat)."""
+    sections: dict[str, list[tuple[str, str]]] = {}
+    current: list[tuple[str, str]] | None = None
+    for raw in text.splitlines():
+        line = raw.strip()
+        if not line or line.startswith(("#", ";")):
+            continue
+        if line.startswith("[") and line.endswith("]"):
+            current = sections.setdefault(line[1:-1], [])
+            continue
+        assert current is not None, f"assignment outside a section: {raw!r}"
+        assert "=" in line and not line.endswith("\\"), f"unexpected line: {raw!r}"
+        key, value = line.split("=", 1)
+        current.append((key.strip(), value.strip()))
+    return sections
+
+
+def last(section: list[tuple[str, str]], key: str) -> str | None:
+    """The effective value of a single-valued key (systemd: the last assignment wins)."""
+    values = [value for k, value in section if k == key]
+    return values[-1] if values else None
+
+
+@pytest.fixture(scope="module")
+def unit() -> dict[str, list[tuple[str, str]]]:
+    return parse_unit(UNIT.read_text(encoding="utf-8"))
+
+
+def _real_racbotd() -> list[str]:
+    """The racbotd command of this environment: the console script, else python -m."""
+    script = shutil.which("racbotd")
+    if script:
+        return [str(Path(script).resolve())]
+    return [sys.executable, "-m", "racbotd.cli"]
+
+
+def test_systemd_analyze_verify(tmp_path):
+    """`systemd-analyze verify` accepts the unit without a single warning about it.
+
+    verify exits 0 even for unknown keys or unparsable values (it only warns), so the test
+    fails on any output line naming the unit. It also insists that ExecStart=/ExecStartPre=
+    binaries exist, and /usr/local/bin/racbotd exists only on the robot: the temp copy
+    verified here differs from the shipped file only in that executable, replaced by this
+    environment's real racbotd (the console script, or ``python -m racbotd.cli``). Every
+    other line, including all sandboxing options, is verified as shipped.
+    """
+    analyze = shutil.which("systemd-analyze")
+    if analyze is None:
+        pytest.skip("systemd-analyze not installed (apt-get install systemd to run this check)")
+    text = UNIT.read_text(encoding="utf-8")
+    replacement = shlex.join(_real_racbotd())
+    lines = []
+    replaced = 0
+    for line in text.splitlines(keepends=True):
+        if line.startswith(("ExecStart=", "ExecStartPre=")):
+            assert INSTALLED_BINARY in line
+            line = line.replace(INSTALLED_BINARY, replacement, 1)
+            replaced += 1
+        lines.append(line)
+    assert replaced == 2
+    copy = tmp_path / "racbotd.service"
+    copy.write_text("".join(lines), encoding="utf-8")
+    result = subprocess.run(
+        [analyze, "verify", str(copy)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    output = result.stdout + result.stderr
+    about_unit = [line for line in output.splitlines() if "racbotd.service" in line]
+    assert result.returncode == 0, output
+    assert about_unit == [], output
+
+
+def test_example_config_validates():
+    config = load_config(EXAMPLE_CONFIG)
+    assert config.fpga.backend == "hostmot4"
+    assert config.fpga.device_path.startswith("/sys/bus/pci/devices/")
+    assert config.scheduler.rate_hz == 1000
+    assert config.links.control_socket_mode == 0o660
+    for url in (config.links.brain_url, config.links.vision_url):
+        assert "//127.0.0.1:" in url
+
+
+def test_exec_start_pre_checks_the_config_exec_start_uses(unit):
+    service = unit["Service"]
+    start = shlex.split(last(service, "ExecStart") or "")
+    pre = shlex.split(last(service, "ExecStartPre") or "")
+    assert start[0] == pre[0] == INSTALLED_BINARY
+    assert start[1] == "--config"
+    assert pre[1] == "check-config"
+    assert pre[2] == start[2] == "/etc/racbotd/racbotd.toml"
+
+
+@pytest.mark.parametrize(
+    ("key", "expected"),
+    [
+        ("Type", "notify"),
+        ("NotifyAccess", "main"),
+        ("WatchdogSec", "2s"),
+        ("Restart", "on-failure"),
+        ("RestartSec", "1s"),
+        ("TimeoutStopSec", "5s"),
+        ("KillSignal", "SIGTERM"),
+        ("User", "racbotd"),
+        ("Group", "racbotd"),
+        ("SupplementaryGroups", "racbot-fpga"),
+        ("RuntimeDirectory", "racbotd"),
+        ("RuntimeDirectoryMode", "0750"),
+        ("NoNewPrivileges", "yes"),
+        ("ProtectSystem", "strict"),
+        ("ProtectHome", "yes"),
+        ("PrivateTmp", "yes"),
+        ("PrivateDevices", "no"),
+        ("ProtectKernelTunables", "no"),
+        ("ProtectKernelModules", "yes"),
+        ("ProtectControlGroups", "yes"),
+        ("RestrictAddressFamilies", "AF_UNIX AF_INET AF_INET6"),
+        ("RestrictNamespaces", "yes"),
+        ("LockPersonality", "yes"),
+        ("MemoryDenyWriteExecute", "no"),
+        ("SystemCallArchitectures", "native"),
+        ("CapabilityBoundingSet", ""),
+    ],
+)
+def test_unit_has_required_setting(unit, key, expected):
+    assert last(unit["Service"], key) == expected
+
+
+def test_real_time_options_are_off(unit):
+    for key in ("CPUSchedulingPolicy", "CPUSchedulingPriority", "CPUAffinity", "Nice"):
+        assert last(unit["Service"], key) is None
+    text = UNIT.read_text(encoding="utf-8")
+    assert "#CPUSchedulingPolicy=fifo" in text  # documented, commented out
+
+
+def test_installs_into_multi_user_target(unit):
+    assert last(unit["Install"], "WantedBy") == "multi-user.target"
+
+
+def test_control_socket_lives_in_the_runtime_directory(unit):
+    config = load_config(EXAMPLE_CONFIG)
+    runtime = last(unit["Service"], "RuntimeDirectory")
+    assert config.links.control_socket_path == f"/run/{runtime}/control.sock"
+
+
+def test_sysusers_and_udev_rule_create_what_the_unit_uses(unit):
+    service = unit["Service"]
+    entries = [
+        line.split()[:2]
+        for line in SYSUSERS.read_text(encoding="utf-8").splitlines()
+        if line.strip() and not line.startswith("#")
+    ]
+    assert ["u", last(service, "User")] in entries  # `u` also creates the same-named group
+    assert last(service, "Group") == last(service, "User")
+    assert ["g", last(service, "SupplementaryGroups")] in entries
+    rule = UDEV_RULE.read_text(encoding="utf-8")
+    assert f"chgrp {last(service, 'SupplementaryGroups')} /sys%p/resource5" in rule
+    assert 'ATTR{vendor}=="0x10b5"' in rule and 'ATTR{device}=="0x9030"' in rule
+    config = load_config(EXAMPLE_CONFIG)
+    assert config.fpga.device_path.endswith("/resource5")
