@@ -44,6 +44,7 @@ from racbotd.motion import Accepted, Kicker, KickPulse, MotionPlanner, Refused
 
 __all__ = [
     "DAEMON_REFUSAL_CODES",
+    "FAULT_ACTIVE",
     "NOT_LOCALISED",
     "OPERATOR_HALT",
     "UNEXPECTED_MESSAGE",
@@ -58,11 +59,15 @@ CommandSource = Literal["brain", "control"]
 NOT_LOCALISED = "not_localised"
 OPERATOR_HALT = "operator_halt"
 UNEXPECTED_MESSAGE = "unexpected_message"
+FAULT_ACTIVE = "fault_active"
 DAEMON_REFUSAL_CODES: dict[str, str] = {
     NOT_LOCALISED: "a motion command (setVelocity, setTrajectory, setPoint) arrived while the "
     "estimator has no pose (no vision yet, or lost); reason gives the estimator's state.",
     OPERATOR_HALT: "a motion command from the brain while an operator Halt (from the control "
     "socket) is latched; a command from the control socket releases it.",
+    FAULT_ACTIVE: "a Kick while a fault holds the outputs off, or a motion command whose "
+    "clearing of the fault failed (the card could not be reconfigured); reason names the "
+    "fault.",
     UNEXPECTED_MESSAGE: "a well-formed message the link does not take (e.g. a VisionFrame or "
     "a Telemetry sent to the daemon on the brain link); nothing happens.",
 }
@@ -257,28 +262,47 @@ class RobotCore:
         if isinstance(message, protocol.Halt):
             return self.halt(source, now_s)
         if isinstance(message, protocol.Kick):
-            result = self.kicker.request(message.power, now_s)
-            if isinstance(result, KickPulse):
-                self.counters.kicks += 1
-            return result
+            return self._kick(message, source, now_s)
         if source == "control" and self.operator_halt:
             self.operator_halt = False
             self.events.append("operator halt released by a command from the control socket")
         elif self.operator_halt:
-            return Refused(
-                OPERATOR_HALT,
-                "an operator Halt from the control socket is in force; a command from the "
-                "control socket releases it",
-            )
+            return self._operator_halt_refusal()
         if self._require_localised and not self.estimator.localised:
             return Refused(NOT_LOCALISED, self.estimator.status().reason)
         pose, velocity = self._pose_and_twist()
         result = self.planner.command(message, pose, now_s, velocity)
         if isinstance(result, Accepted):
             self._last_command_s = now_s
-            if self.fault_reason is not None:
-                self._clear_fault(now_s)
+            if self.fault_reason is not None and not self._clear_fault(now_s):
+                self.planner.halt(now_s)  # nothing may resume once the card is back
+                return Refused(FAULT_ACTIVE, f"the fault could not be cleared: {self.fault_reason}")
         return result
+
+    def _kick(
+        self, message: protocol.Kick, source: CommandSource, now_s: float
+    ) -> KickPulse | Refused:
+        """A kick pulse, unless an operator halt or a fault holds the outputs off."""
+        if self.operator_halt and source == "brain":
+            return self._operator_halt_refusal()
+        if self.fault_reason is not None:
+            return Refused(
+                FAULT_ACTIVE,
+                f"outputs are held off by a fault ({self.fault_reason}); a motion command "
+                "clears it",
+            )
+        result = self.kicker.request(message.power, now_s)
+        if isinstance(result, KickPulse):
+            self.counters.kicks += 1
+        return result
+
+    @staticmethod
+    def _operator_halt_refusal() -> Refused:
+        return Refused(
+            OPERATOR_HALT,
+            "an operator Halt from the control socket is in force; a command from the "
+            "control socket releases it",
+        )
 
     def _outputs_off(self) -> None:
         """PWM cleared on the card, kick pulse dropped and the kicker bit low (may raise)."""
@@ -308,12 +332,12 @@ class RobotCore:
             return pose, (0.0, 0.0)
         return pose, (out.v_mps, out.w_radps)
 
-    def _clear_fault(self, now_s: float) -> None:
+    def _clear_fault(self, now_s: float) -> bool:
         """Leave the fault state: the card is configured again and the control step restarts
-        from the estimator's pose (adaptive estimates kept)."""
+        from the estimator's pose (adaptive estimates kept). False: the fault stays."""
         reason = self.fault_reason
         if self.card_dead:
-            return  # no more card access: the fault stays, the watchdog holds the bridges cut
+            return False  # no more card access: the watchdog holds the bridges cut
         try:
             self.driver.configure()
             c_l, c_r = self.driver.latch_and_read_counts()
@@ -322,11 +346,12 @@ class RobotCore:
                 f"reconfiguring the card to clear the fault failed: {type(exc).__name__}: {exc}",
                 now_s,
             )
-            return
+            return False
         pose = self.estimator.pose if self.estimator.localised else None
         self.step.reset(c_l, c_r, now_s, pose=pose, reset_adaptation=False)
         self.fault_reason = None
         self.events.append(f"fault cleared by a new command (was: {reason})")
+        return True
 
     # --- reports -------------------------------------------------------------------------------
     def telemetry(
