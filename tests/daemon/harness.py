@@ -148,14 +148,15 @@ async def running_stack(
     scripted_brain: bool = False,
     vision_settings: VisionSettings | None = None,
     notifier: Notifier | None = None,
+    vision_transport: str = "tcp",
 ) -> AsyncIterator[Stack]:
     """Vision + brain + daemon (sim backend) on free loopback ports, all stopped at the end."""
     truth = PlantTruth()
     vision = VisionService(
         truth,
         vision_settings or VisionSettings(latency_s=0.03, position_std_m=0.002),
-        tcp_port=0,
-        udp_port=None,
+        tcp_port=0 if vision_transport == "tcp" else None,
+        udp_port=0 if vision_transport == "udp" else None,
     )
     brain = None if scripted_brain else BrainService(Scenario("test", ()), port=0)
     scripted = ScriptedBrain() if scripted_brain else None
@@ -164,7 +165,8 @@ async def running_stack(
     task: asyncio.Task[int] | None = None
     try:
         await vision.start()
-        assert vision.tcp_address is not None
+        vision_address = vision.tcp_address if vision_transport == "tcp" else vision.udp_address
+        assert vision_address is not None
         if brain is not None:
             _, brain_port = await brain.start()
         else:
@@ -173,7 +175,7 @@ async def running_stack(
         data: dict[str, Any] = {
             "links": {
                 "brain_url": f"tcp://127.0.0.1:{brain_port}",
-                "vision_url": f"tcp://127.0.0.1:{vision.tcp_address[1]}",
+                "vision_url": f"{vision_transport}://127.0.0.1:{vision_address[1]}",
                 "control_socket_path": f"{tmp}/ctl.sock",
                 "reconnect_initial_s": 0.05,
                 "reconnect_max_s": 0.2,

@@ -187,3 +187,16 @@ async def test_motion_commands_are_refused_until_localised() -> None:
         brain.send(protocol.Kick(seq=kick, stamp_s=0.0, power=0.5))
         await wait_until(lambda: bool(brain.replies_to(kick)))
         assert isinstance(brain.replies_to(kick)[0], protocol.Ack)  # Kick is always taken
+
+
+async def test_vision_over_udp_localises_and_drives() -> None:
+    async with running_stack(vision_transport="udp") as stack:
+        await wait_until(lambda: stack.core.estimator.status().mode == "fused")
+        assert stack.daemon.vision.state == "up" and stack.daemon.vision.url.scheme == "udp"
+        stack.command(velocity(0.0, 0.3))
+        await asyncio.sleep(1.5)
+        vx, _ = await _true_speed(stack.plant, 0.5)
+        assert vx == pytest.approx(0.3, abs=0.05)
+        x, y, _ = stack.plant.pose()
+        est = stack.core.estimator.pose
+        assert math.hypot(est.x_m - x, est.y_m - y) < 0.03
