@@ -191,21 +191,18 @@ class RobotCore:
                 f"control (safety.command_timeout_s = {self._timeout_s:g} s): stopping"
             )
         c_l, c_r = driver.latch_and_read_counts()
-        vision, self._pending_vision = self._pending_vision, None
-        out = self.step.step(c_l, c_r, now_s, planner.sample(now_s), vision=vision)
+        out = self.step.step(c_l, c_r, now_s, planner.sample(now_s))
         self.last_output = out
         if out.fault:
             self.counters.step_faults += 1
         self.counters.saturated_ticks += out.saturated
+        if self.fault_reason is None and driver.watchdog_tripped():
+            self.enter_fault(
+                "the card's watchdog tripped (no reload within fpga.watchdog_timeout_us): "
+                "PWM was cut",
+                now_s,
+            )
         if self.fault_reason is None:
-            if driver.watchdog_tripped():
-                self.enter_fault(
-                    "the card's watchdog tripped (no reload within fpga.watchdog_timeout_us): "
-                    "PWM was cut",
-                    now_s,
-                )
-                driver.reload_watchdog()
-                return out
             driver.write_pwm(out.pwm_word_left, out.pwm_word_right)
             kick = self.kicker.output(now_s)
             if kick != self._kicker_on:
@@ -214,7 +211,20 @@ class RobotCore:
         else:
             driver.write_pwm(0, 0)
         driver.reload_watchdog()
+        self._fuse_pending_vision()
         return out
+
+    def _fuse_pending_vision(self) -> None:
+        """Fuse the newest camera frame *after* the tick's PWM write and watchdog reload.
+
+        A frame arrives 40-100 ms late, so fusing it means a replay of the odometry since its
+        capture (ESTIMATION.md): tens to hundreds of microseconds, rarely a millisecond. Done
+        after the actuation, that cost never delays a PWM write; the corrected pose steers
+        from the next tick on (1 ms later, against a frame 80 ms old).
+        """
+        vision, self._pending_vision = self._pending_vision, None
+        if vision is not None:
+            self.estimator.correct(vision)
 
     def enter_fault(self, reason: str, now_s: float) -> None:
         """PWM cleared first, then the fault state (held until a motion command clears it)."""

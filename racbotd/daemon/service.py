@@ -17,7 +17,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
+import math
 import os
 import random
 import socket
@@ -170,6 +172,11 @@ class Daemon:
         for link in (self.brain, self.vision):
             self._tasks.append(asyncio.create_task(link.run(), name=f"link-{link.name}"))
         await backend.start_truth()
+        # Everything built so far (modules, models, configuration: ~90 000 objects) lives as
+        # long as the process: a full collection scanning them takes 60-75 ms here, three
+        # times the card's watchdog. Freezing moves them out of the collector's sight.
+        gc.collect()
+        gc.freeze()
         # The card is configured (watchdog armed) immediately before the first period starts.
         now = self.clock()
         backend.sync(now)
@@ -380,6 +387,11 @@ class Daemon:
         counters = {k: v for k, v in vars(core.counters).items() if isinstance(v, int)}
         if self.timer is not None:
             counters["loop_overruns"] = self.timer.stats.overruns
+            snap = self.timer.stats.snapshot()
+            for name in ("tick_p50_us", "tick_p99_us", "tick_max_us"):
+                value = getattr(snap, name)
+                if math.isfinite(value):
+                    counters[name] = round(value)
         est = core.estimator.status()
         if est.last_vision_age_s < 1e9:
             counters["vision_age_ms"] = round(est.last_vision_age_s * 1000.0)
