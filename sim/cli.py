@@ -7,7 +7,6 @@ import asyncio
 import json
 import logging
 import math
-import platform
 import signal
 import sys
 from collections.abc import Awaitable, Callable
@@ -17,62 +16,21 @@ from racbotd._cli_common import dispatch, make_parser
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from racbotd.control._timing import measure_step_us
-    from racbotd.daemon.timer import measure_timer_jitter
-    from racbotd.estimation._timing import measure_estimator_us
-    from sim import bench
-    from sim.lockstep import measure_sim_speed_x
+    from pathlib import Path
 
-    frames, batches = (5_000, 5) if args.quick else (20_000, 9)
-    step = measure_step_us(20_000 if args.quick else 100_000)
-    ekf = measure_estimator_us(1_000 if args.quick else 5_000)
+    from sim.bench import format_bench, format_markdown, run_bench
 
-    def percentiles(figures: dict[str, float]) -> dict[str, float]:
-        return {"p50": figures["median_us"], "p99": figures["p99_us"]}
-
-    results: dict[str, object] = {
-        "machine": {"python": platform.python_version(), "cpu": platform.machine()},
-        **bench.decode_rate(frames_per_batch=frames, batches=batches),
-        "step_no_ekf_us": percentiles(step),
-        "ekf_predict_us": percentiles(ekf["predict"]),
-        "ekf_update_us": percentiles(ekf["update"]),
-        "ekf_floor_us": percentiles(ekf["filterpy_floor"]),
-        "ekf_late_frame_us": percentiles(ekf["frame_latent"]),
-        "sim_speed_x": measure_sim_speed_x(3.0 if args.quick else 10.0),
-        **_timer_figures(measure_timer_jitter(1000.0, 1.0 if args.quick else 3.0)),
-    }
-    if args.json:
-        print(json.dumps(results))
-    else:
-        for key, value in results.items():
-            if isinstance(value, dict) and "p50" in value:
-                shown = f"p50 {value['p50']:.1f}  p99 {value['p99']:.1f}"
-            else:
-                big = isinstance(value, float) and abs(value) >= 100.0
-                shown = (
-                    f"{value:,.0f}"
-                    if big
-                    else (f"{value:.2f}" if isinstance(value, float) else value)
-                )
-            print(f"{key:28s} {shown}")
+    results = run_bench(quick=args.quick, progress=None if args.json else _stderr_line)
+    print(json.dumps(results) if args.json else format_bench(results))
+    if args.markdown:
+        command = "racbot-sim bench" + (" --quick" if args.quick else "")
+        command += f" --markdown {args.markdown}"
+        Path(args.markdown).write_text(format_markdown(results, command))
     return 0
 
 
-def _timer_figures(jitter: dict[str, float]) -> dict[str, object]:
-    """The 1 kHz start-jitter figures: the daemon's timer next to a bare timerfd floor."""
-
-    def pair(prefix: str) -> dict[str, float]:
-        return {"p50": jitter[f"{prefix}_p50_us"], "p99": jitter[f"{prefix}_p99_us"]}
-
-    return {
-        "timer_floor_jitter_us": pair("floor"),
-        "timer_jitter_us": pair("scheduler"),
-        "timer_sleep_jitter_us": pair("sleep"),
-        "timer_p99_vs_floor": jitter["ratio_p99"],
-        "timer_overruns_per_1000": 1000.0
-        * jitter["scheduler_overruns"]
-        / max(jitter["scheduler_ticks"] + jitter["scheduler_overruns"], 1.0),
-    }
+def _stderr_line(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -746,6 +704,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench = commands.add_parser("bench", help="measure speed figures next to their floors")
     bench.add_argument("--quick", action="store_true", help="fewer repetitions")
     bench.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    bench.add_argument(
+        "--markdown", metavar="FILE", help="also write the figures as Markdown (BENCHMARKS.md)"
+    )
     bench.set_defaults(handler=_bench)
     _add_service_parsers(commands)
     _add_scenario_parsers(commands)

@@ -189,6 +189,9 @@ class TruthPublisher:
         max_subscribers: connections served at once.
         send_buffer_bytes, write_buffer_bytes: SO_SNDBUF and transport high-water mark per
             subscriber (small: a backlog of old truth is worthless).
+        self_clocked: publish from an own task at ``rate_hz``; False: the owner calls
+            :meth:`publish` (the daemon does it right after a control tick, in the slack
+            before the next deadline, so the feed never delays a tick).
     """
 
     def __init__(
@@ -203,6 +206,7 @@ class TruthPublisher:
         max_subscribers: int = 8,
         send_buffer_bytes: int | None = 32 * 1024,
         write_buffer_bytes: int = 16 * 1024,
+        self_clocked: bool = True,
     ) -> None:
         if not 1.0 <= rate_hz <= 2000.0:
             raise ValueError(f"rate_hz must be in [1, 2000], got {rate_hz}")
@@ -221,6 +225,7 @@ class TruthPublisher:
         )
         self._subscribers: set[_Subscriber] = set()
         self._task: asyncio.Task[None] | None = None
+        self.self_clocked = self_clocked
         self.frames_published = 0
         self.poses_errors = 0
 
@@ -237,7 +242,8 @@ class TruthPublisher:
     async def start(self) -> tuple[str, int]:
         """Listen and start publishing; returns the bound (host, port)."""
         address = await self._server.start()
-        self._task = asyncio.create_task(self._publish_loop(), name="truth-publisher")
+        if self.self_clocked:
+            self._task = asyncio.create_task(self._publish_loop(), name="truth-publisher")
         return address
 
     async def stop(self) -> None:
@@ -255,23 +261,28 @@ class TruthPublisher:
     async def __aexit__(self, *_exc: object) -> None:
         await self.stop()
 
+    def publish(self) -> None:
+        """Sample the poses now and offer the frame to every subscriber (never blocks)."""
+        if not self._subscribers:
+            return
+        now = self._clock()
+        try:
+            poses = tuple(self._poses_at(now))
+        except Exception:
+            self.poses_errors += 1
+            if self.poses_errors == 1:  # once with the traceback, then only counted
+                log.exception("poses_at(%.3f) failed; such frames are skipped", now)
+            return
+        frame = (self.frames_published, now, poses)
+        self.frames_published += 1
+        for subscriber in self._subscribers:
+            subscriber.queue.put(frame)
+
     async def _publish_loop(self) -> None:
         period = 1.0 / self.rate_hz
         deadline = time.monotonic()
         while True:
-            if self._subscribers:
-                now = self._clock()
-                try:
-                    poses = tuple(self._poses_at(now))
-                except Exception:
-                    self.poses_errors += 1
-                    if self.poses_errors == 1:  # once with the traceback, then only counted
-                        log.exception("poses_at(%.3f) failed; such frames are skipped", now)
-                else:
-                    frame = (self.frames_published, now, poses)
-                    self.frames_published += 1
-                    for subscriber in self._subscribers:
-                        subscriber.queue.put(frame)
+            self.publish()
             deadline += period
             delay = deadline - time.monotonic()
             if delay < -period:  # fell behind (a stalled loop): do not burst to catch up

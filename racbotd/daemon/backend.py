@@ -65,6 +65,8 @@ class Backend:
         self._robot_id = robot_id
         self._origin_s: float | None = None
         self.truth: TruthPublisher | None = None
+        self._truth_period_s = 0.0
+        self._truth_due_s = 0.0
 
     def sync(self, now_s: float) -> None:
         """Let simulated time reach ``now_s`` (daemon clock); a no-op on the real card."""
@@ -107,8 +109,20 @@ class Backend:
             port=url.port,
             rate_hz=self._truth_rate_hz,
             clock=time.monotonic,
+            self_clocked=False,  # published from the control tick's slack: publish_truth()
         )
         await self.truth.start()
+        self._truth_period_s = 1.0 / self._truth_rate_hz
+
+    def truth_due(self, now_s: float) -> bool:
+        """A ground-truth frame is due (``sim`` with a truth feed only)."""
+        return self.truth is not None and now_s >= self._truth_due_s
+
+    def publish_truth(self, now_s: float) -> None:
+        """Publish one ground-truth frame now; the next is due one period later."""
+        assert self.truth is not None
+        self._truth_due_s = max(self._truth_due_s + self._truth_period_s, now_s)
+        self.truth.publish()
 
     async def close(self) -> None:
         """Stop the truth feed and close the window (after the driver's shutdown)."""

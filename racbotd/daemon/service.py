@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import ctypes
 import gc
 import logging
 import math
@@ -47,6 +48,8 @@ log = logging.getLogger("racbotd")
 CONTROL_QUEUE_FRAMES = 64
 """Frames queued towards one racbotctl client (newest wins beyond it)."""
 STATUS_PERIOD_S = 1.0
+LOOP_STATS_MAX_AGE_S = 0.5
+"""Loop statistics are recomputed at most this often [s] (a snapshot sorts the window)."""
 """How often the systemd STATUS= line is refreshed [s]."""
 HEALTHY_TICK_AGE_S = 0.1
 """A control loop whose last tick is older than this is not healthy (no WATCHDOG=1) [s]."""
@@ -109,7 +112,13 @@ class Daemon:
         self._watchdog_due_s = 0.0
         self._exceptions_at_watchdog = 0
         self._status_due_s = 0.0
+        rate = config.telemetry.rate_hz
+        self._telemetry_period_s = 1.0 / rate if rate > 0.0 else math.inf
+        self._telemetry_due_s = math.inf if rate <= 0.0 else 0.0
+        self._loop_stats_cache: tuple[float, protocol.LoopStats] | None = None
         self._brain_scratch = Session("robot", config.robot.id, accept_roles=())
+        self.halt_latency_us: int | None = None
+        """Last Halt's stamp_s -> PWM cleared [us], when the stamp is on this host's clock."""
 
     # --- lifecycle ---------------------------------------------------------------------------
     def request_stop(self) -> None:
@@ -177,6 +186,7 @@ class Daemon:
         # times the card's watchdog. Freezing moves them out of the collector's sight.
         gc.collect()
         gc.freeze()
+        _release_free_heap()
         # The card is configured (watchdog armed) immediately before the first period starts.
         now = self.clock()
         backend.sync(now)
@@ -198,8 +208,6 @@ class Daemon:
             links.vision_url,
             self.control_path,
         )
-        if config.telemetry.rate_hz > 0.0:
-            self._tasks.append(asyncio.create_task(self._telemetry_loop(), name="telemetry"))
         async with asyncio.timeout(5.0):
             await self.ready.wait()
         log.info("ready")
@@ -249,8 +257,17 @@ class Daemon:
             self.ready.set()
             self.notifier.ready(self._status_line())
             self._status_due_s = now + STATUS_PERIOD_S
-        elif now >= self._watchdog_due_s:
+            return
+        # After the actuation, at most one piece of periodic background work per tick: it
+        # runs in the slack before the next deadline instead of at a random moment that
+        # may collide with one (each costs tens to hundreds of microseconds).
+        if now >= self._watchdog_due_s:
             self._watchdog(now)
+        elif now >= self._telemetry_due_s:
+            self._telemetry_due_s = max(self._telemetry_due_s + self._telemetry_period_s, now)
+            self._send_telemetry(now)
+        elif backend.truth_due(now):
+            backend.publish_truth(now)
 
     def _watchdog(self, now: float) -> None:
         """WATCHDOG=1 only from a healthy loop: ticking, and no tick raised since the last."""
@@ -335,6 +352,11 @@ class Daemon:
                 send(session.error(result.code, result.reason, in_reply_to=message.seq))
             else:
                 if isinstance(message, protocol.Halt):
+                    # Sender's stamp to PWM cleared: meaningful when the sender shares this
+                    # host's CLOCK_MONOTONIC (a bench, a local brain); kept when plausible.
+                    latency_s = self.clock() - message.stamp_s
+                    if 0.0 <= latency_s < 1.0:
+                        self.halt_latency_us = round(latency_s * 1e6)
                     log.info("%s Halt seq %d: PWM cleared", source, message.seq)
                 send(protocol.Ack(seq=session.next_seq(), in_reply_to=message.seq))
         elif isinstance(message, protocol.StatusRequest):
@@ -353,16 +375,21 @@ class Daemon:
             )
 
     # --- reports -------------------------------------------------------------------------------
-    def loop_stats(self) -> protocol.LoopStats | None:
-        """The control loop's statistics as the wire's LoopStats (None before the timer)."""
+    def loop_stats(self, fresh: bool = False) -> protocol.LoopStats | None:
+        """The control loop's statistics as the wire's LoopStats (None before the timer);
+        at most LOOP_STATS_MAX_AGE_S old unless ``fresh`` (a Status always is)."""
         if self.timer is None:
             return None
-        snap = self.timer.stats.snapshot()
+        now = self.clock()
+        cached = self._loop_stats_cache
+        if not fresh and cached is not None and now - cached[0] < LOOP_STATS_MAX_AGE_S:
+            return cached[1]
+        snap = self.timer.stats.snapshot()  # percentiles over the window: ~0.6 ms
 
         def f(value: float) -> float:
             return value if value == value and value >= 0.0 else 0.0
 
-        return protocol.LoopStats(
+        stats = protocol.LoopStats(
             rate_hz=f(snap.rate_hz),
             ticks=snap.ticks,
             overruns=snap.overruns,
@@ -370,6 +397,8 @@ class Daemon:
             jitter_p99_us=f(snap.jitter_p99_us),
             jitter_max_us=f(snap.jitter_max_us),
         )
+        self._loop_stats_cache = (now, stats)
+        return stats
 
     def link_states(self) -> dict[str, protocol.LinkState]:
         """State of every link, the control socket's as "up" while a client is connected."""
@@ -395,6 +424,8 @@ class Daemon:
         est = core.estimator.status()
         if est.last_vision_age_s < 1e9:
             counters["vision_age_ms"] = round(est.last_vision_age_s * 1000.0)
+        if self.halt_latency_us is not None:
+            counters["halt_latency_us_last"] = self.halt_latency_us
         counters["vision_frames_accepted"] = est.frames_accepted
         counters["vision_frames_rejected"] = est.frames_rejected_outlier
         for link in (self.brain, self.vision):
@@ -409,7 +440,7 @@ class Daemon:
             localised=est.localised,
             pose=core.pose_message(),
             links=self.link_states(),
-            loop=self.loop_stats(),
+            loop=self.loop_stats(fresh=True),
             faults=core.faults + ([] if est.localised else [est.reason]),
             counters=counters,
         )
@@ -428,25 +459,19 @@ class Daemon:
         est = core.estimator.status().mode
         return f"{core.mode}; {timing}; {links}; estimator {est}"
 
-    async def _telemetry_loop(self) -> None:
-        """Telemetry to the brain (if enabled) and every control client at its rate."""
-        period = 1.0 / self.config.telemetry.rate_hz
-        to_brain = self.config.telemetry.to_brain
-        next_s = self.clock()
-        while True:
-            next_s += period
-            await asyncio.sleep(max(next_s - self.clock(), 0.0))
-            core = self.core
-            assert core is not None
-            telemetry = core.telemetry(0, self.clock(), self.loop_stats(), self.link_states())
-            if telemetry is None:
-                continue
-            brain = self.brain
-            if to_brain and brain is not None and brain.state == "up":
-                brain.send(telemetry)
-            for client in self._control_clients:
-                message = telemetry.model_copy(update={"seq": client.session.next_seq()})
-                client.queue.put(protocol.encode_frame(message))
+    def _send_telemetry(self, now: float) -> None:
+        """One Telemetry to the brain (if enabled) and to every control client."""
+        core = self.core
+        assert core is not None
+        telemetry = core.telemetry(0, now, self.loop_stats(), self.link_states())
+        if telemetry is None:
+            return
+        brain = self.brain
+        if self.config.telemetry.to_brain and brain is not None and brain.state == "up":
+            brain.send(telemetry)
+        for client in self._control_clients:
+            message = telemetry.model_copy(update={"seq": client.session.next_seq()})
+            client.queue.put(protocol.encode_frame(message))
 
     def _on_link_state(self, name: str, state: protocol.LinkState) -> None:
         log.info("link %s %s", name, state)
@@ -569,6 +594,13 @@ async def _flush_then_cancel(task: asyncio.Task[None], client: _ControlClient) -
                 await asyncio.sleep(0.005)
     task.cancel()
     await asyncio.gather(task, return_exceptions=True)
+
+
+def _release_free_heap() -> None:
+    """Give the heap pages freed by start-up (import-time garbage) back to the OS (glibc's
+    malloc_trim; about 1 MiB of RSS here). A no-op where there is no glibc."""
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None).malloc_trim(0)  # the process's own symbols: libc's on Linux
 
 
 def _socket_in_use(path: str) -> bool:

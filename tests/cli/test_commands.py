@@ -20,13 +20,15 @@ ENTRY_POINTS = {
 }
 
 
-def run(command: str, *args: str) -> subprocess.CompletedProcess[str]:
+def run(
+    command: str, *args: str, timeout_s: float = COMMAND_TIMEOUT_S
+) -> subprocess.CompletedProcess[str]:
     """Run an installed command through its module (same code, no PATH dependence)."""
     return subprocess.run(
         [sys.executable, "-m", ENTRY_POINTS[command], *args],
         capture_output=True,
         text=True,
-        timeout=COMMAND_TIMEOUT_S,
+        timeout=timeout_s,
         check=False,
     )
 
@@ -91,20 +93,40 @@ def test_lockstep_demo_drives_the_robot_to_its_setpoint_and_answers_every_comman
     assert summary["max_abs_duty"] <= 1.0
 
 
-def test_bench_quick_json_emits_its_figures():
-    result = run("racbot-sim", "bench", "--quick", "--json")
+def test_bench_quick_json_emits_every_figure_of_issue_9():
+    result = run("racbot-sim", "bench", "--quick", "--json", timeout_s=300.0)
     assert result.returncode == 0, result.stderr
     figures = json.loads(result.stdout)
-    for key in ("decode_msgs_per_s", "unpack_floor_msgs_per_s", "sim_speed_x"):
-        assert figures[key] > 0
     for key in (
-        "step_no_ekf_us",
-        "ekf_predict_us",
-        "ekf_update_us",
-        "ekf_floor_us",
-        "ekf_late_frame_us",
-        "timer_floor_jitter_us",
-        "timer_jitter_us",
+        "decode_msgs_per_s",
+        "ingest_msgs_per_s",
+        "sim_speed_x",
+        "rss_mb",
+        "startup_s",
     ):
-        assert 0 < figures[key]["p50"] <= figures[key]["p99"], key
-    assert figures["timer_p99_vs_floor"] > 0 and figures["timer_overruns_per_1000"] >= 0
+        assert figures[key] >= 0, key
+    for key in (
+        "step_us",
+        "step_vision_us",
+        "ekf_floor_us",
+        "jitter_us",
+        "jitter_500_us",
+        "timer_floor_us",
+        "halt_ms",
+        "loopback_ms",
+    ):
+        assert 0 <= figures[key]["p50"] <= figures[key]["p99"], key
+    for key in ("jitter_us", "jitter_500_us", "timer_floor_us", "step_us"):
+        assert figures[key]["p99"] <= figures[key]["max"], key
+    assert figures["overruns"] >= 0 and figures["overruns_500"] >= 0
+    assert all(step["rate"] > 0 for step in figures["ingest_steps"])
+    assert set(figures["targets"]) == {
+        "step_p99",
+        "jitter_p99",
+        "overruns_500",
+        "halt_p99",
+        "sim_speed_x",
+        "rss_mb",
+        "startup_s",
+    }
+    assert all(isinstance(t["met"], bool) for t in figures["targets"].values())
