@@ -627,12 +627,13 @@ class EstimatorConfig(_Frozen):
     """EKF fusing odometry and vision (ESTIMATION.md): noise, latency history, gating."""
 
     prediction_interval_s: float = Field(
-        0.01,
+        0.02,
         gt=0.0,
         le=0.1,
         description="Odometry ticks are composed (exact SE(2) midpoint composition) into one "
         "EKF predict per interval [s]; the pose given to the controller adds the open "
-        "interval exactly. Source: assumption: bounds the replay of a late frame.",
+        "interval exactly. Source: `racbot-sim bench`: 20 ms halves the replay of an 80 ms "
+        "late frame against 10 ms (ESTIMATION.md), the tick's largest cost.",
     )
     history_s: float = Field(
         0.5,

@@ -330,14 +330,18 @@ the same machine.
   0.3 % to 6 % of its 1 kHz ticks depending on the minute (noisy neighbours on a shared
   2-vCPU VM: compare `timer_floor_overruns` between runs), so zero overruns at 500 Hz is out
   of reach here whatever the daemon does: the floor itself misses ticks at 500 Hz.
-- **The daemon's tick costs 3-4x more live than hot.** `step_us` (the same work in a tight
-  loop) is ~30 us p50; live, between sleeps, with vision, brain and bench processes sharing
-  the two cores, the tick callback takes ~120-170 us p50 (`tick_us`; caches and branch
-  predictors are cold after each sleep) and its p99 exceeds 1 ms, so a late tick makes the
-  next one late. The largest single cost is the fusion of a camera frame (60 per second,
-  `step_vision_us`, the EKF's replay of the odometry since the capture, mostly filterpy and
-  scipy call overhead on 3x3 matrices); the simulated plant adds ~25 us per tick (the real
-  card does not).
+- **The daemon's tick costs 3-5x more live than hot.** `step_us` (the same work in a tight
+  loop) is ~25-30 us p50; live, between sleeps, with vision, brain and bench processes sharing
+  the two cores, the tick callback takes ~110-170 us p50 (`tick_us`: caches and branch
+  predictors are cold after each sleep) and its p99 exceeds 1 ms, so a long tick makes the
+  next one late. Timed by kind in a live daemon (1 kHz, 50 Hz telemetry, 250 Hz truth feed):
+  a plain tick ~110-130 us p50 (0.4 ms p99); a tick that fuses a camera frame ~0.6-0.7 ms p50
+  (1.2-1.5 ms p99: the EKF's replay of the odometry since the capture, filterpy and scipy
+  call overhead on 3x3 matrices, 5x its hot cost); one that sends telemetry ~0.4-0.5 ms p50
+  (pydantic model, encoding, one write per client). Fusion runs 60 times and telemetry 50
+  times a second, so about 10 % of the ticks cost more than half a period. Deferring them to
+  ticks with enough slack was tried and measured no better (their own cost exceeds the
+  slack), so it was not kept.
 - **Fixed along the way:** a full garbage collection over the start-up objects took
   60-75 ms (3x the card's watchdog: the soak saw watchdog trips) and is now avoided with
   `gc.freeze()`; the frame fusion runs after the PWM write; telemetry, the ground-truth feed
@@ -350,8 +354,11 @@ the same machine.
 - **RSS** sits at the 120 MiB line: ~45 MiB of it is scipy.stats, imported by filterpy's EKF
   module (`from filterpy.stats import logpdf`), 42 MiB shared libraries; the `hostmot4`
   backend (no simulated plant, no truth feed) measured 118 MiB.
+- **Done for the replay:** the EKF's prediction interval went from 10 to 20 ms
+  (ESTIMATION.md): half the predicts per late frame, `step_vision_us` p99 from ~600 to ~400 us.
 - **Next levers** (not done): SCHED_FIFO and a CPU of its own for the daemon on the robot
-  (`systemd/racbotd.service`, commented); a cheaper late-frame replay (fewer, longer
-  prediction intervals, or the replay's covariance algebra without filterpy's per-call
-  overhead); a reader thread that clears the PWM on Halt without waiting for the loop.
+  (`systemd/racbotd.service`, commented); the replay's covariance algebra without filterpy's
+  per-call overhead; telemetry encoded without building a validated model per message (the
+  values are the daemon's own); a reader thread that clears the PWM on Halt without waiting
+  for the loop.
 """

@@ -35,7 +35,7 @@ def _stats(samples: list[int]) -> dict[str, float]:
 def measure_estimator_us(n: int = 2000, latency_s: float = 0.08) -> dict[str, dict[str, float]]:
     """Median/p99/max wall time [us] of the estimator's operations, ``n`` samples each.
 
-    - ``tick``: :meth:`OdometryVisionEKF.propagate` per 1 kHz tick (one predict every 10th).
+    - ``tick``: :meth:`OdometryVisionEKF.propagate` per 1 kHz tick (one predict per interval).
     - ``predict``: one EKF predict of a 10 ms record (filterpy predict + our motion model).
     - ``update``: one gated filterpy update at the current time.
     - ``frame_latent``: :meth:`correct` for a frame ``latency_s`` old, in order (rewind,
