@@ -1056,6 +1056,17 @@ class SchedulerConfig(_Frozen):
         "counted by the kernel) or the event loop's call_at; auto = timerfd where available. "
         "Source: DESIGN.md, measured by `racbot-sim bench`.",
     )
+    cpu_dma_latency_us: int = Field(
+        0,
+        ge=-1,
+        le=1_000_000,
+        description="While running, hold a Linux PM QoS request on /dev/cpu_dma_latency for "
+        "at most this wake-up latency [us] (0: keep the CPUs out of deep idle states); -1: "
+        "no request. Needs write access to the device (root, or a udev rule); without it "
+        "the daemon logs one line and runs on. Source: `racbot-sim bench` and DAEMON.md: "
+        "code right after a sleep ran 1.5-2x slower without it on this machine (the "
+        "practice of cyclictest and LinuxCNC's latency tests); costs idle power.",
+    )
     stats_window_ticks: int = Field(
         10000,
         ge=100,

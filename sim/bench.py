@@ -162,6 +162,7 @@ def run_bench(
         "ekf_update_us": percentiles(ekf["update"]),
         "ekf_late_frame_us": percentiles(ekf["frame_latent"]),
         "sim_speed_x": measure_sim_speed_x(3.0 if quick else 10.0),
+        **tick_after_sleep_us(1000 if quick else 3000),
     }
     say("live: racbotd, vision and brain on loopback (jitter, Halt, ingest, memory) ...")
     results.update(measure_live(quick=quick))
@@ -242,6 +243,8 @@ FIGURE_NOTES: dict[str, str] = {
     "step_vision_us": "the same tick fusing an 80 ms late camera frame [us]",
     "step_no_ekf_us": "control step alone, dead reckoning [us]",
     "ekf_floor_us": "floor: bare filterpy predict + update [us]",
+    "tick_after_sleep_us": "the same tick (plus plant sync) right after a 0.8 ms sleep [us]",
+    "tick_after_sleep_pm_qos_us": "the same with /dev/cpu_dma_latency held at 0 [us]",
     "ekf_late_frame_us": "EKF correct() of an 80 ms late frame (rewind, update, replay) [us]",
     "sim_speed_x": "lock-step simulated s per wall s, full step at 1 kHz [x]",
     "jitter_us": "live daemon, 1 kHz tick start - deadline, with vision/brain/telemetry [us]",
@@ -362,3 +365,42 @@ the same machine.
   values are the daemon's own); a reader thread that clears the PWM on Halt without waiting
   for the loop.
 """
+
+
+def tick_after_sleep_us(ticks: int = 2000, sleep_s: float = 0.0008) -> dict[str, object]:
+    """The daemon's tick (plant sync + RobotCore.tick on the simulated card) right after a
+    ``sleep_s`` sleep, as in the live loop: without, then with, a PM QoS request on
+    /dev/cpu_dma_latency (``scheduler.cpu_dma_latency_us = 0``). The second is absent when
+    the device cannot be written (not root)."""
+    from racbotd.config_file import parse_config
+    from racbotd.daemon.backend import open_backend
+    from racbotd.daemon.core import RobotCore
+    from racbotd.daemon.service import _hold_cpu_dma_latency
+
+    def run() -> dict[str, float]:
+        config = parse_config({"sim": {"truth_url": ""}, "safety": {"require_localised": False}})
+        backend = open_backend(config)
+        core = RobotCore(config, backend.driver)
+        backend.sync(0.0)
+        core.start(0.0)
+        samples: list[int] = []
+        t = 0.0
+        for _ in range(ticks):
+            time.sleep(sleep_s)
+            t += 0.001
+            start = time.perf_counter_ns()
+            backend.sync(t)
+            core.tick(t)
+            samples.append(time.perf_counter_ns() - start)
+        return _percentiles_us(samples)
+
+    import os
+
+    out: dict[str, object] = {"tick_after_sleep_us": run()}
+    fd = _hold_cpu_dma_latency(0)
+    if fd is not None:
+        try:
+            out["tick_after_sleep_pm_qos_us"] = run()
+        finally:
+            os.close(fd)
+    return out

@@ -25,6 +25,7 @@ import os
 import random
 import socket
 import stat
+import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -112,6 +113,7 @@ class Daemon:
         self._watchdog_due_s = 0.0
         self._exceptions_at_watchdog = 0
         self._status_due_s = 0.0
+        self._pm_qos_fd: int | None = None
         rate = config.telemetry.rate_hz
         self._telemetry_period_s = 1.0 / rate if rate > 0.0 else math.inf
         self._telemetry_due_s = math.inf if rate <= 0.0 else 0.0
@@ -187,6 +189,7 @@ class Daemon:
         gc.collect()
         gc.freeze()
         _release_free_heap()
+        self._pm_qos_fd = _hold_cpu_dma_latency(config.scheduler.cpu_dma_latency_us)
         # The card is configured (watchdog armed) immediately before the first period starts.
         now = self.clock()
         backend.sync(now)
@@ -222,6 +225,9 @@ class Daemon:
             except Exception:
                 log.exception("fail-safe shutdown of the card failed")
         self.notifier.stopping()
+        if self._pm_qos_fd is not None:
+            os.close(self._pm_qos_fd)  # releases the PM QoS request
+            self._pm_qos_fd = None
         for task in self._tasks:
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
@@ -594,6 +600,34 @@ async def _flush_then_cancel(task: asyncio.Task[None], client: _ControlClient) -
                 await asyncio.sleep(0.005)
     task.cancel()
     await asyncio.gather(task, return_exceptions=True)
+
+
+CPU_DMA_LATENCY_PATH = "/dev/cpu_dma_latency"
+
+
+def _hold_cpu_dma_latency(latency_us: int, path: str = CPU_DMA_LATENCY_PATH) -> int | None:
+    """Ask the kernel (PM QoS) to keep CPU wake-up latency under ``latency_us``; the request
+    lives as long as the returned descriptor stays open. None: not requested or refused
+    (logged once: the daemon runs on, with slower wake-ups)."""
+    if latency_us < 0:
+        return None
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CLOEXEC)
+    except OSError as exc:
+        log.info(
+            "no PM QoS request (%s: %s): CPU idle states add to the wake-up latency",
+            path,
+            exc.strerror or exc,
+        )
+        return None
+    try:
+        os.write(fd, struct.pack("i", latency_us))
+    except OSError as exc:
+        os.close(fd)
+        log.info("no PM QoS request (%s: %s)", path, exc.strerror or exc)
+        return None
+    log.info("holding %s at %d us (CPUs kept out of deep idle states)", path, latency_us)
+    return fd
 
 
 def _release_free_heap() -> None:
