@@ -897,6 +897,15 @@ class MotionConfig(_Frozen):
         description="Longest planned trajectory accepted [s] (bounds the plan). Source: "
         "assumption: a few times a game half's useful horizon.",
     )
+    max_handover_distance_m: float = Field(
+        0.01,
+        gt=0.0,
+        description="Longest stretch of a trajectory segment's reference, next to a stop, "
+        "that may stay below min_tracking_speed_mps while the stop's point target holds the "
+        "robot [m]; a segment needing more is refused (infeasible_trajectory), since the "
+        "reference would jump when the point target hands over. Source: tests/motion: a "
+        "waypoint speed barely above the threshold at the end of a long slow segment.",
+    )
     virtual_point_spacing_s: float = Field(
         0.1,
         gt=0.0,

@@ -330,27 +330,31 @@ Measured with the commands in DAEMON.md ("The control loop"); the figures there 
 the same machine.
 
 - **This machine is the first limit.** The bare timerfd loop, doing nothing at all, misses
-  0.3 % to 6 % of its 1 kHz ticks depending on the minute (noisy neighbours on a shared
-  2-vCPU VM: compare `timer_floor_overruns` between runs), so zero overruns at 500 Hz is out
-  of reach here whatever the daemon does: the floor itself misses ticks at 500 Hz.
-- **The daemon's tick costs 3-5x more live than hot.** `step_us` (the same work in a tight
-  loop) is ~25-30 us p50; live, between sleeps, with vision, brain and bench processes sharing
-  the two cores, the tick callback takes ~110-170 us p50 (`tick_us`: caches and branch
-  predictors are cold after each sleep) and its p99 exceeds 1 ms, so a long tick makes the
-  next one late. Timed by kind in a live daemon (1 kHz, 50 Hz telemetry, 250 Hz truth feed):
-  a plain tick ~110-130 us p50 (0.4 ms p99); a tick that fuses a camera frame ~0.6-0.7 ms p50
-  (1.2-1.5 ms p99: the EKF's replay of the odometry since the capture, filterpy and scipy
-  call overhead on 3x3 matrices, 5x its hot cost); one that sends telemetry ~0.4-0.5 ms p50
-  (pydantic model, encoding, one write per client). Fusion runs 60 times and telemetry 50
-  times a second, so about 10 % of the ticks cost more than half a period. Deferring them to
-  ticks with enough slack was tried and measured no better (their own cost exceeds the
-  slack), so it was not kept.
-- **Fixed along the way:** a full garbage collection over the start-up objects took
+  0.3 % to 6 % of its ticks depending on the minute (noisy neighbours on a shared 2-vCPU
+  VM: compare `timer_floor_overruns` between runs), so zero overruns at 500 Hz is out of
+  reach here whatever the daemon does. The floor runs under the same PM QoS request as the
+  daemon (below), which halves its p99: the jitter target is measured against that lower floor.
+- **The daemon's tick costs 3-5x more live than hot.** `step_us` (the work in a tight loop)
+  is ~20-30 us p50; right after a sleep, as in the live loop, the same tick takes ~100-120 us
+  p50 (`tick_after_sleep_us`; caches and branch predictors are cold), and the live daemon's
+  tick callback (`tick_us`, its own Status counters) has a p99 near or above 1 ms, so a long
+  tick makes the next one late. The long ticks are the ones that fuse a camera frame (60 a
+  second; `step_vision_us`: the EKF's replay of the odometry since the capture, filterpy and
+  scipy call overhead on 3x3 matrices) and those that build and send Telemetry (a validated
+  pydantic model, encoding, a write per client). Deferring them to ticks with enough slack
+  was tried and measured no better (their own cost exceeds the slack), so it was not kept.
+- **Fixed along the way:** a PM QoS request on `/dev/cpu_dma_latency` while the daemon runs
+  (code right after a sleep ran 3-5x slower than hot: compare `tick_after_sleep_us` with
+  `tick_after_sleep_pm_qos_us` and `step_us`); a full garbage collection over the start-up
+  objects took
   60-75 ms (3x the card's watchdog: the soak saw watchdog trips) and is now avoided with
   `gc.freeze()`; the frame fusion runs after the PWM write; telemetry, the ground-truth feed
   and the status line run in the slack right after a tick, one per tick, instead of at random
   moments that collide with a deadline; loop statistics (a sort of the window) are cached
   for 0.5 s.
+- **The step's p99** sits near its limit and flips with the machine's noise: over the session's
+  four full runs, `step_us` p99 was 76-136 us against limits of 99-153 us (the bare filterpy
+  floor's own p99 moved between 40 and 66 us); the p50 is steady at 21-30 us.
 - **Halt** waits for the tick (or the fusion) in progress: the event loop is single-threaded,
   so the p50 is loopback plus ~0.2 ms and the p99 is loopback plus the longest tick. With 30
   samples the p99 is nearly the maximum.

@@ -80,14 +80,20 @@ _SINGLE_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_
 _FLOOR_CODE = """
 import json, sys
 import numpy as np
+from racbotd.config import SchedulerConfig
+from racbotd.daemon.service import _hold_cpu_dma_latency
 from racbotd.daemon.timer import _bare_floor
 rate_hz, duration_s = float(sys.argv[1]), float(sys.argv[2])
+# The same system conditions as the daemon it is compared with: the daemon holds this PM QoS
+# request (scheduler.cpu_dma_latency_us) while it runs, so the floor does too.
+qos = _hold_cpu_dma_latency(SchedulerConfig().cpu_dma_latency_us)
 jitter_us, overruns = _bare_floor(round(1e9 / rate_hz), duration_s)
 p50, p99 = np.percentile(jitter_us, (50.0, 99.0))
 print(json.dumps({"p50": float(p50), "p99": float(p99), "max": float(jitter_us.max()),
                   "overruns": int(overruns)}))
 """
-"""A bare blocking timerfd loop, nothing else in the process (the floor of the daemon's timer)."""
+"""A bare blocking timerfd loop, nothing else in the process (the floor of the daemon's timer),
+under the daemon's PM QoS request (so both are measured in the same system state)."""
 
 _RECEIVER_CODE = """
 import socket, struct, sys, time

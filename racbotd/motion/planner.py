@@ -29,7 +29,7 @@ import protocol
 from racbotd.config import KinematicControllerConfig, MotionConfig, RobotGeometryConfig
 from racbotd.control.conventions import wrap_angle
 from racbotd.control.interfaces import PointTarget, Pose, Reference, ReferenceSample
-from racbotd.motion.hermite import HermiteSegment, PlanLimits, choose_duration
+from racbotd.motion.hermite import HermiteSegment, PlanLimits, SegmentCheck, choose_duration
 from racbotd.motion.results import (
     EXCEEDS_LIMIT,
     INFEASIBLE_TRAJECTORY,
@@ -361,6 +361,15 @@ class MotionPlanner:
                     f"({p1[0]:g}, {p1[1]:g})): {check.violation} for every duration up to "
                     f"{check.handover_end_s:.3g} s",
                 )
+            gap = self._handover_gap_m(seg, check, p0, p1, w0, w1)
+            if gap is not None:
+                return Refused(
+                    INFEASIBLE_TRAJECTORY,
+                    f"segment {k} (-> waypoint {k} at ({p1[0]:g}, {p1[1]:g})): its reference "
+                    f"stays below motion.min_tracking_speed_mps for {gap:.3g} m at a stop, "
+                    f"more than motion.max_handover_distance_m = {cfg.max_handover_distance_m:g}"
+                    " m (a waypoint speed barely above that threshold on a long, slow segment)",
+                )
             start_target = None
             if w0 == (0.0, 0.0):
                 h_dep = seg.reference(check.handover_start_s)[2]
@@ -409,6 +418,29 @@ class MotionPlanner:
         return Accepted(duration_s=duration)
 
     # --- internals --------------------------------------------------------------------------
+    def _handover_gap_m(
+        self,
+        seg: HermiteSegment,
+        check: SegmentCheck,
+        p0: tuple[float, float],
+        p1: tuple[float, float],
+        w0: tuple[float, float],
+        w1: tuple[float, float],
+    ) -> float | None:
+        """Distance between a stop's point target and where the segment's reference takes
+        over (or hands back), when above ``max_handover_distance_m``; None when fine. The
+        point target holds the robot at the waypoint while the reference is slower than the
+        tracking threshold, so that stretch must stay short or the reference jumps."""
+        limit = self.config.max_handover_distance_m
+        worst = 0.0
+        if w0 == (0.0, 0.0):
+            x, y = seg.reference(check.handover_start_s)[:2]
+            worst = max(worst, _hypot(x - p0[0], y - p0[1]))
+        if w1 == (0.0, 0.0):
+            x, y = seg.reference(check.handover_end_s)[:2]
+            worst = max(worst, _hypot(x - p1[0], y - p1[1]))
+        return worst if worst > limit else None
+
     def _install(
         self, phases: list[tuple[float, _Phase]], mode: MotionMode, duration_s: float | None = None
     ) -> None:

@@ -33,7 +33,9 @@ REFUSAL_CODES: dict[str, str] = {
     INFEASIBLE_TRAJECTORY: "setTrajectory: no segment duration keeps a segment inside the "
     "speed, acceleration, angular-speed and wheel-speed limits (e.g. a U-turn tighter than the "
     "wheels allow at the requested speeds, or a waypoint on top of the previous one with a "
-    "different velocity); reason names the segment and the binding limit.",
+    "different velocity), or a stop next to a segment whose reference stays below the tracking "
+    "speed for more than motion.max_handover_distance_m; reason names the segment and the "
+    "binding limit.",
     TRAJECTORY_TOO_LONG: "setTrajectory: the planned duration exceeds "
     "motion.max_trajectory_duration_s.",
     KICKER_RECHARGING: "Kick: a pulse is running or the kicker has not recharged yet; reason "

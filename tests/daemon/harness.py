@@ -184,6 +184,11 @@ async def running_stack(
             # One command per test instead of a brain's steady stream: no deadman unless a
             # test asks for it.
             "safety": {"command_timeout_s": 30.0},
+            # A loaded 2-core CI machine stalls a process for tens of milliseconds now and
+            # then: with the card's default 20 ms watchdog that is a fault (tested in
+            # test_core.py), which would stop the robot in tests about something else.
+            "fpga": {"watchdog_timeout_us": 65000},
+            "control": {"loop": {"max_tick_period_s": 0.065}},
         }
         for section, values in (overrides or {}).items():
             data.setdefault(section, {}).update(values)

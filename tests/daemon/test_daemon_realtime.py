@@ -64,7 +64,10 @@ async def test_set_point_ends_within_2_cm() -> None:
     async with running_stack() as stack:
         await wait_until(lambda: stack.core.localised)
         stack.command(protocol.SetPoint(seq=0, stamp_s=0.0, x_m=0.4, y_m=0.25, heading_rad=0.0))
-        await wait_until(lambda: stack.core.last_output.mode.name == "ARRIVED", timeout_s=20.0)
+        try:
+            await wait_until(lambda: stack.core.last_output.mode.name == "ARRIVED", timeout_s=20.0)
+        except TimeoutError:
+            pytest.fail(f"not arrived: {stack.core.last_output}, faults {stack.core.faults}")
         await asyncio.sleep(0.3)
         x, y, _ = stack.plant.pose()
         assert math.hypot(x - 0.4, y - 0.25) < 0.02

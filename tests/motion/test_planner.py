@@ -222,6 +222,15 @@ def test_impossible_segment_is_refused_with_where_and_why():
     assert "segment 1" in answer.reason and "waypoint 0" in answer.reason
 
 
+def test_a_stop_whose_point_target_would_hand_over_far_away_is_refused():
+    # From rest to a point 1 m behind, arriving at 0.031 m/s (just above the tracking
+    # threshold) the other way: the slow segment stays under the threshold almost to its end,
+    # so the start's point target would hold the robot 1 m from where the reference resumes.
+    answer = planner().command(traj((0.0, -1.0, 0.0, 0.03125)), Pose(0, 0, 0), 0.0)
+    assert isinstance(answer, Refused) and answer.code == "infeasible_trajectory"
+    assert "min_tracking_speed_mps" in answer.reason
+
+
 def test_too_long_trajectory_is_refused():
     p = planner(MotionConfig(max_trajectory_duration_s=2.0))
     answer = p.command(traj((3.0, 0.0, 0.0, 0.0)), Pose(0, 0, 0), 0.0)
