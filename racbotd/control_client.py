@@ -24,16 +24,11 @@ class ControlClient:
     """One connection to ``racbotd``'s control socket (use :meth:`connect`)."""
 
     def __init__(
-        self,
-        reader: asyncio.StreamReader,
-        writer: asyncio.StreamWriter,
-        session: Session,
-        messages: StreamMessages,
+        self, writer: asyncio.StreamWriter, session: Session, messages: StreamMessages
     ) -> None:
         self._writer = writer
         self.session = session
         self._messages = messages
-        self._reader = reader
 
     @classmethod
     async def connect(cls, path: str, timeout_s: float = 5.0, robot_id: int = 0) -> ControlClient:
@@ -58,7 +53,7 @@ class ControlClient:
         if first is None or session.check_hello(first) is not None:
             await close_writer(writer)
             raise ControlSocketError(f"racbotd on {path} did not accept the connection: {first}")
-        return cls(reader, writer, session, messages)
+        return cls(writer, session, messages)
 
     def send(self, message: Message) -> int:
         """Number ``message`` with this connection's next seq, send it; returns the seq."""

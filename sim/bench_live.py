@@ -32,7 +32,6 @@ import json
 import math
 import os
 import shutil
-import signal
 import socket
 import statistics
 import struct
@@ -50,7 +49,9 @@ import tomli_w
 
 import protocol
 from protocol import Message, ProtocolError, Session
+from racbotd.cli import SINGLE_THREAD_ENV
 from racbotd.daemon.streams import StreamMessages, close_writer
+from sim._procs import free_port, stop_process
 
 __all__ = ["measure_live"]
 
@@ -75,7 +76,7 @@ HALT_LEAD_S = 0.1
 INGEST_JITTER_FACTOR = 1.5
 """An ingest step holds while the daemon's jitter p99 <= this x the floor p99."""
 _SYSTEMD_VARS = ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID", "JOURNAL_STREAM", "LISTEN_FDS")
-_SINGLE_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+_SINGLE_THREAD = dict.fromkeys(SINGLE_THREAD_ENV, "1")
 
 _FLOOR_CODE = """
 import json, sys
@@ -156,12 +157,6 @@ def _plan(
     return plan
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
-        probe.bind((HOST, 0))
-        return int(probe.getsockname()[1])
-
-
 def _pcts(values: Sequence[float]) -> dict[str, float]:
     """{p50, p99} of a sample."""
     p50, p99 = np.percentile(np.asarray(values, dtype=float), (50.0, 99.0))
@@ -237,20 +232,7 @@ class _Processes:
     @staticmethod
     async def stop(proc: _Proc) -> int | None:
         """SIGTERM, a bounded wait, then SIGKILL; returns the exit code."""
-        process = proc.process
-        if process.returncode is None:
-            with contextlib.suppress(ProcessLookupError):
-                process.send_signal(signal.SIGTERM)
-            try:
-                async with asyncio.timeout(STOP_TIMEOUT_S):
-                    await process.wait()
-            except TimeoutError:
-                with contextlib.suppress(ProcessLookupError):
-                    process.kill()
-                with contextlib.suppress(TimeoutError):
-                    async with asyncio.timeout(STOP_TIMEOUT_S):
-                        await process.wait()
-        return process.returncode
+        return await stop_process(proc.process, STOP_TIMEOUT_S)
 
     async def stop_all(self) -> None:
         """Stop whatever is still running, newest first."""
@@ -532,7 +514,7 @@ class _Run:
         procs: list[_Proc] = []
         try:
             brain_port = await brain.start()
-            truth_port = _free_port()
+            truth_port = free_port(HOST)
             vision = await self.procs.spawn(
                 f"vision-{name}",
                 [

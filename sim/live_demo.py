@@ -25,12 +25,11 @@ import math
 import os
 import shutil
 import signal
-import socket
 import sys
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +37,7 @@ import tomli_w
 
 import protocol
 from racbotd.control_client import ControlClient, ControlSocketError
+from sim._procs import free_port, stop_process
 from sim.scenario import Scenario, demo_scenario_path, load_scenario
 from sim.truth import TruthSubscriber
 
@@ -84,12 +84,6 @@ class LiveDemoSummary:
     exit_codes: dict[str, int] = field(default_factory=dict)
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
-        probe.bind(("127.0.0.1", 0))
-        return int(probe.getsockname()[1])
-
-
 @dataclass
 class _Process:
     name: str
@@ -122,23 +116,13 @@ async def _spawn(name: str, args: list[str], log_path: Path) -> _Process:
 
 
 async def _stop(proc: _Process) -> int:
-    """SIGTERM, wait (bounded), SIGKILL if needed; returns the exit code."""
-    process = proc.process
-    if process.returncode is None:
-        with contextlib.suppress(ProcessLookupError):
-            process.send_signal(signal.SIGTERM)
-        try:
-            async with asyncio.timeout(STOP_TIMEOUT_S):
-                await process.wait()
-        except TimeoutError:
-            process.kill()
-            await process.wait()
+    """Stop the process (SIGTERM, then SIGKILL) and its stdout reader; the exit code."""
+    code = await stop_process(proc.process, STOP_TIMEOUT_S)
     if proc.reader is not None:
         with contextlib.suppress(TimeoutError):
             async with asyncio.timeout(2.0):
                 await proc.reader
-    assert process.returncode is not None
-    return process.returncode
+    return -signal.SIGKILL if code is None else code
 
 
 def _last_setpoint(scenario: Scenario) -> protocol.SetPoint | None:
@@ -168,7 +152,7 @@ async def _run(
     goal = _last_setpoint(scenario)
     run_s = duration_s if duration_s is not None else scenario.duration_s + SETTLE_S
     tmp = Path(tempfile.mkdtemp(prefix="racbot-demo-"))
-    brain_port, vision_port, truth_port = _free_port(), _free_port(), _free_port()
+    brain_port, vision_port, truth_port = free_port(), free_port(), free_port()
     control_path = str(tmp / "control.sock")
     config: dict[str, Any] = {
         "links": {
@@ -365,8 +349,3 @@ def run_live_demo(
     factory, _ = loop_factory()
     with asyncio.Runner(loop_factory=factory) as runner:
         return runner.run(_run(duration_s, on_progress or (lambda _line: None), keep_logs))
-
-
-def summary_dict(summary: LiveDemoSummary) -> dict[str, Any]:
-    """The JSON object of ``racbot-sim demo --json``."""
-    return asdict(summary)

@@ -43,6 +43,7 @@ from racbotd.fpga.hostmot4 import Hostmot4Driver
 from racbotd.motion import Accepted, Kicker, KickPulse, MotionPlanner, Refused
 
 __all__ = [
+    "COMMAND_TYPES",
     "DAEMON_REFUSAL_CODES",
     "FAULT_ACTIVE",
     "NOT_LOCALISED",
@@ -75,7 +76,14 @@ DAEMON_REFUSAL_CODES: dict[str, str] = {
 
 MAX_EVENTS = 256
 """Events kept for the shell between two drains (bounded: a fault storm cannot grow it)."""
-MOTION_COMMANDS = (protocol.SetVelocity, protocol.SetTrajectory, protocol.SetPoint)
+COMMAND_TYPES = (
+    protocol.SetVelocity,
+    protocol.SetTrajectory,
+    protocol.SetPoint,
+    protocol.Halt,
+    protocol.Kick,
+)
+"""The messages :meth:`RobotCore.command` takes (``protocol.Command`` as a tuple)."""
 
 
 @dataclass

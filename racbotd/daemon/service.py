@@ -7,8 +7,9 @@ handled synchronously in the reader task that decoded them: a Halt reaches the c
 same callback (no queue hop, no tick boundary).
 
 Start-up order (a bad step stops the start before anything moves):
-  backend opened -> card configured, counters latched -> control socket bound -> links
-  started -> ground-truth feed (sim) -> timer started -> first tick ran -> READY=1.
+  backend opened -> control socket bound -> links started -> ground-truth feed (sim) ->
+  start-up objects frozen for the collector, PM QoS request -> card configured, counters
+  latched -> timer started -> first tick ran -> READY=1 (sent from that tick).
 Shutdown (SIGTERM/SIGINT or :meth:`Daemon.request_stop`): timer stopped -> PWM cleared and
 outputs disabled -> STOPPING=1 -> links and control clients closed -> backend closed.
 """
@@ -35,7 +36,7 @@ from protocol import Error, Message, ProtocolError, Session, error_for
 from racbotd import __version__
 from racbotd.config import RacbotdConfig
 from racbotd.daemon.backend import Backend, open_backend
-from racbotd.daemon.core import UNEXPECTED_MESSAGE, CommandSource, RobotCore
+from racbotd.daemon.core import COMMAND_TYPES, UNEXPECTED_MESSAGE, CommandSource, RobotCore
 from racbotd.daemon.links import Backoff, ClientLink, parse_link_url
 from racbotd.daemon.notify import Notifier
 from racbotd.daemon.streams import LatestQueue, StreamMessages, close_writer
@@ -52,8 +53,6 @@ STATUS_PERIOD_S = 1.0
 LOOP_STATS_MAX_AGE_S = 0.5
 """Loop statistics are recomputed at most this often [s] (a snapshot sorts the window)."""
 """How often the systemd STATUS= line is refreshed [s]."""
-HEALTHY_TICK_AGE_S = 0.1
-"""A control loop whose last tick is older than this is not healthy (no WATCHDOG=1) [s]."""
 
 
 def control_socket_path(config: RacbotdConfig, environ: dict[str, str] | None = None) -> str:
@@ -109,7 +108,6 @@ class Daemon:
         self._control_server: asyncio.AbstractServer | None = None
         self._control_clients: set[_ControlClient] = set()
         self._control_tasks: set[asyncio.Task[None]] = set()
-        self._last_tick_s = -1.0
         self._watchdog_due_s = 0.0
         self._exceptions_at_watchdog = 0
         self._status_due_s = 0.0
@@ -255,7 +253,6 @@ class Daemon:
         now = info.woke_s
         backend.sync(now)
         core.tick(now)
-        self._last_tick_s = now
         if core.events:
             self._drain_events()
         if not self.ready.is_set():
@@ -333,14 +330,7 @@ class Daemon:
         """Answer one message from a commander (the brain or a control client)."""
         core, backend = self.core, self.backend
         assert core is not None and backend is not None
-        if isinstance(
-            message,
-            protocol.SetVelocity
-            | protocol.SetTrajectory
-            | protocol.SetPoint
-            | protocol.Halt
-            | protocol.Kick,
-        ):
+        if isinstance(message, COMMAND_TYPES):
             now = self.clock()
             backend.sync(now)
             result = core.command(message, source, now)

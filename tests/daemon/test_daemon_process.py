@@ -28,6 +28,7 @@ import pytest
 
 import protocol
 from racbotd.control_client import ControlClient
+from sim._procs import free_port
 
 pytestmark = pytest.mark.skipif(
     not sys.platform.startswith("linux"), reason="racbotd's process tests need Linux"
@@ -52,12 +53,6 @@ _LEVEL_FIRST = re.compile(r"^(DEBUG|INFO|WARNING|ERROR|CRITICAL) [\w.]+: ")
 
 
 # --- helpers ----------------------------------------------------------------------------------
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
-        probe.bind(("127.0.0.1", 0))
-        return int(probe.getsockname()[1])
-
-
 def _env(**extra: str) -> dict[str, str]:
     """The test's environment without any systemd variables, plus ``extra``."""
     env = {k: v for k, v in os.environ.items() if k not in _SYSTEMD_VARS}
@@ -82,8 +77,8 @@ def write_config(workdir: Path, extra: str = "", name: str = "racbotd.toml") -> 
     config = workdir / name
     config.write_text(
         "[links]\n"
-        f'brain_url = "tcp://127.0.0.1:{_free_port()}"\n'
-        f'vision_url = "tcp://127.0.0.1:{_free_port()}"\n'
+        f'brain_url = "tcp://127.0.0.1:{free_port()}"\n'
+        f'vision_url = "tcp://127.0.0.1:{free_port()}"\n'
         f'control_socket_path = "{control}"\n'
         "[sim]\n"
         'truth_url = ""\n' + extra
