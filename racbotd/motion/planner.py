@@ -272,10 +272,20 @@ class MotionPlanner:
         v_min = min(lim.min_tracking_speed_mps, speed)
         delta = wrap_angle(angle - h)
         if abs(delta) <= self.config.velocity_max_heading_error_rad:
-            # Anchored at the robot; the ramp starts at the robot's speed along the new
-            # direction so the first virtual points do not run away from it.
-            v_start = min(max(v_mps * _cos(delta), v_min), lim.speed_mps)
-            line = _Line(time_s, x, y, angle, v_start, speed, a)
+            start = self._velocity_continuation(pose, time_s, angle)
+            if start is not None:
+                # A brain streams setVelocity: the virtual points go on from where they are,
+                # at their speed (bumpless). Re-anchoring at the robot at each repeat would
+                # drop the tracking lead and step the reference speed down to the measured
+                # one every 0.1 s: the controller brakes for a few ticks each time.
+                x0, y0, v_start = start
+            else:
+                # Anchored at the robot; the ramp starts at the robot's speed along the new
+                # direction so the first virtual points do not run away from it.
+                x0, y0 = x, y
+                v_start = v_mps * _cos(delta)
+            v_start = min(max(v_start, v_min), lim.speed_mps)
+            line = _Line(time_s, x0, y0, angle, v_start, speed, a)
             self._install([(time_s, line)], "velocity")
             return Accepted(clamped, note)
         # Nearly opposite: stop, turn in place towards the new direction, then go.
@@ -291,6 +301,27 @@ class MotionPlanner:
         phases.append((t_go, _Line(t_go, xs, ys, angle, v_min, speed, a)))
         self._install(phases, "velocity")
         return Accepted(clamped, note)
+
+    def _velocity_continuation(
+        self, pose: Pose, time_s: float, angle_rad: float
+    ) -> tuple[float, float, float] | None:
+        """Where a new setVelocity's line starts when it continues the one in force: its
+        reference point now and its speed along the new direction; None when no line is in
+        force or its reference is more than ``max_handover_distance_m`` from the robot (it
+        was pushed, or lags: anchor at the robot instead)."""
+        if self._mode != "velocity":
+            return None
+        phase = self._phases[self._index_at(time_s)]
+        if not isinstance(phase, _Line):
+            return None
+        ref = phase.sample(time_s)
+        if _hypot(ref.x_m - pose.x_m, ref.y_m - pose.y_m) > self.config.max_handover_distance_m:
+            return None
+        return ref.x_m, ref.y_m, ref.v_mps * _cos(wrap_angle(angle_rad - phase.h))
+
+    def _index_at(self, time_s: float) -> int:
+        """Index of the phase in force at ``time_s`` (does not move the sampling cursor)."""
+        return max(bisect_right(self._starts, time_s) - 1, 0)
 
     # --- setTrajectory ----------------------------------------------------------------------
     def _set_trajectory(

@@ -90,6 +90,30 @@ def test_re_anchoring_is_continuous_when_the_robot_is_on_the_reference():
     assert math.dist(xy(p.sample(2.001)), xy(new)) <= V_LIM * 0.001
 
 
+def test_a_repeated_set_velocity_continues_the_reference_without_a_step():
+    """A brain streams setVelocity at 10 Hz: mid-ramp, the robot lags its reference by a few
+    mm and a few cm/s. The repeat must not pull the reference back to the robot (the
+    controller would brake every 0.1 s); a robot pushed away is re-anchored."""
+    p = planner()
+    p.command(sv(0.0, 0.3), Pose(0, 0, 0), 0.0, (0.0, 0.0))
+    before = p.sample(0.1)
+    assert 0.0 < before.v_mps < 0.3 and before.dv_mps2 > 0.0  # accelerating
+    lagging = Pose(before.x_m - 0.003, 0.001, 0.0)
+    p.command(sv(0.0, 0.3), lagging, 0.1, (before.v_mps - 0.02, 0.0))
+    after = p.sample(0.1)
+    assert xy(after) == pytest.approx(xy(before), abs=1e-12)
+    assert (after.v_mps, after.dv_mps2) == pytest.approx((before.v_mps, before.dv_mps2))
+    # A slight turn continues from the reference point, at its speed along the new line.
+    p.command(sv(0.05, 0.3), lagging, 0.1, (before.v_mps - 0.02, 0.0))
+    turned = p.sample(0.1)
+    assert xy(turned) == pytest.approx(xy(before), abs=1e-12)
+    assert turned.v_mps == pytest.approx(before.v_mps * math.cos(0.05))
+    # Pushed 5 cm off its reference (> motion.max_handover_distance_m): anchored at the robot.
+    pushed = Pose(p.sample(0.2).x_m - 0.05, 0.0, 0.0)
+    p.command(sv(0.0, 0.3), pushed, 0.2, (0.1, 0.0))
+    assert xy(p.sample(0.2)) == pytest.approx((pushed.x_m, pushed.y_m))
+
+
 def test_set_velocity_speed_above_the_limit_is_clamped_and_said_so():
     p = planner()
     answer = p.command(sv(0.0, 5.0), Pose(0, 0, 0), 0.0, (0.0, 0.0))
