@@ -10,9 +10,26 @@ Public names::
     codec      FrameDecoder encode_frame encode_payload decode_payload decode_datagram
                CodecLimits
     errors     ProtocolError and one subclass per kind of bad input, each with a stable code
-    session    Session (Hello exchange, seq) SubscriptionTable (UDP vision) error_for
+    session    Session (Hello exchange, seq, authentication) SubscriptionTable (UDP vision)
+               error_for
+    auth       AuthRequired AuthFailed (fatal) load_key_file KeyFileError: PROTOCOL.md §9
 """
 
+from protocol._auth import (
+    AUTH_ERROR_CLASSES,
+    AUTH_ERROR_CODES,
+    AUTH_FAILED,
+    AUTH_REQUIRED,
+    KEY_MIN_BYTES,
+    NONCE_BYTES,
+    TAG_BYTES,
+    AuthError,
+    AuthFailed,
+    AuthRequired,
+    KeyFileError,
+    load_key_file,
+    write_key_file,
+)
 from protocol._codec import (
     DEFAULT_LIMITS,
     DEFAULT_MAX_FRAME_BYTES,
@@ -59,6 +76,7 @@ from protocol._messages import (
     Message,
     Mode,
     Observation,
+    Point,
     Pose,
     Role,
     SetPoint,
@@ -83,17 +101,27 @@ from protocol._session import (
 
 __all__ = [
     "ALL_ERROR_CLASSES",
+    "AUTH_ERROR_CLASSES",
+    "AUTH_ERROR_CODES",
+    "AUTH_FAILED",
+    "AUTH_REQUIRED",
     "DEFAULT_LIMITS",
     "DEFAULT_MAX_FRAME_BYTES",
     "DEFAULT_MAX_WAYPOINTS",
     "HEADER_BYTES",
     "HELLO_EXPECTED",
+    "KEY_MIN_BYTES",
     "MESSAGE_CLASSES",
+    "NONCE_BYTES",
     "PROTOCOL_VERSION",
     "SESSION_ERROR_CODES",
+    "TAG_BYTES",
     "UDP_SUBSCRIPTION_TIMEOUT_S",
     "UNEXPECTED_ROLE",
     "Ack",
+    "AuthError",
+    "AuthFailed",
+    "AuthRequired",
     "CodecLimits",
     "Command",
     "DecoderClosed",
@@ -103,6 +131,7 @@ __all__ = [
     "FramingError",
     "Halt",
     "Hello",
+    "KeyFileError",
     "Kick",
     "LinkState",
     "LoopStats",
@@ -115,6 +144,7 @@ __all__ = [
     "Observation",
     "OutOfRange",
     "PayloadError",
+    "Point",
     "Pose",
     "ProtocolError",
     "Role",
@@ -141,4 +171,6 @@ __all__ = [
     "encode_frame",
     "encode_payload",
     "error_for",
+    "load_key_file",
+    "write_key_file",
 ]

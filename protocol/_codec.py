@@ -13,6 +13,9 @@ any of its payload is stored.
 Worst case (DoS): a peer that sends only partial frames holds at most
 ``4 + max_frame_bytes`` bytes here, plus the chunk being fed; a peer that sends complete
 frames costs one msgpack unpack and one pydantic validation each, bounded by the frame size.
+msgpack is told the longest list and map a message can hold, so a frame of one-byte items
+(65 000 empty maps in 64 KiB took 35 ms to build, 16 M of them in the largest configurable
+frame 1.2 GB) is refused at its header, before anything is allocated.
 The caller must drain ``next_message()`` after each ``feed()``; then the buffer never holds
 more than one partial frame plus one transport read.
 """
@@ -44,6 +47,7 @@ from protocol._errors import (
     WrongType,
 )
 from protocol._messages import (
+    MAX_LIST_ITEMS,
     MAX_SEQ,
     MAX_WAYPOINTS_HARD,
     MESSAGE_ADAPTER,
@@ -63,6 +67,11 @@ _COMPACT_THRESHOLD_BYTES = 64 * 1024
 """Consumed bytes are dropped from the buffer's front once this many have accumulated."""
 _MAX_ECHO_CHARS = 60
 """How much of an offending value an error message repeats back."""
+_IDENTIFY_PREFIX_BYTES = 512
+"""How much of a refused payload is searched for its ``type`` and ``seq``."""
+MAX_MAP_ITEMS = MAX_LIST_ITEMS
+"""Longest msgpack map of any message (Status ``links``/``counters``: 64; a message itself
+has at most 18 fields). msgpack refuses a longer map header before building anything."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -73,6 +82,13 @@ class CodecLimits:
     """Largest payload accepted or produced, excluding the 4-byte prefix [bytes]."""
     max_waypoints: int = DEFAULT_MAX_WAYPOINTS
     """Longest SetTrajectory accepted (at most the schema's hard cap of 4096)."""
+
+    @property
+    def max_array_items(self) -> int:
+        """Longest msgpack array of any message: the waypoint cap, or the 64 of the small
+        lists. msgpack refuses a longer array header before building a single item, so a
+        frame of a million one-byte items costs nothing (DoS bound, see the module)."""
+        return max(self.max_waypoints, MAX_LIST_ITEMS)
 
     def __post_init__(self) -> None:
         if not 16 <= self.max_frame_bytes <= 2**32 - 1:
@@ -113,6 +129,18 @@ def encode_frame(message: _Wire, limits: CodecLimits = DEFAULT_LIMITS) -> bytes:
     return _HEADER.pack(len(payload)) + payload
 
 
+def frame_of(payload: bytes, limits: CodecLimits = DEFAULT_LIMITS) -> bytes:
+    """Prefix ``payload`` (already encoded, a tag included) with its length: one frame.
+
+    Raises FrameTooLarge beyond ``limits.max_frame_bytes`` (which bounds the prefix's value).
+    """
+    if len(payload) > limits.max_frame_bytes:
+        raise FrameTooLarge(
+            f"frame payload is {len(payload)} bytes, limit is {limits.max_frame_bytes}"
+        )
+    return _HEADER.pack(len(payload)) + payload
+
+
 # --- decoding one payload -------------------------------------------------------------------
 
 # pydantic error type -> our error class. Anything not listed is a type mismatch.
@@ -150,6 +178,25 @@ def _identify(obj: dict[Any, Any]) -> tuple[str | None, int | None]:
     return message_type, seq
 
 
+def _identify_prefix(payload: bytes | bytearray) -> tuple[str | None, int | None]:
+    """Best-effort ``type`` and ``seq`` from the leading entries of a payload that failed
+    to unpack as a whole (the reference sender writes them first); never raises."""
+    unpacker = msgpack.Unpacker(
+        raw=False, max_array_len=MAX_MAP_ITEMS, max_map_len=MAX_MAP_ITEMS, max_buffer_size=0
+    )
+    found: dict[Any, Any] = {}
+    try:
+        unpacker.feed(payload[:_IDENTIFY_PREFIX_BYTES])
+        for _ in range(min(unpacker.read_map_header(), MAX_MAP_ITEMS)):
+            key = unpacker.unpack()
+            value = unpacker.unpack()
+            if key in ("type", "seq"):
+                found[key] = value
+    except Exception:  # whatever follows the entries read so far is not ours to judge here
+        pass
+    return _identify(found)
+
+
 def _translate(exc: ValidationError, message_type: str | None, seq: int | None) -> ProtocolError:
     """Turn pydantic's report into the one ProtocolError subclass of its first problem."""
     problems = exc.errors(include_url=False)
@@ -179,7 +226,23 @@ def decode_payload(payload: bytes | bytearray, limits: CodecLimits = DEFAULT_LIM
     the frame boundary is already known.
     """
     try:
-        obj = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True)
+        obj = msgpack.unpackb(
+            payload,
+            raw=False,
+            strict_map_key=True,
+            use_list=True,
+            max_array_len=limits.max_array_items,
+            max_map_len=MAX_MAP_ITEMS,
+        )
+    except ValueError as exc:
+        if "exceeds max_" in str(exc):  # a list or map header over the bound: nothing built
+            message_type, seq = _identify_prefix(payload)
+            raise TooManyItems(
+                f"a list or map announces more items than any message holds: {exc}",
+                seq=seq,
+                message_type=message_type,
+            ) from None
+        raise MalformedPayload(f"payload is not one msgpack object: {exc}") from None
     except Exception as exc:  # msgpack raises several unrelated types; all mean "bad bytes"
         raise MalformedPayload(f"payload is not one msgpack object: {exc}") from None
     if not isinstance(obj, dict):
@@ -278,6 +341,15 @@ class FrameDecoder:
         A non-fatal error consumes its frame: call again for the next one. A fatal error
         (FrameTooLarge) closes the decoder.
         """
+        payload = self.next_payload()
+        return None if payload is None else decode_payload(payload, self._limits)
+
+    def next_payload(self) -> bytearray | None:
+        """Return the next frame's payload bytes undecoded (None until a whole frame is in).
+
+        For a layer that must see the bytes before they are parsed (authentication,
+        PROTOCOL.md §9); raises only FrameTooLarge (fatal) or DecoderClosed.
+        """
         if self._closed_by is not None:
             raise DecoderClosed(f"decoder is closed ({self._closed_by.code})")
         buffer = self._buffer
@@ -298,7 +370,7 @@ class FrameDecoder:
             self._compact()
             return None
         self._position = end
-        return decode_payload(buffer[start + HEADER_BYTES : end], self._limits)
+        return buffer[start + HEADER_BYTES : end]
 
     def end_of_stream(self) -> None:
         """Tell the decoder the peer closed; raises TruncatedFrame if a partial frame remains.

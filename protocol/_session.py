@@ -7,6 +7,11 @@ codec's (section 6): ``hello_expected`` (the first message was not a ``Hello``, 
 in time) and ``unexpected_role`` (a ``Hello`` whose ``role`` this link does not take); a
 robot id that does not match is ``out_of_range``, a version that does not match
 ``unsupported_version``. Each ends the connection after the ``Error``.
+
+With a pre-shared key (PROTOCOL.md §9) a Session also authenticates: encode every outgoing
+message with :meth:`Session.frame` and hand every incoming payload to :meth:`Session.read`
+(``FrameDecoder.next_payload``); the tags, nonces and the replay rule live in
+``protocol._auth``. Without a key both are the plain codec, so one code path serves both.
 """
 
 from __future__ import annotations
@@ -14,7 +19,9 @@ from __future__ import annotations
 from collections.abc import Hashable, Iterable
 from dataclasses import dataclass
 
-from protocol._errors import ProtocolError
+from protocol._auth import TAG_BYTES, AuthFailed, AuthRequired, LinkAuth
+from protocol._codec import DEFAULT_LIMITS, CodecLimits, decode_payload, encode_payload, frame_of
+from protocol._errors import MalformedPayload, ProtocolError
 from protocol._messages import (
     MAX_SEQ,
     MAX_TEXT_CHARS,
@@ -23,6 +30,7 @@ from protocol._messages import (
     Hello,
     Message,
     Role,
+    _Wire,
 )
 
 HELLO_EXPECTED = "hello_expected"
@@ -43,6 +51,12 @@ class Session:
     judges the peer's first message and returns None when the link is up, else the ``Error``
     to send before closing. ``next_seq()`` numbers every message this side sends: from 0, +1
     each, wrapping after 2^32 - 1.
+
+    ``key`` (a pre-shared key, PROTOCOL.md §9) makes the connection authenticated: ``hello()``
+    carries a fresh nonce, :meth:`frame` tags what this side sends, :meth:`read` verifies
+    what the peer sends (raising AuthRequired / AuthFailed, both fatal) and refuses replayed
+    seqs. ``nonce`` fixes our nonce (test vectors only). Without a key, :meth:`frame` and
+    :meth:`read` are the plain codec.
     """
 
     def __init__(
@@ -51,6 +65,9 @@ class Session:
         robot_id: int,
         accept_roles: Iterable[str],
         accept_robot_id: int | None = None,
+        *,
+        key: bytes | None = None,
+        nonce: bytes | None = None,
     ) -> None:
         self.role: Role = role
         self.robot_id = robot_id
@@ -58,6 +75,13 @@ class Session:
         self.accept_robot_id = accept_robot_id
         self.peer: Hello | None = None
         self._seq = 0
+        self._auth = LinkAuth(key, role, nonce) if key is not None else None
+        self._verified_hello: Hello | None = None
+
+    @property
+    def authenticated(self) -> bool:
+        """True when this connection uses a pre-shared key (PROTOCOL.md §9)."""
+        return self._auth is not None
 
     @property
     def up(self) -> bool:
@@ -71,13 +95,63 @@ class Session:
         return seq
 
     def hello(self) -> Hello:
-        """This side's Hello, numbered."""
+        """This side's Hello, numbered (with our nonce in ``auth`` when authenticated)."""
         return Hello(
             seq=self.next_seq(),
             version=PROTOCOL_VERSION,
             role=self.role,
             robot_id=self.robot_id,
+            auth=self._auth.nonce if self._auth is not None else None,
         )
+
+    def frame(self, message: _Wire, limits: CodecLimits = DEFAULT_LIMITS) -> bytes:
+        """``message`` as one frame for this connection (its seq as given).
+
+        Authenticated: a Hello is tagged with the key, any other message before the peer's
+        Hello was accepted (only a refusal ``Error`` may be sent then) goes untagged so a
+        peer without the key can read why, and every message after it is tagged with our
+        direction's key (PROTOCOL.md §9). Raises FrameTooLarge beyond ``limits``.
+        """
+        payload = encode_payload(message, limits)
+        auth = self._auth
+        if auth is not None:
+            if isinstance(message, Hello):
+                payload = auth.seal_hello(payload)
+            elif auth.established:
+                payload = auth.seal(payload)
+        return frame_of(payload, limits)
+
+    def read(self, payload: bytes | bytearray, limits: CodecLimits = DEFAULT_LIMITS) -> Message:
+        """Verify (when authenticated) and decode one frame's payload from the peer.
+
+        Raises what ``decode_payload`` raises, and when authenticated AuthRequired (the
+        peer's Hello has no authentication) or AuthFailed (a tag that does not verify, a bad
+        nonce, a seq that does not come after the last one), both fatal.
+        """
+        auth = self._auth
+        if auth is None:
+            try:
+                return decode_payload(payload, limits)
+            except MalformedPayload as exc:
+                if self.peer is None and _looks_tagged_hello(payload, limits):
+                    raise MalformedPayload(
+                        f"{exc.reason}; the peer authenticates its frames (a 32-byte tag "
+                        "follows its Hello, PROTOCOL.md §9) but this side has no key"
+                    ) from None
+                raise
+        if not auth.established:
+            if not auth.hello_verifies(payload):
+                raise _unverified(payload, limits, expecting_hello=True)
+            message = decode_payload(payload[:-TAG_BYTES], limits)
+            if isinstance(message, Hello):
+                auth.check_peer_nonce(message.auth, message.seq)
+                self._verified_hello = message
+            return message
+        if not auth.verifies(payload):
+            raise _unverified(payload, limits, expecting_hello=False)
+        message = decode_payload(payload[:-TAG_BYTES], limits)
+        auth.accept_seq(message.seq)
+        return message
 
     def error(self, code: str, reason: str, in_reply_to: int | None = None) -> Error:
         """A numbered Error message (reason cut to the protocol's bound)."""
@@ -109,6 +183,15 @@ class Session:
                 f"robot_id {message.robot_id} does not match {self.accept_robot_id}",
                 in_reply_to=message.seq,
             )
+        auth = self._auth
+        if auth is not None:
+            if message is not self._verified_hello or message.auth is None:
+                return self.error(
+                    AuthFailed.code,
+                    "the Hello was not verified against the key (pass it through read())",
+                    in_reply_to=message.seq,
+                )
+            auth.establish(message.role, message.auth, message.seq)
         self.peer = message
         return None
 
@@ -116,6 +199,51 @@ class Session:
 def error_for(session: Session, exc: ProtocolError) -> Error:
     """The Error answering a decoding failure (stable code, in_reply_to when seq was read)."""
     return session.error(exc.code, str(exc), in_reply_to=exc.seq)
+
+
+def _looks_tagged_hello(payload: bytes | bytearray, limits: CodecLimits) -> bool:
+    """True when ``payload`` is a Hello with a nonce followed by a tag (a keyed peer)."""
+    if len(payload) <= TAG_BYTES:
+        return False
+    try:
+        message = decode_payload(payload[:-TAG_BYTES], limits)
+    except ProtocolError:
+        return False
+    return isinstance(message, Hello) and message.auth is not None
+
+
+def _unverified(
+    payload: bytes | bytearray, limits: CodecLimits, *, expecting_hello: bool
+) -> ProtocolError:
+    """The error for a payload whose tag does not verify, saying what it looks like.
+
+    The payload is decoded as an untagged frame only to explain the refusal in the logs:
+    an untagged Hello means the peer has no key (AuthRequired); an untagged Error is most
+    likely the peer's refusal of us (kept in ``peer_error``, never acted upon).
+    """
+    what = "the peer's Hello" if expecting_hello else "a frame from the peer"
+    try:
+        plain = decode_payload(payload, limits)
+    except ProtocolError:
+        plain = None
+    if isinstance(plain, Hello) and plain.auth is None:
+        return AuthRequired(
+            "this link requires the pre-shared key and the peer's Hello carries no "
+            "authentication (is the key configured on the peer?)",
+            seq=plain.seq,
+        )
+    if isinstance(plain, Error):
+        return AuthFailed(
+            f"{what} is an untagged Error: {plain.code}: {plain.reason}",
+            seq=plain.seq,
+            peer_error=plain,
+        )
+    if plain is not None:
+        return AuthFailed(f"{what} ({plain.type} seq {plain.seq}) has no tag", seq=plain.seq)
+    return AuthFailed(
+        f"the tag of {what} does not verify (a different key, an altered frame, or a frame "
+        "of another connection or direction)"
+    )
 
 
 # --- sans-IO: UDP subscriptions ---------------------------------------------------------------

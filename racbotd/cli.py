@@ -15,10 +15,11 @@ from racbotd.config import RacbotdConfig
 
 
 def _check_config(args: argparse.Namespace) -> int:
-    from racbotd.config_file import ConfigError, dump_config, load_config
+    from racbotd.config_file import ConfigError, check_files, dump_config, load_config
 
     try:
         config = load_config(args.path)
+        check_files(config, args.path or "the embedded default")
     except ConfigError as exc:
         print(exc, file=sys.stderr)
         return 2
@@ -76,11 +77,12 @@ def run_daemon(config: RacbotdConfig, source: str) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from racbotd.config_file import ConfigError, load_config
+    from racbotd.config_file import ConfigError, check_files, load_config
 
     setup_logging(args.log_level)
     try:
         config = load_config(args.config)
+        check_files(config, args.config or "the embedded default")  # the [auth] key file
     except ConfigError as exc:
         print(exc, file=sys.stderr)
         return 2

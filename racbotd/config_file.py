@@ -61,6 +61,20 @@ def load_config(path: str | Path | None) -> RacbotdConfig:
     return parse_config(data, source)
 
 
+def check_files(config: RacbotdConfig, source: str = "<config>") -> None:
+    """Check the files a configuration names that the daemon must be able to use before
+    anything starts (today the ``[auth]`` key file: present, readable by this user, not open
+    to other users, a key); raises ConfigError. Separate from :func:`load_config`, which
+    racbotctl also uses only to find the control socket."""
+    from protocol import KeyFileError, load_key_file
+
+    if config.auth.key_file:
+        try:
+            load_key_file(config.auth.key_file)
+        except KeyFileError as exc:
+            raise ConfigError(source, [("auth.key_file", str(exc))]) from None
+
+
 def dump_config(config: RacbotdConfig) -> str:
     """The effective configuration as TOML, every field spelled out (a valid config file)."""
     return tomli_w.dumps(config.model_dump(mode="json", exclude_none=True))

@@ -2,12 +2,15 @@
 
 What ``racbotctl`` and the demo use to talk to a running ``racbotd``: connect, exchange
 Hello (role ``control``), send commands, read replies and the Telemetry the daemon pushes.
+With a pre-shared key (``key`` or ``key_file``; the daemon's ``[auth] control``) every frame
+is authenticated (PROTOCOL.md §9); a key on one side only is refused, with the reason.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import os
 
 import protocol
 from protocol import Message, Session
@@ -31,8 +34,28 @@ class ControlClient:
         self._messages = messages
 
     @classmethod
-    async def connect(cls, path: str, timeout_s: float = 5.0, robot_id: int = 0) -> ControlClient:
-        """Connect and exchange Hello; raises ControlSocketError with the reason."""
+    async def connect(
+        cls,
+        path: str,
+        timeout_s: float = 5.0,
+        robot_id: int = 0,
+        *,
+        key: bytes | None = None,
+        key_file: str | os.PathLike[str] | None = None,
+    ) -> ControlClient:
+        """Connect and exchange Hello; raises ControlSocketError with the reason.
+
+        ``key`` (or ``key_file``, read with :func:`protocol.load_key_file`) authenticates
+        the connection, for a daemon with ``[auth] control = true``.
+        """
+        if key is None and key_file is not None:
+            problem = None
+            try:
+                key = protocol.load_key_file(key_file)
+            except protocol.KeyFileError as exc:
+                problem = str(exc)
+            if problem is not None:  # raised outside: no OSError behind it (not a socket's)
+                raise ControlSocketError(problem)
         try:
             async with asyncio.timeout(timeout_s):
                 reader, writer = await asyncio.open_unix_connection(path)
@@ -41,13 +64,24 @@ class ControlClient:
                 f"cannot connect to the control socket {path}: {exc or 'timed out'} "
                 "(is racbotd running? is this user in its group?)"
             ) from None
-        session = Session("control", robot_id, accept_roles=("robot",))
-        messages = StreamMessages(reader)
-        writer.write(protocol.encode_frame(session.hello()))
+        session = Session("control", robot_id, accept_roles=("robot",), key=key)
+        messages = StreamMessages(reader, session=session)
+        writer.write(session.frame(session.hello()))
         try:
             async with asyncio.timeout(timeout_s):
                 first = await messages.next()
-        except (TimeoutError, protocol.ProtocolError, OSError) as exc:
+        except protocol.ProtocolError as exc:
+            refusal = await _refusal(messages, exc, timeout_s)
+            await close_writer(writer)
+            hint = ""
+            if isinstance(exc, protocol.AuthError) or "authenticates" in str(exc):
+                hint = " (racbotd's [auth] control and racbotctl --key-file go together)"
+            if refusal is not None:
+                what = f"refused the connection: {refusal.code}: {refusal.reason}"
+            else:
+                what = f"could not be authenticated: {exc}"
+            raise ControlSocketError(f"racbotd on {path} {what}{hint}") from None
+        except (TimeoutError, OSError) as exc:
             await close_writer(writer)
             raise ControlSocketError(f"no Hello from racbotd on {path}: {exc}") from None
         if first is None or session.check_hello(first) is not None:
@@ -58,7 +92,7 @@ class ControlClient:
     def send(self, message: Message) -> int:
         """Number ``message`` with this connection's next seq, send it; returns the seq."""
         seq = self.session.next_seq()
-        self._writer.write(protocol.encode_frame(message.model_copy(update={"seq": seq})))
+        self._writer.write(self.session.frame(message.model_copy(update={"seq": seq})))
         return seq
 
     async def next(self, timeout_s: float | None = None) -> Message | None:
@@ -82,3 +116,18 @@ class ControlClient:
         """Close the connection (bounded wait)."""
         with contextlib.suppress(OSError):
             await close_writer(self._writer)
+
+
+async def _refusal(
+    messages: StreamMessages, exc: protocol.ProtocolError, timeout_s: float
+) -> protocol.Error | None:
+    """The daemon's own (untagged) refusal, read after our failure to read its Hello (it
+    follows as soon as the daemon has read ours; ``timeout_s`` bounds the wait)."""
+    peer_error = getattr(exc, "peer_error", None)
+    if peer_error is None and not exc.fatal:
+        with contextlib.suppress(TimeoutError, OSError, protocol.ProtocolError):
+            async with asyncio.timeout(timeout_s):
+                message = await messages.next()
+                if isinstance(message, protocol.Error):
+                    peer_error = message
+    return peer_error

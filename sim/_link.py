@@ -58,13 +58,17 @@ async def server_handshake(
     writer: asyncio.StreamWriter,
     session: Session,
     timeout_s: float = HELLO_TIMEOUT_S,
+    on_error: Callable[[ProtocolError], object] | None = None,
 ) -> bool:
     """Send our Hello, then judge the peer's first message; True when the link is up.
 
     On a refusal the ``Error`` (stable code) is sent and flushed (bounded wait); the caller
-    then closes the connection.
+    then closes the connection. ``on_error`` sees a bad first frame (e.g. to count
+    authentication failures). Frames go through ``session.frame`` (tagged when the session
+    has a key, PROTOCOL.md §9; the refusal untagged); ``messages`` should read through the
+    same session.
     """
-    writer.write(protocol.encode_frame(session.hello()))
+    writer.write(session.frame(session.hello()))
     error: Error | None
     try:
         async with asyncio.timeout(timeout_s):
@@ -72,6 +76,8 @@ async def server_handshake(
     except TimeoutError:
         error = session.error("hello_expected", f"no Hello within {timeout_s:g} s")
     except ProtocolError as exc:
+        if on_error is not None:
+            on_error(exc)
         error = error_for(session, exc)
     else:
         if message is None:
@@ -80,7 +86,7 @@ async def server_handshake(
     if error is None:
         return True
     log.info("refusing %s: %s: %s", peer_name(writer), error.code, error.reason)
-    writer.write(protocol.encode_frame(error))
+    writer.write(session.frame(error))
     try:
         async with asyncio.timeout(CLOSE_TIMEOUT_S):
             await writer.drain()

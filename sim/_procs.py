@@ -4,10 +4,43 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import os
+import random
 import signal
 import socket
+from pathlib import Path
 
-__all__ = ["free_port", "stop_process"]
+__all__ = [
+    "TIMER_FLOOR_CODE",
+    "child_env",
+    "free_port",
+    "rss_mb",
+    "stable_port",
+    "stop_process",
+]
+
+SYSTEMD_VARS = ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID", "JOURNAL_STREAM", "LISTEN_FDS")
+"""Not passed to children: a child must not talk to the systemd that started its parent."""
+
+TIMER_FLOOR_CODE = """
+import json, sys
+import numpy as np
+from racbotd.config import SchedulerConfig
+from racbotd.daemon.service import _hold_cpu_dma_latency
+from racbotd.daemon.timer import _bare_floor
+rate_hz, duration_s = float(sys.argv[1]), float(sys.argv[2])
+# The same system conditions as the daemon it is compared with: the daemon holds this PM QoS
+# request (scheduler.cpu_dma_latency_us) while it runs, so the floor does too.
+qos = _hold_cpu_dma_latency(SchedulerConfig().cpu_dma_latency_us)
+jitter_us, overruns = _bare_floor(round(1e9 / rate_hz), duration_s)
+p50, p99 = np.percentile(jitter_us, (50.0, 99.0))
+print(json.dumps({"p50": float(p50), "p99": float(p99), "max": float(jitter_us.max()),
+                  "overruns": int(overruns)}))
+"""
+"""``python -c TIMER_FLOOR_CODE RATE_HZ DURATION_S``: a bare blocking timerfd loop, nothing
+else in the process (the floor of the daemon's timer), under the daemon's PM QoS request (so
+both are measured in the same system state); prints one JSON line {p50, p99, max [us],
+overruns}."""
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -15,6 +48,29 @@ def free_port(host: str = "127.0.0.1") -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
         probe.bind((host, 0))
         return int(probe.getsockname()[1])
+
+
+def stable_port(host: str = "127.0.0.1", rng: random.Random | None = None) -> int:
+    """A TCP port free on ``host`` now, *below* the kernel's ephemeral range
+    (/proc/sys/net/ipv4/ip_local_port_range): for a service restarted on the same port. A
+    port from :func:`free_port` is in that range, so while its service is down any outgoing
+    connection on the machine may take it as its source port (the restart then fails with
+    EADDRINUSE), and a client reconnecting to it may even connect to itself."""
+    rng = rng or random.Random()
+    try:
+        low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return free_port(host)
+    first = max(1024, low - 12_000)
+    for _ in range(200):
+        port = rng.randrange(first, low)
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+            try:
+                probe.bind((host, port))
+            except OSError:
+                continue
+        return port
+    return free_port(host)
 
 
 async def stop_process(process: asyncio.subprocess.Process, timeout_s: float) -> int | None:
@@ -33,3 +89,22 @@ async def stop_process(process: asyncio.subprocess.Process, timeout_s: float) ->
                 async with asyncio.timeout(timeout_s):
                     await process.wait()
     return process.returncode
+
+
+def child_env(extra: dict[str, str] | None = None) -> dict[str, str]:
+    """The environment of a child: ours without systemd's variables, unbuffered output, one
+    BLAS thread, plus ``extra``."""
+    from racbotd.cli import SINGLE_THREAD_ENV  # here: racbotd.cli imports the configuration
+
+    env = {k: v for k, v in os.environ.items() if k not in SYSTEMD_VARS}
+    env.update({"PYTHONUNBUFFERED": "1", **dict.fromkeys(SINGLE_THREAD_ENV, "1")})
+    env.update(extra or {})
+    return env
+
+
+def rss_mb(pid: int) -> float:
+    """VmRSS of ``pid`` [MiB] from /proc/PID/status."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    raise RuntimeError(f"no VmRSS line in /proc/{pid}/status")

@@ -16,6 +16,10 @@ port :data:`DEFAULT_BRAIN_PORT`). Per connection:
    reply after ``reply_timeout_s`` is *unanswered*. Every reply, ``Status`` and ``Telemetry``
    is logged, one line per event (logger ``sim.brain``).
 
+Authentication (PROTOCOL.md §9): with ``auth_key`` every frame both ways is tagged and
+verified by the connection's :class:`protocol.Session`; a daemon without the key (or with
+another) is refused at its Hello and counted in ``auth_failures``.
+
 Operator injection: :meth:`BrainService.inject` sends a command at once on every live
 connection; the CLI feeds it from stdin lines in the scenario syntax
 (:func:`sim.scenario.parse_operator_line`, reader: :func:`start_stdin_reader`).
@@ -86,6 +90,8 @@ class BrainSummary:
     """Error messages from the daemon that answer no command (e.g. about a bad frame of ours)."""
     protocol_errors: int = 0
     """Bad frames received from the daemon."""
+    auth_failures: int = 0
+    """Hellos or frames from a daemon that failed authentication (PROTOCOL.md §9)."""
     injected: int = 0
     scenarios_completed: int = 0
     """Connections on which every scenario command was sent."""
@@ -118,9 +124,14 @@ class BrainSession:
         robot_id: int = 0,
         accept_robot_id: int | None = None,
         reply_timeout_s: float = 2.0,
+        auth_key: bytes | None = None,
     ) -> None:
         self.link = Session(
-            "brain", robot_id, accept_roles={"robot"}, accept_robot_id=accept_robot_id
+            "brain",
+            robot_id,
+            accept_roles={"robot"},
+            accept_robot_id=accept_robot_id,
+            key=auth_key,
         )
         self.scenario = scenario
         self.summary = summary
@@ -292,6 +303,7 @@ class BrainService:
             (None: any).
         reply_timeout_s: after this a command without reply is unanswered.
         clock: the brain's clock [s] (``stamp_s`` and scenario timing).
+        auth_key: pre-shared key: authenticate every connection (PROTOCOL.md §9).
     """
 
     def __init__(
@@ -305,8 +317,10 @@ class BrainService:
         reply_timeout_s: float = 2.0,
         max_connections: int = 4,
         clock: Callable[[], float] = time.monotonic,
+        auth_key: bytes | None = None,
     ) -> None:
         self.scenario = scenario
+        self.auth_key = auth_key
         self.robot_id = robot_id
         self.accept_robot_id = accept_robot_id
         self.reply_timeout_s = reply_timeout_s
@@ -361,9 +375,12 @@ class BrainService:
             robot_id=self.robot_id,
             accept_robot_id=self.accept_robot_id,
             reply_timeout_s=self.reply_timeout_s,
+            auth_key=self.auth_key,
         )
-        messages = StreamMessages(reader)
-        if not await server_handshake(messages, writer, session.link):
+        messages = StreamMessages(reader, session=session.link)
+        if not await server_handshake(
+            messages, writer, session.link, on_error=self._count_auth_failure
+        ):
             return
         connection = _Connection(session, peer_name(writer))
         peer = session.link.peer
@@ -386,6 +403,11 @@ class BrainService:
                 log.info("%s %s", connection.name, line)
             log.info("daemon %s gone", connection.name)
 
+    def _count_auth_failure(self, exc: ProtocolError) -> None:
+        if isinstance(exc, protocol.AuthError):
+            self._summary.auth_failures += 1
+            log.warning("daemon failed authentication: %s", exc)
+
     async def _play(self, connection: _Connection, writer: asyncio.StreamWriter) -> None:
         session = connection.session
         while True:
@@ -393,7 +415,7 @@ class BrainService:
             for line in lines:
                 log.info("%s %s", connection.name, line)
             for message in outgoing:
-                writer.write(protocol.encode_frame(message))
+                writer.write(session.link.frame(message))
             if outgoing:
                 await writer.drain()
             wakeup = session.next_wakeup_s()
@@ -416,8 +438,9 @@ class BrainService:
                 message = await messages.next()
             except ProtocolError as exc:
                 self._summary.protocol_errors += 1
+                self._count_auth_failure(exc)
                 log.warning("%s bad frame from daemon: %s", connection.name, exc)
-                writer.write(protocol.encode_frame(error_for(session.link, exc)))
+                writer.write(session.link.frame(error_for(session.link, exc)))
                 if exc.fatal:
                     return
                 continue

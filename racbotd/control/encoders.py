@@ -22,6 +22,12 @@ by about (alpha/beta) dt under acceleration (~20 ms here); the control step remo
 bias by feeding the acceleration its own model predicts for the last interval as a known
 input (predict with omega + a dt), so the tracker only corrects the model's error.
 Displacements for odometry use the exact integer deltas, never the filtered speed.
+
+Plausibility: a delta implying a rim speed above ``encoder.max_wheel_speed_mps`` (plus
+:data:`GLITCH_SLACK_COUNTS`) cannot be motion: noise on the encoder lines or a bad bus read.
+It is rejected and counted (:attr:`WheelEncoders.glitches`); that wheel's travel over the
+tick is the tracker's prediction instead, and the next delta is taken from the glitched
+read (a counter that jumped stays jumped; a single bad read costs two rejections).
 """
 
 from __future__ import annotations
@@ -31,9 +37,12 @@ import math
 from racbotd.config import DrivetrainConfig, EncoderConfig, RobotGeometryConfig
 from racbotd.control.conventions import TWO_PI
 
-__all__ = ["AlphaBetaTracker", "WheelEncoders", "counter_delta"]
+__all__ = ["GLITCH_SLACK_COUNTS", "AlphaBetaTracker", "WheelEncoders", "counter_delta"]
 
 _exp = math.exp
+
+GLITCH_SLACK_COUNTS = 4
+"""Counts allowed above the speed bound of one read: quadrature edges a read can straddle."""
 
 
 def counter_delta(new: int, old: int, bits: int = 32) -> int:
@@ -86,12 +95,14 @@ class WheelEncoders:
         "_half",
         "_left",
         "_m_per_count",
+        "_max_counts_per_s",
         "_mod",
         "_old_l",
         "_old_r",
         "_right",
         "_total_l",
         "_total_r",
+        "glitches",
     )
 
     def __init__(
@@ -102,6 +113,9 @@ class WheelEncoders:
         self._mod = 1 << self._bits
         counts_per_wheel_rev = encoder.counts_per_motor_rev * drivetrain.gear_ratio
         self._m_per_count = TWO_PI * geometry.wheel_radius_m / counts_per_wheel_rev
+        self._max_counts_per_s = encoder.max_wheel_speed_mps / self._m_per_count
+        self.glitches = 0
+        """Counter reads rejected as implausible, both wheels, since construction."""
         self._left = AlphaBetaTracker(encoder.speed_filter_time_constant_s)
         self._right = AlphaBetaTracker(encoder.speed_filter_time_constant_s)
         self._old_l = 0
@@ -136,11 +150,15 @@ class WheelEncoders:
         dt_s: float | None,
         accel_left_mps2: float = 0.0,
         accel_right_mps2: float = 0.0,
+        elapsed_s: float | None = None,
     ) -> tuple[float, float, float, float]:
         """Return (d_left, d_right, speed_left, speed_right); no speed update if dt is None.
 
         ``accel_*`` are the rim accelerations the controller expects over the interval
         (known input of the trackers, see module docstring); zero gives a plain tracker.
+        ``elapsed_s``: time since the previous read for the plausibility bound (the step
+        passes it even when ``dt_s`` is None after a timing fault); None: ``dt_s``; no
+        check without either (or when not > 0).
         """
         half = self._half
         mod = self._mod
@@ -148,6 +166,13 @@ class WheelEncoders:
         dr = ((counts_right - self._old_r + half) % mod) - half
         self._old_l = counts_left
         self._old_r = counts_right
+        elapsed = dt_s if elapsed_s is None else elapsed_s
+        if elapsed is not None and elapsed > 0.0:
+            bound = self._max_counts_per_s * elapsed + GLITCH_SLACK_COUNTS
+            if not -bound <= dl <= bound:
+                dl = self._glitch(self._left, elapsed, bound)
+            if not -bound <= dr <= bound:
+                dr = self._glitch(self._right, elapsed, bound)
         self._total_l += dl
         self._total_r += dr
         m = self._m_per_count
@@ -157,3 +182,11 @@ class WheelEncoders:
         sl = self._left.update(float(self._total_l), dt_s, accel_left_mps2 * k)
         sr = self._right.update(float(self._total_r), dt_s, accel_right_mps2 * k)
         return dl * m, dr * m, sl * m, sr * m
+
+    def _glitch(self, tracker: AlphaBetaTracker, elapsed_s: float, bound: float) -> int:
+        """Count a rejected read; the wheel's travel is its tracked speed over the interval."""
+        self.glitches += 1
+        predicted = tracker.omega * elapsed_s
+        if not math.isfinite(predicted):
+            return 0
+        return round(max(-bound, min(bound, predicted)))

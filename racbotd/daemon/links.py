@@ -21,6 +21,11 @@ forever: connect, Hello exchange (§6), read messages, and on any failure back o
   and dropped, never answered (§7); ICMP errors (``error_received``: port unreachable while
   the service is down) are counted and the Hellos simply go on.
 
+Authentication (PROTOCOL.md §9, TCP only): with ``auth_key`` every frame both ways carries
+an HMAC-SHA256 tag; the session (:class:`protocol.Session`) tags and verifies, and any
+failure (a peer without the key, a wrong key, a bad tag, a replayed seq) is counted in
+``auth_failures`` and ends the connection; the back-off then retries as for any failure.
+
 States (``LinkState``): ``down`` (not running, or waiting out a back-off), ``connecting``
 (TCP connect in progress; UDP: sending Hellos, nothing heard), ``handshake`` (TCP connected,
 waiting for the peer's Hello), ``up``. Every change goes through ``on_state``; every event
@@ -47,8 +52,11 @@ from protocol import (
     DEFAULT_LIMITS,
     HELLO_EXPECTED,
     UDP_SUBSCRIPTION_TIMEOUT_S,
+    AuthError,
+    AuthFailed,
     CodecLimits,
     Error,
+    FrameTooLarge,
     Hello,
     LinkState,
     Message,
@@ -60,6 +68,7 @@ from protocol import (
 )
 from racbotd.daemon.streams import (
     CLOSE_TIMEOUT_S,
+    FrameTimeout,
     LatestQueue,
     StreamMessages,
     close_writer,
@@ -240,6 +249,12 @@ class LinkStats:
     """Frames handed to the transport (Hellos and Error replies included)."""
     decode_errors: int = 0
     """Bad frames or datagrams received."""
+    frames_too_large: int = 0
+    """Of those, frames (or datagrams) whose length prefix exceeded the frame size limit."""
+    frame_timeouts: int = 0
+    """Of those, frames left incomplete for ``frame_timeout_s`` (slow-loris; TCP)."""
+    auth_failures: int = 0
+    """Frames (Hellos included) that failed authentication: no key, bad tag, replayed seq."""
     dropped_out: int = 0
     """Outgoing frames dropped because the send queue was full (the oldest goes)."""
     dropped_not_up: int = 0
@@ -254,6 +269,19 @@ class LinkStats:
     def counters(self) -> dict[str, int]:
         """The integer counters, e.g. for ``Status.counters``."""
         return {key: value for key, value in asdict(self).items() if type(value) is int}
+
+    def bad_frame(self, exc: ProtocolError) -> None:
+        """Count one bad frame or datagram (and whether it was too large or timed out)."""
+        self.decode_errors += 1
+        if isinstance(exc, FrameTooLarge):
+            self.frames_too_large += 1
+        elif isinstance(exc, FrameTimeout):
+            self.frame_timeouts += 1
+
+    def log_bad_frame(self) -> bool:
+        """Whether to log the bad frame just counted: the first 10, then every 1000th (a
+        flooding peer must not flood the journal; every one is counted)."""
+        return self.decode_errors <= 10 or self.decode_errors % 1000 == 0
 
 
 class ClientLink:
@@ -273,6 +301,9 @@ class ClientLink:
         send_queue_frames: bound of the TCP send queue (drop-oldest).
         clock: monotonic seconds, for receipt stamps and the UDP timers.
         rng: for the back-off jitter (seed it for reproducible tests).
+        auth_key: pre-shared key: authenticate every frame (PROTOCOL.md §9; TCP only).
+        frame_timeout_s: a frame begun must be complete this long after, else the
+            connection is closed (``links.frame_timeout_s``; None: no limit).
     """
 
     def __init__(
@@ -290,11 +321,15 @@ class ClientLink:
         send_queue_frames: int = 64,
         clock: Callable[[], float] = time.monotonic,
         rng: random.Random | None = None,
+        auth_key: bytes | None = None,
+        frame_timeout_s: float | None = None,
     ) -> None:
         if accept_role not in ("brain", "vision"):
             raise ValueError(f"accept_role must be 'brain' or 'vision', got {accept_role!r}")
         if url.scheme == "udp" and accept_role != "vision":
             raise ValueError(f"{name}: only the vision link may use udp, got {url}")
+        if auth_key is not None and url.scheme != "tcp":
+            raise ValueError(f"{name}: authentication needs a tcp link, got {url}")
         if not 0 <= robot_id <= 255:
             raise ValueError(f"robot_id must be in 0 .. 255, got {robot_id}")
         if not hello_timeout_s > 0.0:
@@ -309,6 +344,8 @@ class ClientLink:
         self.hello_timeout_s = hello_timeout_s
         self.backoff = backoff
         self.send_queue_frames = send_queue_frames
+        self.auth_key = auth_key
+        self.frame_timeout_s = frame_timeout_s
         self.state: LinkState = "down"
         self.stats = LinkStats()
         self._on_message = on_message
@@ -348,7 +385,7 @@ class ClientLink:
         if self.state != "up" or session is None:
             self.stats.dropped_not_up += 1
             return False
-        frame = encode_frame(message.model_copy(update={"seq": session.next_seq()}), self.limits)
+        frame = session.frame(message.model_copy(update={"seq": session.next_seq()}), self.limits)
         if self._udp is not None:
             self._udp.sendto(frame)
             self.stats.frames_out += 1
@@ -470,10 +507,14 @@ class ClientLink:
     ) -> tuple[str, float | None]:
         """Hello exchange then serving; returns (why it ended, when it came up or None)."""
         self._set_state("handshake")
-        session = Session("robot", self.robot_id, accept_roles={self.accept_role})
-        messages = StreamMessages(reader, self.limits)
+        session = Session(
+            "robot", self.robot_id, accept_roles={self.accept_role}, key=self.auth_key
+        )
+        messages = StreamMessages(
+            reader, self.limits, session, frame_timeout_s=self.frame_timeout_s
+        )
         hello = session.hello()
-        writer.write(encode_frame(hello, self.limits))
+        writer.write(session.frame(hello, self.limits))
         self.stats.frames_out += 1
         error: Error | None = None
         try:
@@ -483,7 +524,12 @@ class ClientLink:
             error = session.error(HELLO_EXPECTED, f"no Hello within {self.hello_timeout_s:g} s")
             first = None
         except ProtocolError as exc:
-            self.stats.decode_errors += 1
+            self.stats.bad_frame(exc)
+            refusal = _peer_refusal(exc)
+            if refusal is not None:  # the peer's untagged refusal: close, nothing to answer
+                self.stats.handshake_failures += 1
+                return f"refused by the peer (untagged): {refusal.code}: {refusal.reason}", None
+            self._count_auth_failure(exc)
             error = error_for(session, exc)
             first = None
         except OSError as exc:
@@ -500,7 +546,7 @@ class ClientLink:
             error = session.check_hello(first)
         if error is not None:
             self.stats.handshake_failures += 1
-            await self._send_final(writer, error)
+            await self._send_final(writer, session, error)
             return f"refused the peer: {error.code}: {error.reason}", None
         assert first is not None and session.peer is not None
         self.stats.frames_in += 1
@@ -539,14 +585,32 @@ class ClientLink:
                     try:
                         message = await messages.next()
                     except ProtocolError as exc:
-                        self.stats.decode_errors += 1
-                        log.warning("%s: bad frame from the peer: %s: %s", self.name, exc.code, exc)
+                        self.stats.bad_frame(exc)
+                        untagged = _peer_refusal(exc)
+                        if untagged is not None and untagged.in_reply_to == hello_seq:
+                            # The peer judged our Hello after sending its own and refused
+                            # it, untagged (PROTOCOL.md §9): it closes; so do we.
+                            self.stats.handshake_failures += 1
+                            outcome[0] = (
+                                f"refused by the peer (untagged): {untagged.code}: "
+                                f"{untagged.reason}"
+                            )
+                            return
+                        self._count_auth_failure(exc)
+                        if self.stats.log_bad_frame():
+                            log.warning(
+                                "%s: bad frame from the peer (%d so far): %s: %s",
+                                self.name,
+                                self.stats.decode_errors,
+                                exc.code,
+                                exc,
+                            )
                         error = error_for(session, exc)
                         if exc.fatal:
-                            await self._send_final(writer, error)
+                            await self._send_final(writer, session, error)
                             outcome[0] = f"fatal protocol error from the peer: {exc.code}: {exc}"
                             return
-                        self._enqueue(queue, encode_frame(error, self.limits))
+                        self._enqueue(queue, session.frame(error, self.limits))
                         continue
                     if message is None:
                         outcome[0] = refusal[0] if refusal else "closed by the peer"
@@ -579,10 +643,17 @@ class ClientLink:
         await first_completed(read(), write())
         return outcome[0]
 
-    async def _send_final(self, writer: asyncio.StreamWriter, error: Error) -> None:
+    def _count_auth_failure(self, exc: ProtocolError) -> None:
+        if isinstance(exc, AuthError):
+            self.stats.auth_failures += 1
+            log.warning("%s: authentication failed: %s", self.name, exc)
+
+    async def _send_final(
+        self, writer: asyncio.StreamWriter, session: Session, error: Error
+    ) -> None:
         """Send a last Error before closing, waiting a bounded time for it to leave."""
         try:
-            writer.write(encode_frame(error, self.limits))
+            writer.write(session.frame(error, self.limits))
             self.stats.frames_out += 1
             async with asyncio.timeout(CLOSE_TIMEOUT_S):
                 await writer.drain()
@@ -658,7 +729,7 @@ class ClientLink:
         try:
             message = decode_datagram(data, self.limits)
         except ProtocolError as exc:  # PROTOCOL.md §7: on UDP nothing is answered
-            self.stats.decode_errors += 1
+            self.stats.bad_frame(exc)
             log.debug("%s: bad datagram dropped: %s: %s", self.name, exc.code, exc)
             return
         now_s = self._clock()
@@ -709,6 +780,11 @@ class _Datagrams(asyncio.DatagramProtocol):
     def connection_lost(self, exc: Exception | None) -> None:
         if not self.lost.done():
             self.lost.set_result(exc)
+
+
+def _peer_refusal(exc: ProtocolError) -> Error | None:
+    """The peer's untagged Error behind an AuthFailed (its refusal of us), else None."""
+    return exc.peer_error if isinstance(exc, AuthFailed) else None
 
 
 def _set_nodelay(writer: asyncio.StreamWriter) -> None:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import ipaddress
+import time
 from collections.abc import Coroutine
 from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
@@ -28,6 +29,8 @@ from protocol import CodecLimits, FrameDecoder, Message
 __all__ = [
     "CLOSE_TIMEOUT_S",
     "READ_CHUNK_BYTES",
+    "YIELD_AFTER_S",
+    "FrameTimeout",
     "LatestQueue",
     "StreamMessages",
     "close_writer",
@@ -40,6 +43,11 @@ READ_CHUNK_BYTES = 64 * 1024
 """One transport read; the decoder holds at most one partial frame plus one read."""
 CLOSE_TIMEOUT_S = 1.0
 """Bound on waiting for a closing socket (a peer that never reads must not hang shutdown)."""
+YIELD_AFTER_S = 0.0002
+"""StreamMessages yields to the event loop once it has decoded buffered frames this long
+without a suspension [s]: a flooding peer delays the 1 ms control tick by about this plus
+one frame's decode (at most ~1 ms: a 64 KiB frame of invalid waypoints), not by a whole
+64 KiB read of small frames (thousands of them, tens of milliseconds)."""
 
 
 def require_loopback(host: str) -> str:
@@ -100,8 +108,19 @@ class LatestQueue(Generic[T]):
             await self._ready.wait()
         return self._items.popleft()
 
+    def take_all(self) -> list[T]:
+        """Remove and return every queued item, oldest first (a writer sends them at once)."""
+        items = list(self._items)
+        self._items.clear()
+        return items
+
 
 # --- asyncio helpers --------------------------------------------------------------------------
+
+
+class FrameTimeout(protocol.TruncatedFrame):
+    """A frame begun was not complete within ``frame_timeout_s`` (wire code: the stream
+    stopped inside a frame, ``truncated_frame``; fatal)."""
 
 
 class StreamMessages:
@@ -109,27 +128,83 @@ class StreamMessages:
 
     ``await next()`` returns the next message, None at a clean end of stream, or raises the
     ``ProtocolError`` of one bad frame (non-fatal: call again; fatal: close the stream).
+    With a ``session``, each payload goes through :meth:`protocol.Session.read`, which
+    verifies it on an authenticated connection (PROTOCOL.md §9).
+
+    ``frame_timeout_s``: a frame whose first byte has arrived must be complete that long
+    after, else ``next()`` raises a fatal ``TruncatedFrame`` (a slow-loris peer that stops
+    inside a frame, or trickles it, holds the connection no longer). None: no limit. Silence
+    *between* frames is never timed out (an idle brain or racbotctl is normal). Fairness:
+    buffered frames decode without waiting for I/O, so after :data:`YIELD_AFTER_S` without
+    a suspension ``next()`` yields to the event loop once.
     """
 
-    def __init__(self, reader: asyncio.StreamReader, limits: CodecLimits | None = None) -> None:
+    def __init__(
+        self,
+        reader: asyncio.StreamReader,
+        limits: CodecLimits | None = None,
+        session: protocol.Session | None = None,
+        frame_timeout_s: float | None = None,
+    ) -> None:
+        if frame_timeout_s is not None and not frame_timeout_s > 0.0:
+            raise ValueError(f"frame_timeout_s must be > 0 or None, got {frame_timeout_s}")
         self._reader = reader
-        self._decoder = FrameDecoder(limits or protocol.DEFAULT_LIMITS)
+        self._limits = limits or protocol.DEFAULT_LIMITS
+        self._decoder = FrameDecoder(self._limits)
+        self._session = session
         self._ended = False
+        self._frame_timeout_s = frame_timeout_s
+        self._frame_started_s: float | None = None  # when the partial frame's first byte came
+        self._busy_since_s = time.monotonic()  # last suspension (fairness, see the docstring)
+
+    def _next_message(self) -> Message | None:
+        if self._session is None:
+            return self._decoder.next_message()
+        payload = self._decoder.next_payload()
+        return None if payload is None else self._session.read(payload, self._limits)
 
     async def next(self) -> Message | None:
         """The next message, None at end of stream; raises ProtocolError for a bad frame."""
+        if time.monotonic() - self._busy_since_s >= YIELD_AFTER_S:
+            await asyncio.sleep(0)  # buffered frames wait; the control tick may not
+            self._busy_since_s = time.monotonic()
         while True:
             if self._ended:
                 return None
-            message = self._decoder.next_message()
+            try:
+                message = self._next_message()
+            except protocol.ProtocolError:
+                self._frame_started_s = None  # that frame was consumed: a new deadline
+                raise
             if message is not None:
+                self._frame_started_s = None
                 return message
-            data = await self._reader.read(READ_CHUNK_BYTES)
+            data = await self._read()
+            self._busy_since_s = time.monotonic()
             if not data:
                 self._ended = True
                 self._decoder.end_of_stream()  # raises TruncatedFrame inside a frame
                 return None
             self._decoder.feed(data)
+
+    async def _read(self) -> bytes:
+        """One transport read; inside a frame, bounded by what is left of its deadline."""
+        timeout_s = self._frame_timeout_s
+        pending = self._decoder.buffered_bytes
+        if timeout_s is None or not pending:
+            self._frame_started_s = None
+            return await self._reader.read(READ_CHUNK_BYTES)
+        now = time.monotonic()
+        if self._frame_started_s is None:
+            self._frame_started_s = now
+        try:
+            async with asyncio.timeout(max(self._frame_started_s + timeout_s - now, 0.0)):
+                return await self._reader.read(READ_CHUNK_BYTES)
+        except TimeoutError:
+            self._ended = True
+            raise FrameTimeout(
+                f"{pending} bytes of a frame, then nothing for {timeout_s:g} s (frame timeout)"
+            ) from None
 
 
 async def close_writer(writer: asyncio.StreamWriter) -> None:
