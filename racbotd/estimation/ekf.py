@@ -24,6 +24,7 @@ Functional core: no I/O, no clock, no logging; deterministic.
 
 from __future__ import annotations
 
+import functools
 import math
 from bisect import bisect_left
 from typing import NamedTuple
@@ -74,6 +75,16 @@ class EstimatorStatus(NamedTuple):
     wheel_scale_left: float  # 1.0 unless calibrating
     wheel_scale_right: float
     history_records: int
+
+
+def _constant_jacobian(h: np.ndarray, _x: np.ndarray) -> np.ndarray:
+    """The measurement Jacobian: the camera sees x, y, h directly (constant)."""
+    return h
+
+
+def _measured_pose(x: np.ndarray) -> np.ndarray:
+    """The measurement function: the pose part of the state."""
+    return x[:3]
 
 
 def _residual(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -191,9 +202,9 @@ class OdometryVisionEKF:
         self._H[0, 0] = self._H[1, 1] = self._H[2, 2] = 1.0
         self._ekf = _PoseEKF(config, self._b, self._n)
         self._ekf.R = self._R
-        h = self._H
-        self._hjac = lambda _x: h
-        self._hx = lambda x: x[:3]
+        # Module-level callables, not lambdas: the estimator pickles (flight-recorder snapshots).
+        self._hjac = functools.partial(_constant_jacobian, self._H)
+        self._hx = _measured_pose
         self.frames_accepted = 0
         self.frames_rejected_outlier = 0
         self.frames_dropped_too_old = 0

@@ -12,22 +12,44 @@ messages.
 ``open_loop_duty`` is the filter-test's hook: after each tick the step's PWM words are
 overwritten (through the same driver) by a fixed duty, so the robot runs on a constant motor
 voltage while the step still does odometry and the EKF still fuses vision.
+
+Every run is also kept as a flight :class:`~racbotd.flight.format.Recording`
+(:attr:`Trace.recording`), the same object ``racbotctl viz`` loads from a daemon's files, so a
+scenario's overview figure is the recording's figure with every panel filled. Cost: each tick
+packs its inputs, true pose and :class:`~racbotd.control.StepOutput` into one ``struct`` of
+float64 (~1 us, 408 bytes, no Python objects kept alive for the garbage collector to walk);
+the columns are built with numpy at the end. Float64 holds every field exactly (counts are
+32-bit, PWM words 16-bit, the mode and flags small integers).
 """
 
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 import protocol
+from racbotd import __version__
 from racbotd.config import RacbotdConfig
 from racbotd.control import Pose, StepOutput, VisionSample
 from racbotd.control.interfaces import ORIGIN
 from racbotd.estimation import OdometryVisionEKF
-from racbotd.motion import Accepted, MotionPlanner
+from racbotd.flight.format import (
+    FORMAT_NAME,
+    FORMAT_VERSION,
+    TICK_FIELDS,
+    TICK_INPUT_FIELDS,
+    CommandRecord,
+    Recording,
+    VisionRecord,
+    tick_columns,
+)
+from racbotd.fpga.hostmot4 import Hostmot4Driver
+from racbotd.motion import Accepted, MotionPlanner, Refused
 from sim.disturbances import Disturbance
 from sim.lockstep import LockstepSim
 from sim.plant import PlantState
@@ -38,6 +60,17 @@ __all__ = ["TICK_HZ", "CameraSettings", "Trace", "run_lockstep"]
 
 TICK_HZ = 1000.0
 """Control rate [Hz]: the daemon's 1 kHz target."""
+TRUTH_HZ = 50.0
+"""Rate of the recording's true-pose samples [Hz] (the simulated daemon's ``G`` records)."""
+ROBOT_ID = 0
+"""The recorded robot's id (the camera frames carry this robot's observation only)."""
+
+_TRUE_FIELDS = ("t_s", "x_m", "y_m", "h_rad", "v_mps", "w_radps")
+"""Per tick, before the counts and the step's output: the tick time and the true state."""
+_TICK_ROW = struct.Struct(f"<{len(_TRUE_FIELDS) + 2 + len(TICK_FIELDS)}d")
+"""One tick as packed during the run: true state, counts (left, right), StepOutput."""
+_OUT = len(_TRUE_FIELDS) + 2
+"""Column of the first StepOutput field in a packed tick."""
 
 
 @dataclass(frozen=True)
@@ -79,6 +112,17 @@ class Trace:
     faults: int = 0
     plant: PlantConfig | None = None
     notes: list[str] = field(default_factory=list)
+    recording: Recording | None = None
+    """The run as a flight recording (every tick's inputs and StepOutput, the camera frames
+    that arrived, the true pose at 50 Hz, the commands): what the overview figure draws."""
+
+    def overview(self, title: str) -> Recording:
+        """:attr:`recording`, titled ``title`` (which of the scenario's runs it is): what a
+        scenario hands to ``ScenarioResult.overview``."""
+        if self.recording is None:
+            raise ValueError("this trace keeps no recording")
+        self.recording.header["title"] = title
+        return self.recording
 
 
 def run_lockstep(
@@ -110,51 +154,46 @@ def run_lockstep(
         )
         model.blackout = camera.blackout_s
     pending = list(script)
-    rows: list[tuple[float, ...]] = []
-    vision: list[tuple[float, float, float, float]] = []
+    packed: list[bytes] = []  # one _TICK_ROW per tick
+    vision: list[tuple[float, float, float, float, float]] = []  # capture, x, y, h, receive
+    commands: list[CommandRecord] = []
     refused = 0
-    faults = 0
     full_scale = config.control.motor.pwm_full_scale_count
     override = (
         None
         if open_loop_duty is None
         else (round(open_loop_duty[0] * full_scale), round(open_loop_duty[1] * full_scale))
     )
+    pack = _TICK_ROW.pack
 
     def observe(time_s: float, truth: PlantState, _step: object) -> VisionSample | None:
         if model is None:
             return None
         sample, frames = model.observe(time_s, truth.x_m, truth.y_m, truth.h_rad)
-        vision.extend((f.capture_time_s, f.x_m, f.y_m, f.h_rad) for f in frames)
+        vision.extend((f.capture_time_s, f.x_m, f.y_m, f.h_rad, time_s) for f in frames)
         return sample
 
     def on_tick(tick: int, out: StepOutput, truth: PlantState) -> None:
-        nonlocal refused, faults
+        nonlocal refused
         now = tick / TICK_HZ
-        faults += out.fault
         while pending and pending[0][0] <= now:
             message = pending.pop(0)[1]
             velocity = (out.v_mps, out.w_radps) if math.isfinite(out.v_mps) else (0.0, 0.0)
             result = planner.command(message, Pose(out.x_m, out.y_m, out.h_rad), now, velocity)
             refused += not isinstance(result, Accepted)
+            commands.append(_command_record(now, message, result))
         if override is not None:
             sim.driver.write_pwm(*override)
-        rows.append(
-            (
+        packed.append(
+            pack(
                 now,
                 truth.x_m,
                 truth.y_m,
                 truth.h_rad,
                 truth.v_mps,
                 truth.w_radps,
-                out.x_m,
-                out.y_m,
-                out.h_rad,
-                out.ref_x_m,
-                out.ref_y_m,
-                out.ref_v_mps,
-                out.mass_kg,
-                out.inertia_kgm2,
+                *counting.counts,
+                *out,
             )
         )
 
@@ -171,17 +210,129 @@ def run_lockstep(
         observe=observe,
         on_tick=on_tick,
     )
+    counting = _CountingDriver(sim.driver)
+    sim.driver = counting  # type: ignore[assignment]
     sim.run(duration_s, record=False)
-    a = np.asarray(rows, dtype=float)
-    vis = np.asarray(vision, dtype=float).reshape(-1, 4)
+    a = np.frombuffer(b"".join(packed), dtype=float).reshape(-1, _TICK_ROW.size // 8)
+    packed.clear()  # the bytes are in `a` now
+    recording = _recording(a, vision, commands, override, full_scale, config, seed, duration_s)
+    ticks = recording.ticks
+    vis = np.asarray(vision, dtype=float).reshape(-1, 5)
     # A frame is captured on a tick (observe runs before the step), whose true pose is row k-1.
     idx = np.clip(np.rint(vis[:, 0] * TICK_HZ).astype(int) - 1, 0, len(a) - 1)
     return Trace(
-        *(a[:, i] for i in range(a.shape[1])),
+        *(a[:, i].copy() for i in range(len(_TRUE_FIELDS))),
+        ticks["x_m"],
+        ticks["y_m"],
+        ticks["h_rad"],
+        ticks["ref_x_m"],
+        ticks["ref_y_m"],
+        ticks["ref_v_mps"],
+        ticks["mass_kg"],
+        ticks["inertia_kgm2"],
         *(vis[:, i] for i in range(4)),
         a[idx, 1],
         a[idx, 2],
         commands_refused=refused,
-        faults=faults,
+        faults=int(np.count_nonzero(ticks["fault"])),
         plant=plant,
+        recording=recording,
     )
+
+
+class _CountingDriver:
+    """The run's :class:`~racbotd.fpga.hostmot4.Hostmot4Driver`, keeping the counts of its
+    last latch: the step's inputs of the tick, for the recording. LockstepSim calls only
+    these three methods in its loop; anything else goes to the driver."""
+
+    __slots__ = ("_latch", "counts", "driver", "reload_watchdog", "write_pwm")
+
+    def __init__(self, driver: Hostmot4Driver) -> None:
+        self.driver = driver
+        self._latch = driver.latch_and_read_counts
+        self.write_pwm = driver.write_pwm
+        self.reload_watchdog = driver.reload_watchdog
+        self.counts: tuple[int, int] = (0, 0)
+
+    def latch_and_read_counts(self) -> tuple[int, int]:
+        """The driver's latch and read, remembered in :attr:`counts`."""
+        self.counts = counts = self._latch()
+        return counts
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.driver, name)
+
+
+def _command_record(
+    time_s: float, message: protocol.Command, result: Accepted | Refused
+) -> CommandRecord:
+    """A scripted command as the daemon's recorder keeps it (source: the brain)."""
+    if isinstance(result, Refused):
+        return CommandRecord(
+            time_s, "brain", message.model_dump(exclude_none=True), "refused", result.code
+        )
+    return CommandRecord(time_s, "brain", message.model_dump(exclude_none=True), "ack", None)
+
+
+def _recording(
+    a: np.ndarray,
+    vision: list[tuple[float, float, float, float, float]],
+    commands: list[CommandRecord],
+    override: tuple[int, int] | None,
+    full_scale: int,
+    config: RacbotdConfig,
+    seed: int,
+    duration_s: float,
+) -> Recording:
+    """The run's :class:`Recording` from its packed ticks ``a`` (see :data:`_TICK_ROW`)."""
+    n = len(a)
+    time_col = _OUT + TICK_FIELDS.index("time_s")
+    # Laid out as a T record after its kind: time, inputs, StepOutput.
+    table = np.zeros((n, 1 + len(TICK_INPUT_FIELDS) + len(TICK_FIELDS)))
+    table[:, 0] = a[:, time_col]
+    table[:, 1:3] = a[:, _OUT - 2 : _OUT]  # counts; watchdog_tripped, outputs_held: False
+    table[:, 1 + len(TICK_INPUT_FIELDS) :] = a[:, _OUT:]
+    ticks = tick_columns(table, first=0)
+    note = f"racbot-sim lock-step run, seed {seed}, {duration_s:g} s"
+    if override is not None:
+        # What the motors got: the step's own words were overwritten on the card each tick.
+        for side, word in zip(("left", "right"), override, strict=True):
+            ticks[f"pwm_word_{side}"] = np.full(n, word, dtype=np.int64)
+            ticks[f"duty_{side}"] = np.full(n, word / full_scale)
+        note += f"; open loop, PWM words {override[0]}, {override[1]} (the step's discarded)"
+    step = max(1, round(TICK_HZ / TRUTH_HZ))
+    keep = np.arange(0, n, step)
+    if n and keep[-1] != n - 1:
+        keep = np.append(keep, n - 1)
+    header: dict[str, Any] = {
+        "format": FORMAT_NAME,
+        "format_version": FORMAT_VERSION,
+        "racbotd_version": __version__,
+        "robot_id": ROBOT_ID,
+        "run_id": f"lockstep-seed{seed}",
+        "file_index": 0,
+        "created_unix_s": 0.0,
+        "config": config.model_dump(mode="json"),
+        "note": note,  # how it was run; a scenario adds a "title": which of its runs it is
+    }
+    return Recording(
+        header=header,
+        files=[],
+        ticks=ticks,
+        commands=commands,
+        vision=[_vision_record(i, frame) for i, frame in enumerate(vision)],
+        truth=a[keep, :4].copy(),
+    )
+
+
+def _vision_record(index: int, frame: tuple[float, float, float, float, float]) -> VisionRecord:
+    """One arrived camera frame as the daemon records it (this robot's observation only)."""
+    capture_s, x_m, y_m, h_rad, receive_s = frame
+    wire = {
+        "type": "VisionFrame",
+        "seq": index,
+        "frame": index,
+        "capture_time_s": capture_s,
+        "observations": [{"robot_id": ROBOT_ID, "x_m": x_m, "y_m": y_m, "heading_rad": h_rad}],
+    }
+    return VisionRecord(receive_s, wire, (x_m, y_m, h_rad))

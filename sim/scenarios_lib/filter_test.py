@@ -165,4 +165,6 @@ def run(seed: int) -> ScenarioResult:
             ),
         ),
     )
-    return ScenarioResult(NAME, seed, metrics, series, plots)
+    # Overview: the run with the camera (the EKF fusing vision), not the dead-reckoning one.
+    overview = tr.overview(f"open-loop duty {DUTY:g}, with the camera (EKF fusing vision)")
+    return ScenarioResult(NAME, seed, metrics, series, plots, overview=overview)

@@ -122,6 +122,9 @@ def run(seed: int) -> ScenarioResult:
     finals: list[float] = []
     overshoots: list[float] = []
     lines: list[Line] = []
+    # Overview: the run at the configured (default) K_y, the gain the daemon ships with.
+    default_ky = KinematicControllerConfig().k_y_per_m2
+    overview = None
     for i, ky in enumerate(K_Y_PER_M2):
         config = RacbotdConfig(
             control=ControlConfig(kinematic=KinematicControllerConfig(k_y_per_m2=ky))
@@ -148,6 +151,10 @@ def run(seed: int) -> ScenarioResult:
         series["t_s"] = tr.t_s
         series[f"y_ky{_k(ky)}"] = tr.y_m
         lines.append(Line("t_s", f"y_ky{_k(ky)}", f"K_y = {ky:g} 1/m^2"))
+        if ky == default_ky:
+            overview = tr.overview(
+                f"K_y = {ky:g} 1/m^2 (default); push 3 N at 1.5-1.8 s, pull 0.5 N from 5 s"
+            )
     metrics["final_error_trend_holds"] = bool(
         np.all(np.diff(finals) < TOLERANCE_M) and finals[-1] < 0.25 * finals[0]
     )
@@ -184,4 +191,4 @@ def run(seed: int) -> ScenarioResult:
             ),
         ),
     )
-    return ScenarioResult(NAME, seed, metrics, series, plots, notes)
+    return ScenarioResult(NAME, seed, metrics, series, plots, notes, overview=overview)

@@ -95,6 +95,9 @@ def run(seed: int) -> ScenarioResult:
     series: dict[str, np.ndarray] = {}
     panels: list[Panel] = []
     refused = 0
+    # Overview: the first case (heavy, m and I x1.5) with adaptation on, the daemon's default:
+    # the MRAC estimates visibly converging to the true values.
+    overview = None
     for i, (case, factor) in enumerate(CASES.items()):
         lines = []
         for adaptive in (True, False):
@@ -111,6 +114,8 @@ def run(seed: int) -> ScenarioResult:
                 camera=CameraSettings(),
             )
             refused += tr.commands_refused
+            if overview is None and adaptive:
+                overview = tr.overview(f"{case} (m, I x{factor:g}), MRAC on")
             error = np.hypot(tr.x_m - tr.ref_x_m, tr.y_m - tr.ref_y_m)
             w = (tr.t_s >= WINDOW_START_S) & (tr.ref_v_mps > 0.05)
             errors[adaptive].append(error[w])
@@ -168,4 +173,4 @@ def run(seed: int) -> ScenarioResult:
                 f"{1000 * metrics[f'tracking_rms_adaptive_m_{case}']:.2f} mm, fixed "
                 f"{1000 * metrics[f'tracking_rms_fixed_m_{case}']:.2f} mm"
             )
-    return ScenarioResult(NAME, seed, metrics, series, plots, notes)
+    return ScenarioResult(NAME, seed, metrics, series, plots, notes, overview=overview)

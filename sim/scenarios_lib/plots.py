@@ -10,7 +10,7 @@ from pathlib import Path
 
 from sim.scenarios_lib.types import ScenarioResult
 
-__all__ = ["write_figures"]
+__all__ = ["write_figures", "write_overview"]
 
 
 def write_figures(result: ScenarioResult, out_dir: Path, suffix: str = "") -> list[Path]:
@@ -56,3 +56,21 @@ def write_figures(result: ScenarioResult, out_dir: Path, suffix: str = "") -> li
         plt.close(fig)
         paths.append(path)
     return paths
+
+
+def write_overview(result: ScenarioResult, out_dir: Path, suffix: str = "") -> Path:
+    """Write ``<name>-overview<suffix>.png``: the visualiser's overview figure (field view and
+    plots over time), the same figure ``racbotctl viz --png`` draws of a recording. Drawn from
+    ``result.overview`` (the recording of the scenario's nominal run) when the scenario keeps
+    one, else from ``result.series``."""
+    from racbotd.viz.figures import write_overview_png
+    from racbotd.viz.series import from_named_series, from_recording
+
+    title = f"racbot-sim scenario {result.name}, seed {result.seed} (lock-step)"
+    if result.overview is not None:
+        header = result.overview.header
+        run = header.get("title") or header.get("note")
+        series = from_recording(result.overview, f"{title}: {run}" if run else title)
+    else:
+        series = from_named_series(result.series, title)
+    return write_overview_png(series, out_dir / f"{result.name}-overview{suffix}.png")

@@ -108,6 +108,8 @@ def run(seed: int) -> ScenarioResult:
     lines_free: list[Line] = []
     lines_cable: list[Line] = []
     lines_dist: list[Line] = []
+    # Overview: the first start, free (no cable), the nominal case of Fig. 6.
+    overview = None
     for i, start in enumerate(STARTS):
         for cable in (False, True):
             schedule = [CableForce(0.0, 1e6, *CABLE_ANCHOR_M, CABLE_TENSION_N)] if cable else []
@@ -119,6 +121,11 @@ def run(seed: int) -> ScenarioResult:
                 schedule=schedule,
                 camera=CameraSettings(),
             )
+            if overview is None and not cable:
+                overview = tr.overview(
+                    f"setPoint (0, 0, 0) from ({start.x_m:+.1f}, {start.y_m:+.1f}, "
+                    f"{start.h_rad:+.1f}), no cable"
+                )
             tail = tr.t_s > DURATION_S - FINAL_WINDOW_S
             xf, yf = float(tr.x_m[tail].mean()), float(tr.y_m[tail].mean())
             finals[cable].append(math.hypot(xf, yf))
@@ -167,4 +174,4 @@ def run(seed: int) -> ScenarioResult:
             (Panel("distance [m]", tuple(lines_dist), log_y=True),),
         ),
     )
-    return ScenarioResult(NAME, seed, metrics, series, plots, notes)
+    return ScenarioResult(NAME, seed, metrics, series, plots, notes, overview=overview)

@@ -139,4 +139,6 @@ def run(seed: int) -> ScenarioResult:
     notes = [f"disturbances: {events}; blackout {BLACKOUT_S} s (capture time)"]
     if not math.isfinite(metrics["heading_rms_after_recovery_rad"]):
         notes.append("empty recovery window")
-    return ScenarioResult(NAME, seed, metrics, series, plots, notes)
+    # Overview: the scenario's one run (wheel blocks and blackout included).
+    overview = tr.overview(f"setVelocity {SPEED_MPS:g} m/s; {events}; blackout {BLACKOUT_S} s")
+    return ScenarioResult(NAME, seed, metrics, series, plots, notes, overview=overview)

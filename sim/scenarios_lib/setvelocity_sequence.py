@@ -122,4 +122,6 @@ def run(seed: int) -> ScenarioResult:
             ),
         ),
     )
-    return ScenarioResult(NAME, seed, metrics, series, plots)
+    # Overview: the scenario's one run (the whole command sequence).
+    overview = tr.overview(f"setVelocity {SPEED_MPS:g} m/s, angles {ANGLES_RAD} rad")
+    return ScenarioResult(NAME, seed, metrics, series, plots, overview=overview)

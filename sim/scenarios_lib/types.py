@@ -9,6 +9,8 @@ from typing import Literal
 
 import numpy as np
 
+from racbotd.flight.format import Recording
+
 __all__ = [
     "Goal",
     "Line",
@@ -102,7 +104,12 @@ class PlotSpec:
 
 @dataclass
 class ScenarioResult:
-    """What one run of a scenario produced: metrics, arrays to plot, the plots, notes."""
+    """What one run of a scenario produced: metrics, arrays to plot, the plots, notes.
+
+    ``overview`` is the flight recording of the run that best represents the scenario (its
+    nominal case; the module says which): the overview figure is drawn from it as
+    ``racbotctl viz`` draws a daemon's recording. None: drawn from ``series`` instead.
+    """
 
     name: str
     seed: int
@@ -110,6 +117,7 @@ class ScenarioResult:
     series: dict[str, np.ndarray] = field(default_factory=dict)
     plots: tuple[PlotSpec, ...] = ()
     notes: list[str] = field(default_factory=list)
+    overview: Recording | None = None
 
 
 @dataclass(frozen=True)
