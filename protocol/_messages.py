@@ -32,7 +32,11 @@ MAX_ANGLE_RAD = 2.0 * math.pi
 MAX_TEXT_CHARS = 1024
 """Bound on free-text fields (reasons, fault names, link names)."""
 MAX_LIST_ITEMS = 64
-"""Bound on small lists and maps in Status/Telemetry (faults, links, counters)."""
+MAX_COUNTERS = 256
+"""Bound on Status.counters: the daemon reports ~45 today (core, loop, links, limits,
+authentication, recorder); room to grow without a protocol change."""
+"""Bound on small lists and maps in Status/Telemetry (faults, links, counters, virtual
+points)."""
 
 Seq = Annotated[
     int,
@@ -90,6 +94,13 @@ class Pose(_Wire):
     heading_rad: AngleRad
 
 
+class Point(_Wire):
+    """A planar point in the world frame (a virtual point of the reference)."""
+
+    x_m: CoordM
+    y_m: CoordM
+
+
 class TrackingError(_Wire):
     """Reference pose in the robot frame, eq. (10): x forward, y left."""
 
@@ -121,7 +132,10 @@ class Hello(_Wire):
     role: Role
     robot_id: RobotId
     auth: bytes | None = Field(
-        default=None, max_length=256, description="reserved for authentication; omit"
+        default=None,
+        max_length=256,
+        description="the sender's 16-byte connection nonce on an authenticated link "
+        "(PROTOCOL.md §9); omitted otherwise",
     )
 
 
@@ -203,7 +217,10 @@ class Status(_Wire):
     links: dict[Text, LinkState] = Field(max_length=MAX_LIST_ITEMS)
     loop: LoopStats | None = None
     faults: list[Text] = Field(max_length=MAX_LIST_ITEMS)
-    counters: dict[Text, NonNegativeInt] = Field(max_length=MAX_LIST_ITEMS)
+    counters: dict[Text, NonNegativeInt] = Field(max_length=MAX_COUNTERS)
+    recording: Text | None = Field(
+        default=None, description="the flight recorder's current file (None: not recording)"
+    )
 
 
 class Telemetry(_Wire):
@@ -235,6 +252,23 @@ class Telemetry(_Wire):
     )
     vision_age_s: float | None = Field(
         default=None, ge=0.0, description="age of the newest fused camera frame [s]"
+    )
+    v_d_mps: float | None = Field(
+        default=None, description="commanded linear velocity after the speed envelope [m/s]"
+    )
+    w_d_radps: float | None = Field(
+        default=None, description="commanded angular velocity after the envelope [rad/s]"
+    )
+    vision_pose: Pose | None = Field(
+        default=None, description="newest camera observation of this robot, world frame"
+    )
+    virtual_points: list[Point] | None = Field(
+        default=None,
+        max_length=MAX_LIST_ITEMS,
+        description="the active command's next virtual points (reference positions), in order",
+    )
+    true_pose: Pose | None = Field(
+        default=None, description="the simulated robot's true pose (sim backend only)"
     )
 
 

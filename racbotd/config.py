@@ -22,6 +22,7 @@ from protocol._messages import MAX_WAYPOINTS_HARD
 __all__ = [
     "HOSTMOT4_WINDOW_MIN_BYTES",
     "AdaptiveConfig",
+    "AuthConfig",
     "ControlConfig",
     "DrivetrainConfig",
     "DynamicsConfig",
@@ -41,6 +42,7 @@ __all__ = [
     "PointStabilisationConfig",
     "ProtocolConfig",
     "RacbotdConfig",
+    "RecorderConfig",
     "RobotConfig",
     "RobotGeometryConfig",
     "SafetyConfig",
@@ -112,6 +114,17 @@ class EncoderConfig(_Frozen):
         description="Time constant of the fading-memory alpha-beta tracker on each wheel "
         "angle [s]; theta = exp(-dt / tau). Source: assumption: 10 ms keeps the velocity-loop "
         "lag small against its 50 ms time constant while averaging ~20 ticks of quantisation.",
+    )
+    max_wheel_speed_mps: float = Field(
+        10.0,
+        gt=0.0,
+        le=1000.0,
+        description="Plausibility bound on a wheel's rim speed between two counter reads "
+        "[m/s]: a read implying more (a counter glitch, a bad bus read) is rejected, the "
+        "wheel's travel over that tick is taken from its speed tracker instead, and it is "
+        "counted (Status `encoder_glitches`). Source: about twice the motor's no-load rim "
+        "speed (12 V / k_e through the 3.71 gear at r = 30 mm: 4.7 m/s), so no real motion "
+        "is ever rejected; 1 ms at 10 m/s is ~400 counts, a glitch of 2^20 counts is 26 m.",
     )
 
 
@@ -318,6 +331,17 @@ class DynamicsConfig(_Frozen):
         20.0,
         gt=0.0,
         description="k_w, pole of the angular-velocity reference model [1/s]. Source: assumption.",
+    )
+    feedforward_time_constant_s: float = Field(
+        0.02,
+        ge=0.0,
+        le=0.2,
+        description="Low-pass time constant of the feed-forward accelerations dv_d/dt, dw_d/dt "
+        "(the backward difference of the rate-limited command) [s]; 0 = unfiltered, as in the "
+        "paper. Source: measured: each camera correction steps the pose estimate by ~0.5 mm, "
+        "the kinematic command by ~1 mm/s, and its one-tick derivative to the acceleration "
+        "limit: the PWM flipped sign ~60 times a second. 20 ms spreads a step over 20 ticks "
+        "and delays a real ramp's feed-forward by 20 ms (CONTROL.md).",
     )
 
 
@@ -1038,6 +1062,50 @@ class LinksConfig(_Frozen):
         description="Frames queued per link towards a slow peer before the oldest is dropped "
         "(and counted) [frames]. Source: assumption: several seconds of telemetry.",
     )
+    frame_timeout_s: float = Field(
+        1.0,
+        gt=0.0,
+        le=60.0,
+        description="A frame whose first byte arrived must be complete this long after, on "
+        "the brain, vision and control links; else the connection is closed (truncated_frame, "
+        "counted in Status `frame_timeouts`) [s]. Silence between frames is not timed out. "
+        "Source: RELIABILITY.md (slow-loris): a 64 KiB frame takes microseconds on loopback "
+        "and milliseconds on a LAN; a peer stuck inside one for a second is broken or hostile.",
+    )
+    max_commands_per_s: float = Field(
+        1000.0,
+        ge=0.0,
+        le=100_000.0,
+        description="Commands (setVelocity, setTrajectory, setPoint, Kick) taken per second on "
+        "one brain or control connection, a token bucket refilled at this rate; one above it "
+        "gets Error rate_limited (counted in Status `rate_limited`); Halt is never limited "
+        "[1/s]; 0 = no limit. Source: a brain streams 10-60 commands/s; the daemon held its "
+        "loop timing at 5000/s (BENCHMARKS.md, ingest steps), so 1000/s leaves a 15x margin "
+        "above a brain and 5x below what the loop absorbs.",
+    )
+    command_burst: int = Field(
+        100,
+        ge=1,
+        le=100_000,
+        description="Depth of the command token bucket [commands]: commands taken at once "
+        "after a quiet spell. Source: assumption: a few brain cycles of setVelocity plus a "
+        "trajectory, kick and status at once.",
+    )
+    max_status_per_s: float = Field(
+        20.0,
+        ge=0.0,
+        le=10_000.0,
+        description="StatusRequests answered per second on one connection (own token bucket); "
+        "more get Error rate_limited [1/s]; 0 = no limit. Source: RELIABILITY.md: a Status "
+        "sorts the loop-statistics window (~0.6 ms here), so a flood of them would starve the "
+        "1 kHz loop; racbotctl asks once, a monitor a few times a second.",
+    )
+    status_burst: int = Field(
+        10,
+        ge=1,
+        le=10_000,
+        description="Depth of the StatusRequest token bucket [requests]. Source: assumption.",
+    )
 
     @model_validator(mode="after")
     def _urls(self) -> LinksConfig:
@@ -1045,6 +1113,41 @@ class LinksConfig(_Frozen):
         _check_url(self.vision_url, ("tcp", "udp"), "links.vision_url")
         if not self.reconnect_initial_s <= self.reconnect_max_s:
             raise ValueError("reconnect_initial_s must not exceed reconnect_max_s")
+        return self
+
+
+class AuthConfig(_Frozen):
+    """Pre-shared-key authentication of the brain and control links (PROTOCOL.md section 9).
+
+    Off by default: version-1 peers without a key keep working. The key file is read and
+    checked at start (and by `racbotd check-config`); a bad one stops the start.
+    """
+
+    key_file: str = Field(
+        "",
+        description="File holding the pre-shared key as hex text, at least 32 bytes (64 hex "
+        "digits; `openssl rand -hex 32 > FILE`) [path]. Must not be readable or writable by "
+        "other users (mode 0600, or 0640 with a group for racbotctl users); the key itself "
+        "never goes in this configuration. Empty: no key. Source: issue 10, PROTOCOL.md "
+        "section 9.",
+    )
+    brain: bool = Field(
+        False,
+        description="Authenticate the brain link: HMAC-SHA256 on every frame both ways, a "
+        "brain without the key (or with another) is refused and counted in Status "
+        "`brain_auth_failures` [-]. Needs key_file. Source: issue 10; off by default.",
+    )
+    control: bool = Field(
+        False,
+        description="Authenticate the control socket: racbotctl needs --key-file; refusals "
+        "are counted in Status `control_auth_failures` [-]. Needs key_file. On top of the "
+        "socket's file mode, not instead of it. Source: issue 10; off by default.",
+    )
+
+    @model_validator(mode="after")
+    def _key_given(self) -> AuthConfig:
+        if (self.brain or self.control) and not self.key_file:
+            raise ValueError("auth.brain or auth.control needs auth.key_file (the key's file)")
         return self
 
 
@@ -1092,9 +1195,9 @@ class SafetyConfig(_Frozen):
         0.5,
         gt=0.0,
         le=60.0,
-        description="Deadman: no command from the brain for this long while in velocity "
-        "control -> controlled stop [s]. Source: assumption: a brain sends at 10-60 Hz; half "
-        "a second is 5-30 missed commands, about 0.15 m at 0.3 m/s.",
+        description="Deadman: no command (from the brain or the control socket) for this "
+        "long while in velocity control -> controlled stop [s]. Source: assumption: a brain "
+        "sends at 10-60 Hz; half a second is 5-30 missed commands, about 0.15 m at 0.3 m/s.",
     )
     require_localised: bool = Field(
         True,
@@ -1102,6 +1205,62 @@ class SafetyConfig(_Frozen):
         "pose [-]: world-frame commands need one. Halt and Kick are always taken. Source: "
         "issue 4.",
     )
+
+
+class RecorderConfig(_Frozen):
+    """The flight recorder: every tick's inputs and outputs, rotating msgpack files."""
+
+    enabled: bool = Field(
+        True,
+        description="Record every tick, command and camera frame [-] (racbotctl replay, viz). "
+        "Source: issue 7.",
+    )
+    directory: str = Field(
+        "",
+        description="Where the recording files go [path]; empty: $STATE_DIRECTORY/recordings "
+        "under systemd, else $XDG_STATE_HOME/racbotd/recordings, else "
+        "~/.local/state/racbotd/recordings. Source: assumption (XDG base directories).",
+    )
+    max_file_mb: float = Field(
+        32.0,
+        ge=0.1,
+        le=4096.0,
+        description="A new file is started past this size [MiB]; each file starts with a "
+        "snapshot of the state, so it replays on its own. Source: measured: a tick record is "
+        "~360 bytes, so ~90 s at 1 kHz per file; a snapshot costs ~1-3 ms of one tick.",
+    )
+    max_total_mb: float = Field(
+        512.0,
+        ge=0.1,
+        le=65536.0,
+        description="Oldest recording files in the directory are deleted to stay under this "
+        "[MiB] (~24 min at 1 kHz). Source: assumption: a match half with margin, a small "
+        "share of the robot's flash.",
+    )
+    max_pending_mb: float = Field(
+        8.0,
+        ge=0.1,
+        le=1024.0,
+        description="Data waiting for the disk beyond this is dropped and counted, never "
+        "waited for [MiB] (a stalled disk cannot stall the control tick). Source: "
+        "assumption: ~20 s of recording.",
+    )
+    truth_rate_hz: float = Field(
+        50.0,
+        ge=0.0,
+        le=1000.0,
+        description="True-pose samples per second recorded on the sim backend [Hz] (the "
+        "visualiser draws them); 0 = none. Source: assumption.",
+    )
+
+    @model_validator(mode="after")
+    def _total_holds_a_file(self) -> RecorderConfig:
+        if self.max_total_mb < self.max_file_mb:
+            raise ValueError(
+                f"max_total_mb ({self.max_total_mb:g}) must be at least max_file_mb "
+                f"({self.max_file_mb:g}): the budget must hold the file being written"
+            )
+        return self
 
 
 class TelemetryConfig(_Frozen):
@@ -1175,9 +1334,11 @@ class RacbotdConfig(_Frozen):
 
     robot: RobotConfig = Field(default_factory=RobotConfig)
     links: LinksConfig = Field(default_factory=LinksConfig)
+    auth: AuthConfig = Field(default_factory=AuthConfig)
     scheduler: SchedulerConfig = Field(default_factory=SchedulerConfig)
     safety: SafetyConfig = Field(default_factory=SafetyConfig)
     telemetry: TelemetryConfig = Field(default_factory=TelemetryConfig)
+    recorder: RecorderConfig = Field(default_factory=RecorderConfig)
 
     protocol: ProtocolConfig = Field(default_factory=ProtocolConfig)
     control: ControlConfig = Field(default_factory=ControlConfig)

@@ -9,6 +9,7 @@ the figures).
 
 from __future__ import annotations
 
+import math
 import platform
 import statistics
 import time
@@ -120,6 +121,58 @@ def full_step_us(ticks: int = 20_000, latency_s: float = 0.08) -> dict[str, dict
     return {"step_us": _percentiles_us(plain), "step_vision_us": _percentiles_us(vision)}
 
 
+def recorder_us(ticks: int = 20_000, snapshots: int = 30) -> dict[str, dict[str, float]]:
+    """What the flight recorder adds to the daemon's tick [us] and costs per new file [us].
+
+    A core on the simulated robot drives for 2 s (so the EKF history and the adaptation are
+    warm); then ``recorder_tick_us``: one tick record packed (what every tick pays), and
+    ``snapshot_us``: the core's snapshot that opens each new file (once per file, ~90 s).
+    """
+    from racbotd.config import RacbotdConfig
+    from racbotd.daemon.backend import open_backend
+    from racbotd.daemon.core import RobotCore
+    from racbotd.flight.recorder import FlightRecorder
+
+    config = RacbotdConfig()
+    backend = open_backend(config)
+    assert backend.robot is not None
+    core = RobotCore(config, backend.driver)
+    core.start(0.0)
+    robot, dt = backend.robot, 0.001
+    for k in range(1, 2001):
+        t = k * dt
+        robot.advance(dt)
+        if k % 16 == 0:
+            x, y, h = robot.plant.pose()
+            obs = protocol.Observation(
+                robot_id=0, x_m=x, y_m=y, heading_rad=math.remainder(h, math.tau)
+            )
+            core.vision_frame(
+                protocol.VisionFrame(seq=k, frame=k, capture_time_s=t, observations=[obs]), t
+            )
+        if k % 100 == 0:
+            core.command(
+                protocol.SetVelocity(seq=k, stamp_s=t, angle_rad=0.0, speed_mps=0.3), "brain", t
+            )
+        core.tick(t)
+    out = core.last_output
+    assert out is not None
+    recorder = FlightRecorder(config.model_dump(mode="json"), 0, 1 << 40, sink=lambda _c: None)
+    recorder.begin_file(2.0, b"")
+    perf = time.perf_counter_ns
+    records: list[int] = []
+    for k in range(ticks):
+        t0 = perf()
+        recorder.tick(2.0 + k * dt, 1000 + k, 2000 + k, False, False, out)
+        records.append(perf() - t0)
+    snaps: list[int] = []
+    for _ in range(snapshots):
+        t0 = perf()
+        core.snapshot()
+        snaps.append(perf() - t0)
+    return {"recorder_tick_us": _percentiles_us(records), "snapshot_us": _percentiles_us(snaps)}
+
+
 def _percentiles_us(samples_ns: list[int]) -> dict[str, float]:
     ordered = sorted(samples_ns)
     n = len(ordered)
@@ -156,6 +209,7 @@ def run_bench(
         },
         **decode_rate(frames_per_batch=frames, batches=batches),
         **full_step_us(10_000 if quick else 60_000),
+        **recorder_us(10_000 if quick else 50_000),
         "step_no_ekf_us": percentiles(measure_step_us(20_000 if quick else 100_000)),
         "ekf_floor_us": percentiles(ekf["filterpy_floor"]),
         "ekf_predict_us": percentiles(ekf["predict"]),
@@ -241,6 +295,8 @@ FIGURE_NOTES: dict[str, str] = {
     "unpack_floor_msgs_per_s": "floor: msgpack's bare unpack of the same payloads [msg/s]",
     "step_us": "daemon tick without a frame: latch/read, step with EKF, PWM, reload [us]",
     "step_vision_us": "the same tick fusing an 80 ms late camera frame [us]",
+    "recorder_tick_us": "flight recorder: one tick record packed, added to every tick [us]",
+    "snapshot_us": "flight recorder: the core's snapshot opening each file (~90 s) [us]",
     "step_no_ekf_us": "control step alone, dead reckoning [us]",
     "ekf_floor_us": "floor: bare filterpy predict + update [us]",
     "tick_after_sleep_us": "the same tick (plus plant sync) right after a 0.8 ms sleep [us]",

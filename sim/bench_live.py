@@ -30,7 +30,6 @@ import collections
 import contextlib
 import json
 import math
-import os
 import shutil
 import socket
 import statistics
@@ -49,9 +48,9 @@ import tomli_w
 
 import protocol
 from protocol import Message, ProtocolError, Session
-from racbotd.cli import SINGLE_THREAD_ENV
 from racbotd.daemon.streams import StreamMessages, close_writer
-from sim._procs import free_port, stop_process
+from sim._procs import TIMER_FLOOR_CODE, child_env, free_port, stop_process
+from sim._procs import rss_mb as _rss_mb
 
 __all__ = ["measure_live"]
 
@@ -75,26 +74,6 @@ HALT_LEAD_S = 0.1
 """SetVelocity -> Halt: the robot is moving when the Halt arrives."""
 INGEST_JITTER_FACTOR = 1.5
 """An ingest step holds while the daemon's jitter p99 <= this x the floor p99."""
-_SYSTEMD_VARS = ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID", "JOURNAL_STREAM", "LISTEN_FDS")
-_SINGLE_THREAD = dict.fromkeys(SINGLE_THREAD_ENV, "1")
-
-_FLOOR_CODE = """
-import json, sys
-import numpy as np
-from racbotd.config import SchedulerConfig
-from racbotd.daemon.service import _hold_cpu_dma_latency
-from racbotd.daemon.timer import _bare_floor
-rate_hz, duration_s = float(sys.argv[1]), float(sys.argv[2])
-# The same system conditions as the daemon it is compared with: the daemon holds this PM QoS
-# request (scheduler.cpu_dma_latency_us) while it runs, so the floor does too.
-qos = _hold_cpu_dma_latency(SchedulerConfig().cpu_dma_latency_us)
-jitter_us, overruns = _bare_floor(round(1e9 / rate_hz), duration_s)
-p50, p99 = np.percentile(jitter_us, (50.0, 99.0))
-print(json.dumps({"p50": float(p50), "p99": float(p99), "max": float(jitter_us.max()),
-                  "overruns": int(overruns)}))
-"""
-"""A bare blocking timerfd loop, nothing else in the process (the floor of the daemon's timer),
-under the daemon's PM QoS request (so both are measured in the same system state)."""
 
 _RECEIVER_CODE = """
 import socket, struct, sys, time
@@ -163,14 +142,6 @@ def _pcts(values: Sequence[float]) -> dict[str, float]:
     return {"p50": float(p50), "p99": float(p99)}
 
 
-def _rss_mb(pid: int) -> float:
-    """VmRSS of ``pid`` [MiB] from /proc/PID/status."""
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024.0
-    raise RuntimeError(f"no VmRSS line in /proc/{pid}/status")
-
-
 # --- processes --------------------------------------------------------------------------------
 
 
@@ -211,8 +182,7 @@ class _Processes:
         self, name: str, args: list[str], env: dict[str, str] | None = None, pipe: bool = False
     ) -> _Proc:
         """Start ``python ARGS`` in the repository root, stdout piped if asked."""
-        environ = {k: v for k, v in os.environ.items() if k not in _SYSTEMD_VARS}
-        environ.update({"PYTHONUNBUFFERED": "1", **_SINGLE_THREAD, **(env or {})})
+        environ = child_env(env)
         log_path = self.tmp / f"{name}.log"
         with open(log_path, "wb") as log_file:
             started_s = time.monotonic()
@@ -493,7 +463,9 @@ class _Run:
     async def floor(self, rate_hz: float, duration_s: float) -> dict[str, Any]:
         """The bare timerfd loop in its own process: {p50, p99, max} [us] and overruns."""
         proc = await self.procs.spawn(
-            f"floor-{rate_hz:.0f}", ["-c", _FLOOR_CODE, str(rate_hz), str(duration_s)], pipe=True
+            f"floor-{rate_hz:.0f}",
+            ["-c", TIMER_FLOOR_CODE, str(rate_hz), str(duration_s)],
+            pipe=True,
         )
         try:
             line = await self.procs.read_line(
@@ -542,10 +514,14 @@ class _Run:
                     "control_socket_path": str(self.tmp / f"ctl-{name}.sock"),
                     "reconnect_initial_s": 0.05,
                     "reconnect_max_s": 0.2,
+                    # The ingest steps measure how many commands the loop absorbs: no rate
+                    # limit in the way (links.max_commands_per_s, RELIABILITY.md).
+                    "max_commands_per_s": 0.0,
                 },
                 "scheduler": {"rate_hz": float(rate_hz), "stats_window_ticks": window_ticks},
                 "telemetry": {"rate_hz": TELEMETRY_RATE_HZ},
                 "sim": {"truth_url": f"tcp://{HOST}:{truth_port}"},
+                "recorder": {"directory": str(self.tmp / f"recordings-{name}")},
             }
             config_path = self.tmp / f"racbotd-{name}.toml"
             config_path.write_text(tomli_w.dumps(config))

@@ -33,6 +33,30 @@ def _stderr_line(text: str) -> None:
     print(text, file=sys.stderr, flush=True)
 
 
+def _soak(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from sim.soak import SoakError, format_report, run_soak
+
+    progress = None if args.json else (lambda line: print(line, flush=True))
+    try:
+        report = run_soak(
+            args.minutes,
+            args.seed,
+            args.fault_every,
+            on_progress=progress,
+            keep_logs=Path(args.keep_logs) if args.keep_logs else None,
+        )
+    except SoakError as exc:
+        print(f"racbot-sim soak: error: {exc}", file=sys.stderr)
+        return 1
+    except (KeyboardInterrupt, asyncio.CancelledError):  # every child was stopped first
+        print("racbot-sim soak: interrupted", file=sys.stderr)
+        return 130
+    print(json.dumps(report) if args.json else format_report(report))
+    return 0 if report["passed"] else 1
+
+
 def _demo(args: argparse.Namespace) -> int:
     if args.lockstep:
         return _lockstep_demo(args)
@@ -160,9 +184,10 @@ def _scenario(args: argparse.Namespace) -> int:
     result = run_scenario(args.name, args.seed)
     figures = []
     if args.out is not None:
-        from sim.scenarios_lib.plots import write_figures
+        from sim.scenarios_lib.plots import write_figures, write_overview
 
         figures = [str(p) for p in write_figures(result, Path(args.out))]
+        figures.append(str(write_overview(result, Path(args.out))))
     if args.json:
         payload = {"scenario": args.name, "seed": args.seed, **json_metrics(result.metrics)}
         if args.out is not None:
@@ -402,6 +427,15 @@ def _brain(args: argparse.Namespace) -> int:
     except ScenarioError as exc:
         print(f"racbot-sim brain: error: {exc}", file=sys.stderr)
         return 2
+    key = None
+    if args.key_file is not None:
+        from protocol import KeyFileError, load_key_file
+
+        try:
+            key = load_key_file(args.key_file)
+        except KeyFileError as exc:
+            print(f"racbot-sim brain: error: {exc}", file=sys.stderr)
+            return 2
     logging.basicConfig(level=logging.INFO, format=SERVICE_LOG_FORMAT, stream=sys.stderr)
 
     async def body(stop: asyncio.Event) -> int:
@@ -412,6 +446,7 @@ def _brain(args: argparse.Namespace) -> int:
             robot_id=args.robot_id,
             accept_robot_id=args.expect_robot_id,
             reply_timeout_s=args.reply_timeout,
+            auth_key=key,
         )
         try:
             host, port = await service.start()
@@ -601,6 +636,13 @@ def _add_service_parsers(commands: argparse._SubParsersAction) -> None:
         help="refuse a daemon with another robot_id",
     )
     brain.add_argument(
+        "--key-file",
+        default=None,
+        metavar="FILE",
+        help="pre-shared key (hex, mode 0600): authenticate the daemon's connections, as "
+        "racbotd's [auth] brain = true (PROTOCOL.md section 9)",
+    )
+    brain.add_argument(
         "--reply-timeout",
         type=_number(0.01, 60.0, " s"),
         default=2.0,
@@ -687,7 +729,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--lockstep: 16 simulated seconds)",
     )
     demo.add_argument("--json", action="store_true", help="one JSON object on stdout")
-    demo.add_argument("--keep-logs", metavar="DIR", help="copy the three processes' logs here")
+    demo.add_argument(
+        "--keep-logs",
+        metavar="DIR",
+        help="copy the three processes' logs and the daemon's flight recording (DIR/recordings: "
+        "racbotctl replay / viz --png) here",
+    )
     demo.add_argument("--lockstep", action="store_true", help="one process, simulated time")
     demo.add_argument("--seed", type=int, default=1, help="--lockstep camera seed (default 1)")
     demo.set_defaults(handler=_demo)
@@ -708,6 +755,29 @@ def build_parser() -> argparse.ArgumentParser:
         "--markdown", metavar="FILE", help="also write the figures as Markdown (BENCHMARKS.md)"
     )
     bench.set_defaults(handler=_bench)
+    soak = commands.add_parser(
+        "soak",
+        help="the live stack under a random command stream and injected faults, then checks",
+        description="Vision, racbotd (sim backend) and the brain as processes on loopback, "
+        "driven by a seeded random command stream (brain and control socket) with faults "
+        "injected at random times; then checks: no crash, daemon RSS drift < 5 MiB after "
+        "warm-up, loop statistics against a timer floor, every command answered, recovered "
+        "(sim/soak.py). Exit status 1 if a check fails.",
+    )
+    soak.add_argument(
+        "--minutes", type=_number(0.05, 1440.0, " min"), default=10.0, help="default 10"
+    )
+    soak.add_argument("--seed", type=int, default=1, help="command and fault seed (default 1)")
+    soak.add_argument(
+        "--fault-every",
+        type=_number(0.0, 3600.0, " s"),
+        default=10.0,
+        metavar="S",
+        help="mean seconds between faults (default 10; 0: none)",
+    )
+    soak.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    soak.add_argument("--keep-logs", metavar="DIR", help="copy the processes' logs here")
+    soak.set_defaults(handler=_soak)
     _add_service_parsers(commands)
     _add_scenario_parsers(commands)
     return parser

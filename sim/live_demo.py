@@ -162,6 +162,7 @@ async def _run(
             "reconnect_max_s": 0.5,
         },
         "sim": {"truth_url": f"tcp://127.0.0.1:{truth_port}"},
+        "recorder": {"directory": str(tmp / "recordings")},
     }
     config_path = tmp / "racbotd.toml"
     config_path.write_text(tomli_w.dumps(config))
@@ -300,6 +301,9 @@ async def _run(
             keep_logs.mkdir(parents=True, exist_ok=True)
             for log in tmp.glob("*.log"):
                 shutil.copy(log, keep_logs / log.name)
+            recordings = tmp / "recordings"
+            if recordings.is_dir():  # the daemon's flight recording: replay / viz --png
+                shutil.copytree(recordings, keep_logs / "recordings", dirs_exist_ok=True)
         failed = {name: code for name, code in summary.exit_codes.items() if code != 0}
         logs = {p.name: (tmp / f"{p.name}.log").read_text(errors="replace")[-2000:] for p in procs}
         shutil.rmtree(tmp, ignore_errors=True)

@@ -76,6 +76,9 @@ class ControlStep:
         self._last_target: PointTarget | None = None
         self._acc_v = 0.0  # model-predicted acceleration over the coming interval
         self._acc_w = 0.0
+        self._ff_tau = config.dynamics.feedforward_time_constant_s
+        self._dv_ff = 0.0  # low-passed feed-forward accelerations (dv_d, dw_d)
+        self._dw_ff = 0.0
 
     def reset(
         self,
@@ -99,6 +102,7 @@ class ControlStep:
         self._t = time_s
         self._last_target = None
         self._acc_v = self._acc_w = 0.0
+        self._dv_ff = self._dw_ff = 0.0
         self._initialised = True
 
     def step(
@@ -126,7 +130,12 @@ class ControlStep:
         b = self._b
         hb = 0.5 * b * self._acc_w
         d_l, d_r, s_l, s_r = enc.update(
-            counts_left, counts_right, dt if time_ok else None, self._acc_v - hb, self._acc_v + hb
+            counts_left,
+            counts_right,
+            dt if time_ok else None,
+            self._acc_v - hb,
+            self._acc_v + hb,
+            elapsed_s=dt,
         )
         self._acc_v = self._acc_w = 0.0
         pose = self.estimator.propagate(d_l, d_r, time_s)
@@ -137,6 +146,7 @@ class ControlStep:
         if not time_ok:
             enc.restart_speed(s_l, s_r)
             self.limiter.reset(0.5 * (s_l + s_r), (s_r - s_l) / b)
+            self._dv_ff = self._dw_ff = 0.0
             return self._zero_output(time_s, dt, Mode.FAULT, fault=True, pose=pose)
         v_meas = 0.5 * (s_l + s_r)
         w_meas = (s_r - s_l) / b
@@ -168,10 +178,19 @@ class ControlStep:
             raise TypeError(f"unsupported reference type {type(reference).__name__}")
         if not (_isfinite(v_cmd) and _isfinite(w_cmd)):
             self.limiter.reset(v_meas, w_meas)
+            self._dv_ff = self._dw_ff = 0.0
             return self._zero_output(time_s, dt, Mode.FAULT, fault=True, pose=pose)
 
         # Envelope, dynamics, motor.
         v_d, w_d, dv_d, dw_d, limited = self.limiter.limit(v_cmd, w_cmd, dt)
+        tau_ff = self._ff_tau
+        if tau_ff > 0.0:
+            # The backward difference of a command that steps at each camera correction is a
+            # one-tick spike at the acceleration limit; low-passed, a step feeds forward its
+            # size spread over tau_ff instead (config: feedforward_time_constant_s).
+            k = dt / (tau_ff + dt)
+            dv_d = self._dv_ff = self._dv_ff + (dv_d - self._dv_ff) * k
+            dw_d = self._dw_ff = self._dw_ff + (dw_d - self._dw_ff) * k
         dyn = self.dynamics
         tau_l, tau_r, _, _ = dyn.torques(v_d, w_d, dv_d, dw_d, v_meas, w_meas)
         inv_r = self._inv_r

@@ -11,8 +11,10 @@ Safety rules implemented here (README, "Safety"):
 - **Halt** clears the PWM on the card inside :meth:`RobotCore.command`, i.e. in the link's
   receiving callback, before any tick; the planner is halted (the next ticks brake to rest
   under control) and a running kick pulse is dropped.
-- **Operator halt**: a Halt from the control socket latches. Until a command from the control
-  socket releases it, motion commands from the brain are refused with ``operator_halt``.
+- **Operator halt**: a Halt from the control socket latches. Until a motion command from the
+  control socket releases it, motion commands from the brain are refused with
+  ``operator_halt``; so are those of control connections the shell does not let release it
+  (older than the Halt and not its sender).
 - **Deadman**: in velocity control, no command for ``safety.command_timeout_s`` -> the planner
   halts (a controlled stop). Trajectories and setPoints have an end and run on.
 - **Fault**: an exception in a tick, or the card's watchdog found tripped, clears the PWM
@@ -29,6 +31,8 @@ from __future__ import annotations
 
 import collections
 import math
+import pickle
+import re
 import traceback
 from dataclasses import dataclass
 from typing import Literal
@@ -39,6 +43,7 @@ from racbotd.config import RacbotdConfig
 from racbotd.control import ControlStep, Pose, StepOutput, VisionSample
 from racbotd.control.interfaces import Mode as StepMode
 from racbotd.estimation import OdometryVisionEKF, VisionClock, vision_sample
+from racbotd.flight.recorder import FlightRecorder
 from racbotd.fpga.hostmot4 import Hostmot4Driver
 from racbotd.motion import Accepted, Kicker, KickPulse, MotionPlanner, Refused
 
@@ -48,6 +53,7 @@ __all__ = [
     "FAULT_ACTIVE",
     "NOT_LOCALISED",
     "OPERATOR_HALT",
+    "RATE_LIMITED",
     "UNEXPECTED_MESSAGE",
     "CommandSource",
     "CoreCounters",
@@ -61,21 +67,48 @@ NOT_LOCALISED = "not_localised"
 OPERATOR_HALT = "operator_halt"
 UNEXPECTED_MESSAGE = "unexpected_message"
 FAULT_ACTIVE = "fault_active"
+RATE_LIMITED = "rate_limited"
 DAEMON_REFUSAL_CODES: dict[str, str] = {
     NOT_LOCALISED: "a motion command (setVelocity, setTrajectory, setPoint) arrived while the "
     "estimator has no pose (no vision yet, or lost); reason gives the estimator's state.",
     OPERATOR_HALT: "a motion command from the brain while an operator Halt (from the control "
-    "socket) is latched; a command from the control socket releases it.",
+    "socket) is latched, or from a control connection opened before that Halt; a command "
+    "from the connection that sent the Halt, or from a newer one, releases it.",
     FAULT_ACTIVE: "a Kick while a fault holds the outputs off, or a motion command whose "
     "clearing of the fault failed (the card could not be reconfigured); reason names the "
     "fault.",
     UNEXPECTED_MESSAGE: "a well-formed message the link does not take (e.g. a VisionFrame or "
     "a Telemetry sent to the daemon on the brain link); nothing happens.",
+    RATE_LIMITED: "a command (Halt excepted) or a StatusRequest above its connection's rate "
+    "(links.max_commands_per_s / command_burst, links.max_status_per_s / status_burst); "
+    "nothing happens, reason gives the limit. Halt is never rate-limited.",
 }
 """Refusal codes the daemon adds to the motion layer's (PROTOCOL.md section 6)."""
 
+SNAPSHOT_ATTRIBUTES = (
+    "estimator",
+    "step",
+    "planner",
+    "kicker",
+    "vision_clock",
+    "counters",
+    "fault_reason",
+    "operator_halt",
+    "last_output",
+    "card_dead",
+    "_pending_vision",
+    "_last_command_s",
+    "_kicker_on",
+)
+"""The core's state: what :meth:`RobotCore.snapshot` saves (not the driver, the config or
+the events)."""
+_DRIVER_CALL = re.compile(r"driver\.(\w+)\(")
+
 MAX_EVENTS = 256
 """Events kept for the shell between two drains (bounded: a fault storm cannot grow it)."""
+TELEMETRY_VIRTUAL_POINTS = 20
+"""Virtual points per Telemetry (``motion.virtual_point_spacing_s`` apart: 2 s ahead at the
+default 0.1 s; at most the protocol's 64)."""
 COMMAND_TYPES = (
     protocol.SetVelocity,
     protocol.SetTrajectory,
@@ -134,8 +167,16 @@ class RobotCore:
         self._min_confidence = config.estimator.vision_noise.min_confidence
         self._require_localised = config.safety.require_localised
         self._pending_vision: VisionSample | None = None
+        self.last_vision: VisionSample | None = None  # newest observation, for telemetry
         self._last_command_s = -math.inf
         self._kicker_on = False
+        self._glitches_seen = 0  # encoder reads rejected as implausible, as last logged
+        self._fault_reasons_logged: set[str] = set()  # this fault's reasons already logged
+        self.recorder: FlightRecorder | None = None
+        """The flight recorder, when recording (the shell attaches it before :meth:`start`)."""
+        self._failures: dict[str, str] = {}  # card accesses that raised in this entry point
+        self._tick_counts: tuple[int, int] | None = None  # latched in the current tick
+        self._fault_counts: tuple[int, int] | None = None  # latched while clearing a fault
 
     # --- lifecycle ---------------------------------------------------------------------------
     def start(self, now_s: float) -> None:
@@ -144,11 +185,28 @@ class RobotCore:
         c_l, c_r = self.driver.latch_and_read_counts()
         self.step.reset(c_l, c_r, now_s)
         self.events.append("card configured, counters latched; control step reset")
+        if self.recorder is not None:
+            self.recorder.begin_file(now_s, self.snapshot())
 
     def shutdown(self) -> None:
         """Fail-safe stop of the card: PWM cleared first, outputs disabled (may raise)."""
         self.kicker.cancel()
         self.driver.shutdown()
+        if self.recorder is not None:
+            self.recorder.flush()
+
+    def snapshot(self) -> bytes:
+        """The state (:data:`SNAPSHOT_ATTRIBUTES`) as bytes: each recording file starts with
+        one, so a replay can start there. A pickle: read it only from trusted files."""
+        return pickle.dumps(
+            {name: getattr(self, name) for name in SNAPSHOT_ATTRIBUTES},
+            protocol=pickle.HIGHEST_PROTOCOL,
+        )
+
+    def restore(self, snapshot: bytes) -> None:
+        """Set the state from a :meth:`snapshot` (offline replay)."""
+        for name, value in pickle.loads(snapshot).items():
+            setattr(self, name, value)
 
     # --- state -------------------------------------------------------------------------------
     @property
@@ -175,17 +233,24 @@ class RobotCore:
         """
         self.counters.ticks += 1
         if self.card_dead:
+            if self.recorder is not None:
+                self.recorder.tick_error(now_s, {}, "card dead: not touched", None)
             return None
+        self._tick_counts = None
         try:
             return self._tick(now_s)
         except Exception as exc:
             self.counters.tick_exceptions += 1
+            self._note_failure(exc)
             where = traceback.extract_tb(exc.__traceback__)[-1]
-            self.enter_fault(
+            message = (
                 f"exception in the control tick: {type(exc).__name__}: {exc} "
-                f"({where.filename.rsplit('/', 1)[-1]}:{where.lineno})",
-                now_s,
+                f"({where.filename.rsplit('/', 1)[-1]}:{where.lineno})"
             )
+            self.enter_fault(message, now_s)
+            if self.recorder is not None:
+                self.recorder.tick_error(now_s, self._failures, message, self._tick_counts)
+            self._failures = {}
             return None
 
     def _tick(self, now_s: float) -> StepOutput:
@@ -198,13 +263,16 @@ class RobotCore:
                 f"deadman: no command for {now_s - self._last_command_s:.2f} s in velocity "
                 f"control (safety.command_timeout_s = {self._timeout_s:g} s): stopping"
             )
-        c_l, c_r = driver.latch_and_read_counts()
+        c_l, c_r = self._tick_counts = driver.latch_and_read_counts()
         out = self.step.step(c_l, c_r, now_s, planner.sample(now_s))
         self.last_output = out
         if out.fault:
             self.counters.step_faults += 1
         self.counters.saturated_ticks += out.saturated
-        if self.fault_reason is None and driver.watchdog_tripped():
+        if self.step.encoders.glitches != self._glitches_seen:
+            self._encoder_glitch(now_s)
+        tripped = driver.watchdog_tripped()
+        if self.fault_reason is None and tripped:
             self.enter_fault(
                 "the card's watchdog tripped (no reload within fpga.watchdog_timeout_us): "
                 "PWM was cut",
@@ -220,7 +288,24 @@ class RobotCore:
             driver.write_pwm(0, 0)
         driver.reload_watchdog()
         self._fuse_pending_vision()
+        recorder = self.recorder
+        if recorder is not None:
+            recorder.tick(now_s, c_l, c_r, tripped, self.fault_reason is not None, out)
+            if recorder.rotation_due:
+                recorder.begin_file(now_s, self.snapshot())
         return out
+
+    def _encoder_glitch(self, now_s: float) -> None:
+        """Log rejected encoder reads: the 1st, 2nd, 4th, 8th, ... (a broken encoder at
+        1 kHz must not flood the log); every one is counted in Status."""
+        glitches = self.step.encoders.glitches
+        if glitches & (glitches - 1) == 0 or self._glitches_seen == 0:
+            self.events.append(
+                f"encoder: implausible counter read rejected at t={now_s:.3f} s ({glitches} so "
+                f"far; bound control.encoder.max_wheel_speed_mps = "
+                f"{self.config.control.encoder.max_wheel_speed_mps:g} m/s)"
+            )
+        self._glitches_seen = glitches
 
     def _fuse_pending_vision(self) -> None:
         """Fuse the newest camera frame *after* the tick's PWM write and watchdog reload.
@@ -239,6 +324,7 @@ class RobotCore:
         try:
             self._outputs_off()
         except Exception as exc:
+            self._note_failure(exc)
             self.card_dead = True
             reason += (
                 f"; clearing the PWM failed too ({type(exc).__name__}: {exc}): no more card "
@@ -246,44 +332,116 @@ class RobotCore:
             )
         if self.fault_reason is None:
             self.counters.faults += 1
+            self._fault_reasons_logged.clear()
         self.fault_reason = reason
-        self.events.append(f"FAULT at t={now_s:.3f} s: {reason}")
+        # A fault met on every tick (a card that keeps raising) is one log line per reason
+        # while it lasts, not 1000 a second.
+        if reason not in self._fault_reasons_logged:
+            if len(self._fault_reasons_logged) < MAX_EVENTS:
+                self._fault_reasons_logged.add(reason)
+            self.events.append(f"FAULT at t={now_s:.3f} s: {reason}")
+
+    def external_fault(self, reason: str, now_s: float) -> None:
+        """A fault the shell found (the loop itself failed): recorded, then :meth:`enter_fault`."""
+        self.enter_fault(reason, now_s)
+        if self.recorder is not None:
+            self.recorder.fault(now_s, reason, self._failures)
+            self.recorder.flush()
+        self._failures = {}
+
+    def _note_failure(self, exc: BaseException) -> None:
+        """Remember which card access raised (the replay raises there again)."""
+        for frame in reversed(traceback.extract_tb(exc.__traceback__)):
+            if frame.filename == __file__:
+                match = _DRIVER_CALL.search(frame.line or "")
+                if match is not None:
+                    self._failures[match.group(1)] = f"{type(exc).__name__}: {exc}"
+                return
 
     # --- messages ------------------------------------------------------------------------------
     def vision_frame(self, frame: protocol.VisionFrame, receive_s: float) -> None:
         """A camera frame arrived at ``receive_s`` (local clock): the next tick fuses this
         robot's observation in it (the newest frame wins)."""
         self.counters.vision_frames += 1
+        if self.recorder is not None:
+            self.recorder.vision(receive_s, self._frame_record(frame))
         sample = vision_sample(
             frame, self.robot_id, self.vision_clock, receive_s, self._min_confidence
         )
         if sample is not None:
             self.counters.vision_samples += 1
             self._pending_vision = sample
+            self.last_vision = sample
 
     def command(
-        self, message: protocol.Command, source: CommandSource, now_s: float
+        self,
+        message: protocol.Command,
+        source: CommandSource,
+        now_s: float,
+        may_release_halt: bool = True,
     ) -> Accepted | KickPulse | Refused:
-        """Execute a command received at ``now_s``; the result becomes an Ack or an Error."""
+        """Execute a command received at ``now_s``; the result becomes an Ack or an Error.
+
+        ``may_release_halt``: a motion command from the control socket may release an
+        operator halt (the shell allows it only to the connection that sent the Halt or to
+        one opened after it).
+        """
         counters = self.counters
         counters.commands += 1
-        result = self._command(message, source, now_s)
+        self._fault_counts = None
+        result = self._command(message, source, now_s, may_release_halt)
         if isinstance(result, Refused):
             counters.refusals += 1
         else:
             counters.acks += 1
+        if self.recorder is not None:
+            self.recorder.command(
+                now_s,
+                source,
+                message.model_dump(exclude_none=True),
+                "refused" if isinstance(result, Refused) else "ack",
+                result.code if isinstance(result, Refused) else None,
+                self._fault_counts,
+                self._failures,
+                may_release_halt,
+            )
+        self._failures = {}
         return result
 
+    def _frame_record(self, frame: protocol.VisionFrame) -> dict[str, object]:
+        """What a replay needs of a camera frame: its header and this robot's observations."""
+        return {
+            "type": "VisionFrame",
+            "seq": frame.seq,
+            "frame": frame.frame,
+            "capture_time_s": frame.capture_time_s,
+            "observations": [
+                obs.model_dump(exclude_none=True)
+                for obs in frame.observations
+                if obs.robot_id == self.robot_id
+            ],
+        }
+
     def _command(
-        self, message: protocol.Command, source: CommandSource, now_s: float
+        self,
+        message: protocol.Command,
+        source: CommandSource,
+        now_s: float,
+        may_release_halt: bool,
     ) -> Accepted | KickPulse | Refused:
         if isinstance(message, protocol.Halt):
             return self.halt(source, now_s)
         if isinstance(message, protocol.Kick):
             return self._kick(message, source, now_s)
-        if source == "control" and self.operator_halt:
+        if source == "control" and self.operator_halt and may_release_halt:
             self.operator_halt = False
             self.events.append("operator halt released by a command from the control socket")
+        elif self.operator_halt and source == "control":
+            return Refused(
+                OPERATOR_HALT,
+                "another racbotctl connection's Halt is in force; a command on the "
+                "connection that sent it, or on a new one, releases it",
+            )
         elif self.operator_halt:
             return self._operator_halt_refusal()
         if self._require_localised and not self.estimator.localised:
@@ -338,6 +496,7 @@ class RobotCore:
             try:
                 self._outputs_off()
             except Exception as exc:
+                self._note_failure(exc)
                 self.enter_fault(f"clearing the PWM on Halt failed: {exc}", now_s)
         if source == "control":
             self.operator_halt = True
@@ -358,8 +517,9 @@ class RobotCore:
             return False  # no more card access: the watchdog holds the bridges cut
         try:
             self.driver.configure()
-            c_l, c_r = self.driver.latch_and_read_counts()
+            c_l, c_r = self._fault_counts = self.driver.latch_and_read_counts()
         except Exception as exc:
+            self._note_failure(exc)
             self.enter_fault(
                 f"reconfiguring the card to clear the fault failed: {type(exc).__name__}: {exc}",
                 now_s,
@@ -388,6 +548,8 @@ class RobotCore:
         if pose is None:
             return None
         status = self.estimator.status()
+        vision = self.last_vision
+        vision_pose = None if vision is None else _wire_pose(vision.x_m, vision.y_m, vision.h_rad)
         tracking = out.mode in (StepMode.TRACK, StepMode.APPROACH, StepMode.ALIGN)
         reference = _wire_pose(out.ref_x_m, out.ref_y_m, out.ref_h_rad) if tracking else None
         error = (
@@ -418,10 +580,30 @@ class RobotCore:
             vision_age_s=status.last_vision_age_s
             if math.isfinite(status.last_vision_age_s) and status.last_vision_age_s >= 0.0
             else None,
+            v_d_mps=out.v_d_mps if math.isfinite(out.v_d_mps) else None,
+            w_d_radps=out.w_d_radps if math.isfinite(out.w_d_radps) else None,
+            vision_pose=vision_pose,
+            virtual_points=self._telemetry_virtual_points(out.time_s),
         )
 
+    def _telemetry_virtual_points(self, time_s: float) -> list[protocol.Point] | None:
+        """The planner's next virtual points from ``time_s`` as wire Points (repeats of one
+        point, as a setPoint's, collapse to one); None when it has none (idle, halted)."""
+        points: list[protocol.Point] = []
+        last: tuple[float, float] | None = None
+        bound = MAX_FIELD_COORD_M
+        for ref in self.planner.virtual_points(time_s, TELEMETRY_VIRTUAL_POINTS):
+            xy = (ref[0], ref[1])
+            if xy == last or not all(math.isfinite(v) and abs(v) <= bound for v in xy):
+                continue
+            last = xy
+            points.append(protocol.Point(x_m=xy[0], y_m=xy[1]))
+        return points or None
+
     def pose_message(self) -> protocol.Pose | None:
-        """The estimated pose as a wire Pose (None before a finite one exists)."""
+        """The estimated pose as a wire Pose (None when not localised: PROTOCOL.md, Status)."""
+        if not self.estimator.localised:
+            return None
         pose = self.estimator.pose
         return _wire_pose(pose.x_m, pose.y_m, pose.h_rad)
 

@@ -7,9 +7,10 @@ handled synchronously in the reader task that decoded them: a Halt reaches the c
 same callback (no queue hop, no tick boundary).
 
 Start-up order (a bad step stops the start before anything moves):
-  backend opened -> control socket bound -> links started -> ground-truth feed (sim) ->
-  start-up objects frozen for the collector, PM QoS request -> card configured, counters
-  latched -> timer started -> first tick ran -> READY=1 (sent from that tick).
+  [auth] key file read -> backend opened -> control socket checked and bound -> links
+  started -> ground-truth feed (sim) -> start-up objects frozen for the collector, PM QoS
+  request -> card configured, counters latched -> timer started -> first tick ran ->
+  READY=1 (sent from that tick).
 Shutdown (SIGTERM/SIGINT or :meth:`Daemon.request_stop`): timer stopped -> PWM cleared and
 outputs disabled -> STOPPING=1 -> links and control clients closed -> backend closed.
 """
@@ -36,12 +37,28 @@ from protocol import Error, Message, ProtocolError, Session, error_for
 from racbotd import __version__
 from racbotd.config import RacbotdConfig
 from racbotd.daemon.backend import Backend, open_backend
-from racbotd.daemon.core import COMMAND_TYPES, UNEXPECTED_MESSAGE, CommandSource, RobotCore
-from racbotd.daemon.links import Backoff, ClientLink, parse_link_url
+from racbotd.daemon.core import (
+    COMMAND_TYPES,
+    RATE_LIMITED,
+    UNEXPECTED_MESSAGE,
+    CommandSource,
+    RobotCore,
+)
+from racbotd.daemon.limits import ConnectionLimits
+from racbotd.daemon.links import Backoff, ClientLink, LinkStats, parse_link_url
 from racbotd.daemon.notify import Notifier
+from racbotd.daemon.security import (
+    check_control_directory,
+    check_control_socket,
+    exposure_warnings,
+    load_auth_key,
+)
 from racbotd.daemon.streams import LatestQueue, StreamMessages, close_writer
-from racbotd.daemon.timer import PeriodicTimer, TickInfo
+from racbotd.daemon.timer import LoopSnapshot, PeriodicTimer, TickInfo
+from racbotd.flight.recorder import FlightRecorder
+from racbotd.flight.writer import RecordingWriter, default_directory
 from racbotd.motion import Refused
+from racbotd.paths import control_socket_path
 
 __all__ = ["Daemon", "control_socket_path"]
 
@@ -55,19 +72,6 @@ LOOP_STATS_MAX_AGE_S = 0.5
 """How often the systemd STATUS= line is refreshed [s]."""
 
 
-def control_socket_path(config: RacbotdConfig, environ: dict[str, str] | None = None) -> str:
-    """The control socket's path: the configured one, else a per-user runtime location."""
-    env = os.environ if environ is None else environ
-    configured = config.links.control_socket_path
-    if configured:
-        return configured
-    if env.get("RUNTIME_DIRECTORY"):
-        return os.path.join(env["RUNTIME_DIRECTORY"].split(":")[0], "control.sock")
-    if env.get("XDG_RUNTIME_DIR"):
-        return os.path.join(env["XDG_RUNTIME_DIR"], "racbotd.sock")
-    return f"/tmp/racbotd-{os.getuid()}.sock"
-
-
 @dataclass(eq=False)  # hashed by identity: kept in a set
 class _ControlClient:
     """One racbotctl connection: its session and its bounded outgoing queue."""
@@ -75,6 +79,10 @@ class _ControlClient:
     session: Session
     writer: asyncio.StreamWriter
     queue: LatestQueue[bytes] = field(default_factory=lambda: LatestQueue(CONTROL_QUEUE_FRAMES))
+    limits: ConnectionLimits | None = None
+    halt_generation: int = 0
+    """The daemon's operator-halt generation this client has seen: when it connected, or
+    of the Halt it sent. Only a client that has seen the latest Halt may release it."""
 
 
 class Daemon:
@@ -98,6 +106,7 @@ class Daemon:
         self.backend: Backend | None = None
         self.core: RobotCore | None = None
         self.timer: PeriodicTimer | None = None
+        self.recording: RecordingWriter | None = None
         self.brain: ClientLink | None = None
         self.vision: ClientLink | None = None
         self.control_path = control_socket_path(config)
@@ -108,17 +117,32 @@ class Daemon:
         self._control_server: asyncio.AbstractServer | None = None
         self._control_clients: set[_ControlClient] = set()
         self._control_tasks: set[asyncio.Task[None]] = set()
+        self.control_stats = LinkStats()
+        """The control socket's counters over all its connections (bad frames, connects)."""
+        self.control_refused = 0
+        """Control connections refused: links.max_control_clients already connected."""
+        self.rate_limited = 0
+        """Messages refused with rate_limited, every connection (racbotd.daemon.limits)."""
+        self._brain_limits: ConnectionLimits | None = None  # renewed on every brain connection
         self._watchdog_due_s = 0.0
         self._exceptions_at_watchdog = 0
         self._status_due_s = 0.0
         self._pm_qos_fd: int | None = None
+        self._auth_key: bytes | None = None
+        self.control_auth_failures = 0
+        """Control-socket connections or frames that failed authentication (PROTOCOL.md §9)."""
         rate = config.telemetry.rate_hz
         self._telemetry_period_s = 1.0 / rate if rate > 0.0 else math.inf
         self._telemetry_due_s = math.inf if rate <= 0.0 else 0.0
         self._loop_stats_cache: tuple[float, protocol.LoopStats] | None = None
+        self._loop_snapshot: LoopSnapshot | None = None  # the one behind the cache
         self._brain_scratch = Session("robot", config.robot.id, accept_roles=())
+        self._halt_generation = 0  # operator Halts so far (see _ControlClient)
         self.halt_latency_us: int | None = None
         """Last Halt's stamp_s -> PWM cleared [us], when the stamp is on this host's clock."""
+        truth_rate = config.recorder.truth_rate_hz
+        self._truth_record_period_s = 1.0 / truth_rate if truth_rate > 0.0 else math.inf
+        self._truth_record_due_s = 0.0
 
     # --- lifecycle ---------------------------------------------------------------------------
     def request_stop(self) -> None:
@@ -140,6 +164,10 @@ class Daemon:
 
     async def _start(self) -> None:
         config = self.config
+        # The key file first: a bad one (KeyFileError) stops the start before anything runs.
+        self._auth_key = load_auth_key(config)
+        for level, line in exposure_warnings(config):
+            log.log(level, "%s", line)
         self.backend = backend = open_backend(config)
         log.info(
             "backend %s opened%s",
@@ -147,6 +175,8 @@ class Daemon:
             f" ({config.fpga.device_path})" if backend.name == "hostmot4" else "",
         )
         self.core = core = RobotCore(config, backend.driver)
+        if config.recorder.enabled:
+            self._start_recorder(core)
         await self._start_control_socket()
         links = config.links
         backoff = Backoff(
@@ -161,6 +191,7 @@ class Daemon:
             "backoff": backoff,
             "send_queue_frames": links.send_queue_frames,
             "on_state": self._on_link_state,
+            "frame_timeout_s": links.frame_timeout_s,
         }
         self.brain = ClientLink(
             "brain",
@@ -168,6 +199,7 @@ class Daemon:
             accept_role="brain",
             on_message=self._on_brain_message,
             rng=random.Random(),
+            auth_key=self._auth_key if config.auth.brain else None,
             **common,  # type: ignore[arg-type]
         )
         self.vision = ClientLink(
@@ -213,6 +245,36 @@ class Daemon:
             await self.ready.wait()
         log.info("ready")
 
+    def _start_recorder(self, core: RobotCore) -> None:
+        """The flight recorder: the core packs, a writer thread writes (raises OSError when
+        the directory cannot be used: before anything else started)."""
+        rec = self.config.recorder
+        directory = rec.directory or default_directory()
+        max_file = int(rec.max_file_mb * 2**20)
+        recorder = FlightRecorder(
+            self.config.model_dump(mode="json"),
+            self.config.robot.id,
+            max_file,
+            created_unix_s=time.time(),
+        )
+        try:
+            self.recording = RecordingWriter(
+                directory,
+                recorder.run_id,
+                max_file_bytes=max_file,
+                max_total_bytes=int(rec.max_total_mb * 2**20),
+                max_pending_bytes=int(rec.max_pending_mb * 2**20),
+            )
+        except OSError as exc:
+            raise OSError(
+                exc.errno,
+                f"recorder.directory {directory} cannot be used: {exc.strerror or exc} "
+                "(set another, or recorder.enabled = false)",
+            ) from None
+        recorder.set_sink(self.recording.submit)
+        core.recorder = recorder
+        log.info("flight recorder: %s (run %s)", directory, recorder.run_id)
+
     async def _shutdown(self) -> None:
         if self.timer is not None:
             self.timer.stop()
@@ -222,6 +284,15 @@ class Daemon:
                 log.info("PWM cleared, outputs disabled")
             except Exception:
                 log.exception("fail-safe shutdown of the card failed")
+        if self.recording is not None:
+            if self.core is not None and self.core.recorder is not None:
+                self.core.recorder.flush()
+            self.recording.close()
+            log.info(
+                "flight recorder: %d bytes in %s",
+                self.recording.stats.bytes_written,
+                self.recording.current_path,
+            )
         self.notifier.stopping()
         if self._pm_qos_fd is not None:
             os.close(self._pm_qos_fd)  # releases the PM QoS request
@@ -255,6 +326,8 @@ class Daemon:
         core.tick(now)
         if core.events:
             self._drain_events()
+        if now >= self._truth_record_due_s and core.recorder is not None:
+            self._record_truth(now)
         if not self.ready.is_set():
             # READY=1 from the first tick itself: the backend is open and the loop runs.
             self.ready.set()
@@ -272,10 +345,23 @@ class Daemon:
         elif backend.truth_due(now):
             backend.publish_truth(now)
 
+    def _record_truth(self, now: float) -> None:
+        """The simulated robot's true pose into the recording (visualiser, scenario plots)."""
+        self._truth_record_due_s = now + self._truth_record_period_s
+        backend, core = self.backend, self.core
+        if backend is None or backend.robot is None or core is None or core.recorder is None:
+            self._truth_record_due_s = math.inf  # not a simulated robot: nothing to record
+            return
+        x, y, h = backend.robot.plant.pose()
+        core.recorder.truth(now, x, y, h)
+
     def _watchdog(self, now: float) -> None:
         """WATCHDOG=1 only from a healthy loop: ticking, and no tick raised since the last."""
         core = self.core
         assert core is not None
+        recording, recorder = self.recording, core.recorder
+        if recording is not None and recorder is not None and recording.take_dropped():
+            recorder.request_rotation()  # the file has a gap: the next one replays
         interval = self.notifier.watchdog_interval_s
         self._watchdog_due_s = now + (interval if interval is not None else STATUS_PERIOD_S)
         exceptions = core.counters.tick_exceptions
@@ -291,7 +377,7 @@ class Daemon:
         """The tick callback itself raised (the core never does): zero the motors, fault."""
         log.error("control loop stopped by %s: %s", type(exc).__name__, exc)
         if self.core is not None:
-            self.core.enter_fault(
+            self.core.external_fault(
                 f"control loop stopped: {type(exc).__name__}: {exc}", self.clock()
             )
             self._drain_events()
@@ -309,7 +395,9 @@ class Daemon:
         assert self.brain is not None
         # ClientLink.send numbers every message with the connection's seq: the scratch
         # session only builds the replies.
-        self._dispatch(message, "brain", receive_s, self._brain_scratch, self.brain.send)
+        self._dispatch(
+            message, "brain", receive_s, self._brain_scratch, self.brain.send, self._brain_limits
+        )
 
     def _on_vision_message(self, message: Message, receive_s: float) -> None:
         core = self.core
@@ -326,14 +414,30 @@ class Daemon:
         receive_s: float,
         session: Session,
         send: Callable[[Message], object],
+        limits: ConnectionLimits | None = None,
+        client: _ControlClient | None = None,
     ) -> None:
-        """Answer one message from a commander (the brain or a control client)."""
+        """Answer one message from a commander (the brain or a control client); ``limits``:
+        that connection's rate limits (a message over them gets ``rate_limited``);
+        ``client``: the control connection it came from."""
         core, backend = self.core, self.backend
         assert core is not None and backend is not None
+        if limits is not None and (over := limits.refusal(message, receive_s)) is not None:
+            self.rate_limited += 1
+            if limits.limited == 1 or limits.limited % 1000 == 0:
+                log.warning("%s: rate limited (%d so far): %s", source, limits.limited, over)
+            send(session.error(RATE_LIMITED, over, in_reply_to=message.seq))
+            return
         if isinstance(message, COMMAND_TYPES):
             now = self.clock()
             backend.sync(now)
-            result = core.command(message, source, now)
+            # An operator Halt is released only by the connection that sent it or by one
+            # opened after it: not by the next repeat of another operator's stream.
+            may_release = client is None or client.halt_generation == self._halt_generation
+            result = core.command(message, source, now, may_release_halt=may_release)
+            if client is not None and isinstance(message, protocol.Halt):
+                self._halt_generation += 1
+                client.halt_generation = self._halt_generation
             if core.events:
                 self._drain_events()
             if isinstance(result, Refused):
@@ -381,6 +485,7 @@ class Daemon:
         if not fresh and cached is not None and now - cached[0] < LOOP_STATS_MAX_AGE_S:
             return cached[1]
         snap = self.timer.stats.snapshot()  # percentiles over the window: ~0.6 ms
+        self._loop_snapshot = snap
 
         def f(value: float) -> float:
             return value if value == value and value >= 0.0 else 0.0
@@ -410,9 +515,10 @@ class Daemon:
         core = self.core
         assert core is not None
         counters = {k: v for k, v in vars(core.counters).items() if isinstance(v, int)}
+        loop = self.loop_stats(fresh=True)  # one snapshot (a sort of the window) per Status
         if self.timer is not None:
             counters["loop_overruns"] = self.timer.stats.overruns
-            snap = self.timer.stats.snapshot()
+            snap = self._loop_snapshot
             for name in ("tick_p50_us", "tick_p99_us", "tick_max_us"):
                 value = getattr(snap, name)
                 if math.isfinite(value):
@@ -427,6 +533,14 @@ class Daemon:
         for link in (self.brain, self.vision):
             if link is not None:
                 counters[f"{link.name}_connects"] = link.stats.connects
+        counters.update(self._reliability_counters())
+        brain_auth = self.brain.stats.auth_failures if self.brain is not None else 0
+        counters["brain_auth_failures"] = brain_auth
+        counters["control_auth_failures"] = self.control_auth_failures
+        counters["auth_failures"] = brain_auth + self.control_auth_failures
+        if self.recording is not None:
+            for name, value in vars(self.recording.stats).items():
+                counters[f"recorder_{name}"] = value
         return protocol.Status(
             seq=seq,
             in_reply_to=in_reply_to,
@@ -436,10 +550,33 @@ class Daemon:
             localised=est.localised,
             pose=core.pose_message(),
             links=self.link_states(),
-            loop=self.loop_stats(fresh=True),
+            loop=loop,
             faults=core.faults + ([] if est.localised else [est.reason]),
             counters=counters,
+            recording=self.recording.current_path if self.recording is not None else None,
         )
+
+    def _reliability_counters(self) -> dict[str, int]:
+        """Limits and rejected input, every link together (RELIABILITY.md)."""
+        core = self.core
+        assert core is not None
+        streams = [self.control_stats] + [
+            link.stats for link in (self.brain, self.vision) if link is not None
+        ]
+        est = core.estimator.status()
+        return {
+            "frames_rejected": sum(s.decode_errors for s in streams),
+            "frames_too_large": sum(s.frames_too_large for s in streams),
+            "frame_timeouts": sum(s.frame_timeouts for s in streams),
+            "rate_limited": self.rate_limited,
+            "control_connects": self.control_stats.connects,
+            "control_refused": self.control_refused,
+            "encoder_glitches": core.step.encoders.glitches,
+            "vision_frames_dropped": est.frames_dropped_too_old
+            + est.frames_dropped_future
+            + est.frames_dropped_not_finite,
+            "vision_clock_rejected": core.vision_clock.samples_rejected,
+        }
 
     def _status_line(self) -> str:
         core = self.core
@@ -462,15 +599,23 @@ class Daemon:
         telemetry = core.telemetry(0, now, self.loop_stats(), self.link_states())
         if telemetry is None:
             return
+        robot = self.backend.robot if self.backend is not None else None
+        if robot is not None:  # sim backend: the plant's true pose, for the visualiser
+            x, y, h = robot.plant.pose()
+            with contextlib.suppress(ValueError):  # off the protocol's field bounds: omitted
+                true_pose = protocol.Pose(x_m=x, y_m=y, heading_rad=math.remainder(h, math.tau))
+                telemetry = telemetry.model_copy(update={"true_pose": true_pose})
         brain = self.brain
         if self.config.telemetry.to_brain and brain is not None and brain.state == "up":
             brain.send(telemetry)
         for client in self._control_clients:
             message = telemetry.model_copy(update={"seq": client.session.next_seq()})
-            client.queue.put(protocol.encode_frame(message))
+            client.queue.put(client.session.frame(message))
 
     def _on_link_state(self, name: str, state: protocol.LinkState) -> None:
         log.info("link %s %s", name, state)
+        if name == "brain" and state == "up":  # rate limits are per connection
+            self._brain_limits = ConnectionLimits(self.config.links, self.clock())
 
     # --- the control socket ------------------------------------------------------------------
     async def _start_control_socket(self) -> None:
@@ -480,9 +625,19 @@ class Daemon:
                 if _socket_in_use(path):
                     raise OSError(f"control socket {path} is in use: is racbotd already running?")
                 os.unlink(path)
-        os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-        self._control_server = await asyncio.start_unix_server(self._serve_control, path)
+        directory = os.path.dirname(path) or "."
+        os.makedirs(directory, exist_ok=True)
+        for warning in check_control_directory(directory):  # InsecureControlSocket: refused
+            log.warning("%s", warning)
+        # Bound owner-only, then opened up to the configured mode: no moment when the
+        # umask's mode lets others connect.
+        umask = os.umask(0o177)
+        try:
+            self._control_server = await asyncio.start_unix_server(self._serve_control, path)
+        finally:
+            os.umask(umask)
         os.chmod(path, self.config.links.control_socket_mode)
+        check_control_socket(path, self.config.links.control_socket_mode)
 
     async def _stop_control_socket(self) -> None:
         server = self._control_server
@@ -505,17 +660,35 @@ class Daemon:
     ) -> None:
         task = asyncio.current_task()
         assert task is not None
-        if len(self._control_clients) >= self.config.links.max_control_clients:
-            log.warning("control socket: refusing a client: too many connections")
+        # Connections still in their handshake count too: otherwise any number of them could
+        # sit there for hello_timeout_s each (tasks, file descriptors).
+        if len(self._control_tasks) >= self.config.links.max_control_clients:
+            self.control_refused += 1
+            if self.control_refused == 1 or self.control_refused % 1000 == 0:
+                log.warning(
+                    "control socket: refusing a client: %d connections already (%d refused)",
+                    len(self._control_tasks),
+                    self.control_refused,
+                )
             writer.transport.abort()
             return
         self._control_tasks.add(task)
-        session = Session("robot", self.config.robot.id, accept_roles=("control",))
-        messages = StreamMessages(reader, self.config.protocol.codec_limits())
-        client = _ControlClient(session, writer)
+        self.control_stats.connects += 1
+        key = self._auth_key if self.config.auth.control else None
+        session = Session("robot", self.config.robot.id, accept_roles=("control",), key=key)
+        messages = StreamMessages(
+            reader,
+            self.config.protocol.codec_limits(),
+            session,
+            frame_timeout_s=self.config.links.frame_timeout_s,
+        )
+        limits = ConnectionLimits(self.config.links, self.clock())
+        client = _ControlClient(
+            session, writer, limits=limits, halt_generation=self._halt_generation
+        )
         writer_task: asyncio.Task[None] | None = None
         try:
-            writer.write(protocol.encode_frame(session.hello()))
+            writer.write(session.frame(session.hello()))
             if not await self._control_handshake(messages, writer, session):
                 return
             self._control_clients.add(client)
@@ -523,19 +696,24 @@ class Daemon:
             writer_task = asyncio.create_task(self._control_writer(client))
 
             def send(message: Message) -> None:
-                client.queue.put(protocol.encode_frame(message))
+                client.queue.put(session.frame(message))
 
             while True:
                 try:
                     message = await messages.next()
                 except ProtocolError as exc:
+                    self._count_control_auth(exc)
+                    self.control_stats.bad_frame(exc)
                     send(error_for(session, exc))
                     if exc.fatal:
                         break
                     continue
                 if message is None:
                     break
-                self._dispatch(message, "control", self.clock(), session, send)
+                self.control_stats.frames_in += 1
+                self._dispatch(
+                    message, "control", self.clock(), session, send, client.limits, client
+                )
         except (asyncio.CancelledError, ConnectionError):
             pass
         except Exception:
@@ -560,6 +738,8 @@ class Daemon:
         except TimeoutError:
             error = session.error("hello_expected", f"no Hello within {timeout_s:g} s")
         except ProtocolError as exc:
+            self._count_control_auth(exc)
+            self.control_stats.bad_frame(exc)
             error = error_for(session, exc)
         else:
             if first is None:
@@ -568,17 +748,24 @@ class Daemon:
         if error is None:
             return True
         log.info("control socket: refusing a client: %s: %s", error.code, error.reason)
-        writer.write(protocol.encode_frame(error))
+        writer.write(session.frame(error))  # untagged: the client may not have the key
         with contextlib.suppress(TimeoutError, OSError):
             async with asyncio.timeout(1.0):
                 await writer.drain()
         return False
 
+    def _count_control_auth(self, exc: ProtocolError) -> None:
+        if isinstance(exc, protocol.AuthError):
+            self.control_auth_failures += 1
+            log.warning("control socket: authentication failed: %s", exc)
+
     async def _control_writer(self, client: _ControlClient) -> None:
         writer = client.writer
         while True:
             frame = await client.queue.get()
-            writer.write(frame)
+            # Everything queued in one write: a burst of replies (a peer's burst of bad
+            # frames, each answered) costs one system call, not one each.
+            writer.write(b"".join((frame, *client.queue.take_all())))
             await writer.drain()
 
 

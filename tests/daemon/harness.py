@@ -181,6 +181,7 @@ async def running_stack(
                 "reconnect_max_s": 0.2,
             },
             "sim": {"truth_url": ""},
+            "recorder": {"directory": f"{tmp}/recordings"},
             # One command per test instead of a brain's steady stream: no deadman unless a
             # test asks for it.
             "safety": {"command_timeout_s": 30.0},

@@ -55,6 +55,41 @@ async def test_operator_halt_wins_over_the_brain_until_the_operator_releases_it(
             await client.close()
 
 
+async def test_an_operator_halt_is_released_only_by_its_sender_or_a_newer_connection() -> None:
+    """Two operators: one streams set-velocity, the other halts. The streaming one's next
+    repeat must not drive the robot on; the halting one (or a fresh racbotctl) may."""
+    async with running_stack() as stack:
+        await wait_until(lambda: stack.core.localised)
+        streamer = await ControlClient.connect(stack.control_path)
+        halter = await ControlClient.connect(stack.control_path)
+        try:
+            go = streamer.send(velocity(0.0, 0.2))
+            assert isinstance(await streamer.reply(go, WAIT_S), protocol.Ack)
+            halt = halter.send(protocol.Halt(seq=0, stamp_s=0.0))
+            assert isinstance(await halter.reply(halt, WAIT_S), protocol.Ack)
+            again = streamer.send(velocity(0.0, 0.2))
+            refused = await streamer.reply(again, WAIT_S)
+            assert isinstance(refused, protocol.Error) and refused.code == "operator_halt"
+            assert stack.core.mode == "halted" and stack.core.operator_halt
+            # A racbotctl started after the Halt has seen it: it may release it.
+            newer = await ControlClient.connect(stack.control_path)
+            try:
+                release = newer.send(velocity(0.0, 0.1))
+                assert isinstance(await newer.reply(release, WAIT_S), protocol.Ack)
+                assert not stack.core.operator_halt and stack.core.mode == "velocity"
+            finally:
+                await newer.close()
+            # The sender of a Halt may release its own.
+            halt = halter.send(protocol.Halt(seq=0, stamp_s=0.0))
+            assert isinstance(await halter.reply(halt, WAIT_S), protocol.Ack)
+            release = halter.send(velocity(0.0, 0.1))
+            assert isinstance(await halter.reply(release, WAIT_S), protocol.Ack)
+            assert not stack.core.operator_halt
+        finally:
+            await streamer.close()
+            await halter.close()
+
+
 async def test_control_clients_receive_telemetry() -> None:
     async with running_stack({"telemetry": {"rate_hz": 50.0}}) as stack:
         client = await ControlClient.connect(stack.control_path)

@@ -10,6 +10,7 @@ the plant and the PWM at the card's outputs (``pwm_output``: what the H-bridges 
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable
 from typing import Any
@@ -212,6 +213,53 @@ def test_halt_clears_the_pwm_before_any_tick_and_the_robot_comes_to_rest():
 
 
 # --- 3. deadman ---------------------------------------------------------------------------------
+
+
+def test_a_setvelocity_stream_accelerates_without_braking_at_each_repeat():
+    """Found with the flight recorder: each 10 Hz repeat used to re-anchor the reference at
+    the lagging robot; the PWM then flipped sign for ~6 ticks every 0.1 s while
+    accelerating."""
+    rig = Rig()
+    rig.localise()
+    assert isinstance(rig.command(rig.velocity()), Accepted)
+    words: list[tuple[int, int]] = []
+
+    def check() -> None:
+        out = rig.core.last_output
+        words.append((out.pwm_word_left, out.pwm_word_right))
+
+    rig.run(0.5, repeat=rig.velocity(), check=check)
+    ramp = words[20:300]  # after the first ticks, until the speed is reached
+    assert all(left > 0 and right > 0 for left, right in ramp), min(ramp)
+    assert rig.speed > 0.25
+
+
+@pytest.mark.parametrize("time_constant_s", [0.02, 0.0])
+def test_camera_corrections_do_not_make_the_pwm_jump(time_constant_s):
+    """Found with the flight recorder and the visualiser: each camera correction steps the
+    estimate by a millimetre or so, the kinematic command by ~1 mm/s, and its one-tick
+    derivative (the dynamic layer's feed-forward) hit the acceleration limit: the PWM words
+    jumped by more than half of full scale ~60 times a second. Low-passing the feed-forward
+    (control.dynamics.feedforward_time_constant_s) keeps them smooth; 0 is the paper's raw
+    difference, kept here to show the test finds the jumps."""
+    rig = Rig(control={"dynamics": {"feedforward_time_constant_s": time_constant_s}})
+    rig.drive(0.5)
+    noise = iter([0.001, -0.001] * 1000)  # camera noise: +-1 mm along x, alternating
+    words: list[int] = []
+    for _ in range(1000):
+        rig.k += 1
+        rig.robot.advance(DT)
+        if rig.k % VISION_EVERY == 0:
+            rig.core.vision_frame(rig.frame(rig.t, dx_m=next(noise)), rig.t)
+        rig.core.tick(rig.t)
+        if rig.k % 100 == 0:
+            rig.command(rig.velocity())
+        words.append(rig.core.last_output.pwm_word_left)
+    jumps = sum(abs(b - a) > 16384 for a, b in itertools.pairwise(words))
+    if time_constant_s > 0.0:
+        assert jumps == 0, jumps
+    else:
+        assert jumps >= 30  # ~60 frames in the second: most of them kick the PWM
 
 
 def test_deadman_stops_a_velocity_command_that_is_not_repeated():

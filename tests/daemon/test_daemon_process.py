@@ -81,7 +81,9 @@ def write_config(workdir: Path, extra: str = "", name: str = "racbotd.toml") -> 
         f'vision_url = "tcp://127.0.0.1:{free_port()}"\n'
         f'control_socket_path = "{control}"\n'
         "[sim]\n"
-        'truth_url = ""\n' + extra
+        'truth_url = ""\n'
+        "[recorder]\n"
+        f'directory = "{workdir / "recordings"}"\n' + extra
     )
     return config, control
 
