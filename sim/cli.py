@@ -776,7 +776,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="mean seconds between faults (default 10; 0: none)",
     )
     soak.add_argument("--json", action="store_true", help="one JSON object on stdout")
-    soak.add_argument("--keep-logs", metavar="DIR", help="copy the processes' logs here")
+    soak.add_argument(
+        "--keep-logs",
+        metavar="DIR",
+        help="copy the processes' logs and the daemon's flight recording (DIR/recordings) here",
+    )
     soak.set_defaults(handler=_soak)
     _add_service_parsers(commands)
     _add_scenario_parsers(commands)

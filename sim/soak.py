@@ -1095,6 +1095,9 @@ class _Soak:
                 self.keep_logs.mkdir(parents=True, exist_ok=True)
                 for log in self.tmp.glob("*.log"):
                     shutil.copy(log, self.keep_logs / log.name)
+                recordings = self.tmp / "recordings"
+                if recordings.is_dir():  # the daemon's flight recording: replay / viz --png
+                    shutil.copytree(recordings, self.keep_logs / "recordings", dirs_exist_ok=True)
         if not self.aborted:
             floors["after"] = await _timer_floor(self.tmp, self.floor_s)
         return self._report(floors, final_status)
@@ -1379,7 +1382,8 @@ def run_soak(
     keep_logs: Path | None = None,
 ) -> dict[str, Any]:
     """Run a soak (module docstring); the report. SoakError when the stack cannot start.
-    ``keep_logs``: copy the processes' stderr logs into this directory."""
+    ``keep_logs``: copy the processes' stderr logs and the daemon's flight recording
+    (``recordings/``) into this directory."""
     if not sys.platform.startswith("linux"):
         raise SoakError("the soak needs Linux (timerfd, /proc, AF_UNIX)")
     from racbotd.eventloop import loop_factory

@@ -477,7 +477,7 @@ class RobotCore:
         return Refused(
             OPERATOR_HALT,
             "an operator Halt from the control socket is in force; a command from the "
-            "control socket releases it",
+            "racbotctl connection that sent it, or from a newer one, releases it",
         )
 
     def _outputs_off(self) -> None:
