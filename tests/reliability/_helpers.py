@@ -290,6 +290,23 @@ LONG_GAP_S = 0.005
 """A wake-up this long after the previous one is a stall (five 1 kHz periods)."""
 
 
+WITNESS_CODE = """
+import sys, time
+end = time.monotonic() + float(sys.argv[1])
+last = time.monotonic()
+worst = 0.0
+while (now := time.monotonic()) < end:
+    worst = max(worst, now - last)
+    last = now
+    time.sleep(0.001)
+print(worst * 1e3)
+"""
+"""``python -c WITNESS_CODE DURATION_S``: a bare 1 ms sleep loop in its own process, printing
+its longest gap [ms]. This VM is sometimes stopped as a whole for ~100 ms (DAEMON.md, Soak:
+gaps on a 100 ms grid, likely the host's CPU throttling); the witness sees such a stall
+too, a daemon busy decoding a burst does not make it."""
+
+
 @dataclass
 class LoopPhase:
     """The control loop over one phase of a test: ticks delivered, ticks missed, start
@@ -302,6 +319,8 @@ class LoopPhase:
     max_gap_ms: float
     long_gaps: int
     """Gaps above LONG_GAP_S."""
+    machine_stall_ms: float = 0.0
+    """The longest gap the witness process saw meanwhile: the whole machine's stall."""
 
     @property
     def missed_fraction(self) -> float:
@@ -309,12 +328,23 @@ class LoopPhase:
 
 
 async def loop_phase(stack: Stack, duration_s: float) -> LoopPhase:
-    """Watch the daemon's loop for ``duration_s``: its own statistics, this phase only."""
+    """Watch the daemon's loop for ``duration_s``: its own statistics, this phase only, and
+    a witness process's longest gap over the same time (``machine_stall_ms``)."""
     timer = stack.daemon.timer
     assert timer is not None
     stats = timer.stats
+    witness = await asyncio.create_subprocess_exec(
+        sys.executable, "-c", WITNESS_CODE, f"{duration_s:g}", stdout=asyncio.subprocess.PIPE
+    )
     ticks, overruns = stats.ticks, stats.overruns
-    await asyncio.sleep(duration_s)
+    try:
+        async with asyncio.timeout(duration_s + 30.0):
+            out, _ = await witness.communicate()
+    finally:
+        if witness.returncode is None:
+            witness.kill()
+            await witness.wait()
+    machine_stall_ms = float(out.decode().strip() or 0.0)
     n = min(stats.ticks - ticks, stats.capacity)
     jitter = stats.jitter_us()[-n:]
     woke = stats._ordered(stats._woke_s)[-n:]  # wake-up times: the stats' own ring
@@ -327,6 +357,7 @@ async def loop_phase(stack: Stack, duration_s: float) -> LoopPhase:
         float(p99),
         float(gaps.max() * 1e3),
         int((gaps > LONG_GAP_S).sum()),
+        machine_stall_ms,
     )
 
 
@@ -336,13 +367,15 @@ def assert_loop_kept(quiet: LoopPhase, loaded: LoopPhase) -> None:
 
     - no stall: the longest gap between two ticks at most twice the quiet one, or 50 ms
       (the harness's card watchdog is 65 ms; a daemon that decodes a whole burst of
-      frames before the next tick stalled 30-300 ms here);
+      frames before the next tick stalled 30-300 ms here), unless the whole machine
+      stalled as long meanwhile (the witness process, within 10 ms);
     - start jitter p99 at most 4x the quiet one, or +2 ms;
     - missed ticks at most 25 points above the quiet phase (the hostile process and the
       daemon's work for it share the two CPUs with the loop).
     """
     assert loaded.ticks > 0.5 * quiet.ticks, (quiet, loaded)
-    assert loaded.max_gap_ms <= max(2.0 * quiet.max_gap_ms, 50.0), (quiet, loaded)
+    bound_ms = max(2.0 * quiet.max_gap_ms, 50.0, loaded.machine_stall_ms + 10.0)
+    assert loaded.max_gap_ms <= bound_ms, (quiet, loaded)
     assert loaded.p99_us <= max(4.0 * quiet.p99_us, quiet.p99_us + 2000.0), (quiet, loaded)
     assert loaded.missed_fraction <= quiet.missed_fraction + 0.25, (quiet, loaded)
 
