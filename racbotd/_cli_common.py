@@ -6,6 +6,20 @@ import argparse
 
 from racbotd import __version__
 
+EXIT_FAILURE = 1
+"""Exit status of a failure: the daemon refused, could not be reached, nothing to show."""
+EXIT_USAGE = 2
+"""Exit status of bad arguments, configurations or files."""
+
+
+class CtlError(Exception):
+    """One line for the operator (without the program's prefix) and the exit status; the
+    entry point prints it (racbotctl's subcommands raise it)."""
+
+    def __init__(self, message: str, status: int = EXIT_FAILURE) -> None:
+        super().__init__(message)
+        self.status = status
+
 
 def make_parser(
     prog: str, description: str, required: bool = True

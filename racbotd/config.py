@@ -338,10 +338,11 @@ class DynamicsConfig(_Frozen):
         le=0.2,
         description="Low-pass time constant of the feed-forward accelerations dv_d/dt, dw_d/dt "
         "(the backward difference of the rate-limited command) [s]; 0 = unfiltered, as in the "
-        "paper. Source: measured: each camera correction steps the pose estimate by ~0.5 mm, "
-        "the kinematic command by ~1 mm/s, and its one-tick derivative to the acceleration "
-        "limit: the PWM flipped sign ~60 times a second. 20 ms spreads a step over 20 ticks "
-        "and delays a real ramp's feed-forward by 20 ms (CONTROL.md).",
+        "paper. Source: measured: unfiltered, each camera correction's step in the kinematic "
+        "command makes a one-tick derivative at the acceleration limit and the PWM jumps by "
+        "over half of full scale (test_core.py::test_camera_corrections_do_not_make_the_pwm_"
+        "jump). 20 ms spreads a step over 20 ticks and delays a real ramp's feed-forward by "
+        "20 ms (CONTROL.md).",
     )
 
 

@@ -47,15 +47,11 @@ import protocol
 import racbotd.flight.cli
 import racbotd.viz.cli
 from racbotd import ctl_format
-from racbotd._cli_common import dispatch, make_parser
+from racbotd._cli_common import EXIT_FAILURE, EXIT_USAGE, CtlError, dispatch, make_parser
 from racbotd.control_client import ControlClient, ControlSocketError
 
 __all__ = ["EXIT_FAILURE", "EXIT_USAGE", "CtlError", "build_parser", "main"]
 
-EXIT_FAILURE = 1
-"""The daemon is unreachable, timed out, or refused the command."""
-EXIT_USAGE = 2
-"""Bad arguments, an unreadable file or configuration (argparse's own status)."""
 DEFAULT_TIMEOUT_S = 5.0
 """Default bound on connecting and on each reply [s]."""
 REPEAT_PERIOD_S = 0.1
@@ -67,14 +63,6 @@ MAX_FOR_S = 24 * 3600.0
 """Upper bound of set-velocity --for [s] (a typo guard, not a safety limit)."""
 
 T = TypeVar("T")
-
-
-class CtlError(Exception):
-    """One line for the operator (without the ``racbotctl:`` prefix) and the exit status."""
-
-    def __init__(self, message: str, status: int = EXIT_FAILURE) -> None:
-        super().__init__(message)
-        self.status = status
 
 
 def _usage(message: str) -> CtlError:
@@ -369,7 +357,7 @@ def _group_hint(path: str) -> str:
     return ""
 
 
-def _connect_problem(target: Target, exc: ControlSocketError) -> str:
+def connect_problem(target: Target, exc: ControlSocketError) -> str:
     """One line saying why ``ControlClient.connect`` failed, from the OSError behind it."""
     path = target.path
     cause = exc.__context__
@@ -412,7 +400,7 @@ async def connected(target: Target) -> AsyncIterator[ControlClient]:
             target.path, target.timeout_s, target.robot_id, key_file=target.key_file
         )
     except ControlSocketError as exc:
-        raise CtlError(_connect_problem(target, exc)) from None
+        raise CtlError(connect_problem(target, exc)) from None
     try:
         yield client
     finally:

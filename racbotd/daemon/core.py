@@ -433,17 +433,11 @@ class RobotCore:
             return self.halt(source, now_s)
         if isinstance(message, protocol.Kick):
             return self._kick(message, source, now_s)
-        if source == "control" and self.operator_halt and may_release_halt:
+        if self.operator_halt:
+            if source != "control" or not may_release_halt:
+                return self._operator_halt_refusal()
             self.operator_halt = False
             self.events.append("operator halt released by a command from the control socket")
-        elif self.operator_halt and source == "control":
-            return Refused(
-                OPERATOR_HALT,
-                "another racbotctl connection's Halt is in force; a command on the "
-                "connection that sent it, or on a new one, releases it",
-            )
-        elif self.operator_halt:
-            return self._operator_halt_refusal()
         if self._require_localised and not self.estimator.localised:
             return Refused(NOT_LOCALISED, self.estimator.status().reason)
         pose, velocity = self._pose_and_twist()
@@ -538,9 +532,11 @@ class RobotCore:
         stamp_s: float,
         loop: protocol.LoopStats | None,
         links: dict[str, protocol.LinkState] | None = None,
+        true_pose: Pose | tuple[float, float, float] | None = None,
     ) -> protocol.Telemetry | None:
-        """A Telemetry snapshot of the last tick (None before the first one); ``loop`` and
-        ``links`` are the shell's to report."""
+        """A Telemetry snapshot of the last tick (None before the first one); ``loop``,
+        ``links`` and ``true_pose`` (x, y, h of a simulated robot) are the shell's to
+        report."""
         out = self.last_output
         if out is None:
             return None
@@ -584,6 +580,7 @@ class RobotCore:
             w_d_radps=out.w_d_radps if math.isfinite(out.w_d_radps) else None,
             vision_pose=vision_pose,
             virtual_points=self._telemetry_virtual_points(out.time_s),
+            true_pose=None if true_pose is None else _wire_pose(*true_pose),
         )
 
     def _telemetry_virtual_points(self, time_s: float) -> list[protocol.Point] | None:

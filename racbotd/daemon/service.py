@@ -596,15 +596,12 @@ class Daemon:
         """One Telemetry to the brain (if enabled) and to every control client."""
         core = self.core
         assert core is not None
-        telemetry = core.telemetry(0, now, self.loop_stats(), self.link_states())
+        robot = self.backend.robot if self.backend is not None else None
+        # The sim backend's true pose, for the visualiser (omitted off the field's bounds).
+        truth = robot.plant.pose() if robot is not None else None
+        telemetry = core.telemetry(0, now, self.loop_stats(), self.link_states(), truth)
         if telemetry is None:
             return
-        robot = self.backend.robot if self.backend is not None else None
-        if robot is not None:  # sim backend: the plant's true pose, for the visualiser
-            x, y, h = robot.plant.pose()
-            with contextlib.suppress(ValueError):  # off the protocol's field bounds: omitted
-                true_pose = protocol.Pose(x_m=x, y_m=y, heading_rad=math.remainder(h, math.tau))
-                telemetry = telemetry.model_copy(update={"true_pose": true_pose})
         brain = self.brain
         if self.config.telemetry.to_brain and brain is not None and brain.state == "up":
             brain.send(telemetry)

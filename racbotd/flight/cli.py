@@ -15,7 +15,8 @@ import os
 import shutil
 import sys
 import time
-from typing import Any
+
+from racbotd._cli_common import EXIT_USAGE, CtlError
 
 __all__ = ["add_commands"]
 
@@ -59,11 +60,6 @@ def _seconds(text: str) -> float:
     return value
 
 
-def _fail(message: str, status: int = 1) -> int:
-    print(f"racbotctl: {message}", file=sys.stderr)
-    return status
-
-
 # --- replay ---------------------------------------------------------------------------------
 def _replay(args: argparse.Namespace) -> int:
     from racbotd.flight.format import RecordingError
@@ -72,29 +68,8 @@ def _replay(args: argparse.Namespace) -> int:
     try:
         report = replay_recording(args.path)
     except RecordingError as exc:
-        return _fail(f"replay: {exc}", 2)
-    if args.json:
-        first = report.first
-        print(
-            json.dumps(
-                {
-                    "identical": report.identical,
-                    "files": report.files,
-                    "ticks": report.ticks,
-                    "commands": report.commands,
-                    "frames": report.frames,
-                    "tick_errors": report.tick_errors,
-                    "duration_s": report.duration_s,
-                    "divergences": report.divergences,
-                    "diverged_ticks": report.diverged_ticks,
-                    "diverged_outputs": dict(report.diverged_outputs),
-                    "first_divergence": None if first is None else first.describe(),
-                    "recorded_version": report.recorded_version,
-                }
-            )
-        )
-    else:
-        print(report.summary())
+        raise CtlError(f"replay: {exc}", EXIT_USAGE) from None
+    print(json.dumps(report.as_dict()) if args.json else report.summary())
     return 0 if report.identical else 1
 
 
@@ -103,7 +78,7 @@ def _record(args: argparse.Namespace) -> int:
     # racbotd.ctl imports this module: its helpers are imported here, when a command runs.
     import protocol
     from racbotd.control_client import ControlClient
-    from racbotd.ctl import CtlError, Target, request, run_online
+    from racbotd.ctl import Target, request, run_online
 
     async def current(client: ControlClient, target: Target) -> str | None:
         status = await request(client, protocol.StatusRequest(seq=0), target.timeout_s)
@@ -113,7 +88,7 @@ def _record(args: argparse.Namespace) -> int:
 
     path = run_online(args, current)
     if path is None:
-        return _fail("the daemon is not recording (recorder.enabled = false in its config)")
+        raise CtlError("the daemon is not recording (recorder.enabled = false in its config)")
     if args.next is not None:
         print(f"recording the next {args.next:g} s ...", file=sys.stderr)
         time.sleep(args.next)
@@ -123,7 +98,8 @@ def _record(args: argparse.Namespace) -> int:
     try:
         copied = _copy_window(str(path), window_s, args.dest)
     except OSError as exc:
-        return _fail(f"record: {exc.strerror or exc}: {exc.filename or ''}".rstrip(": "))
+        where = f": {exc.filename}" if exc.filename else ""
+        raise CtlError(f"record: {exc.strerror or exc}{where}") from None
     for name in copied:
         print(name)
     print(
@@ -136,7 +112,7 @@ def _record(args: argparse.Namespace) -> int:
 
 def _copy_window(current: str, window_s: float, dest: str) -> list[str]:
     """Copy the files of ``current``'s run that overlap the last ``window_s`` seconds."""
-    from racbotd.flight.format import RecordingError, iter_file, read_header
+    from racbotd.flight.format import RecordingError, read_header, read_start
 
     directory = os.path.dirname(current)
     run = read_header(current)["run_id"]
@@ -144,13 +120,10 @@ def _copy_window(current: str, window_s: float, dest: str) -> list[str]:
     for name in os.listdir(directory):
         full = os.path.join(directory, name)
         try:
-            header = read_header(full)
+            header, start = read_start(full)
         except RecordingError:
             continue
-        if header.get("run_id") != run:
-            continue
-        start = _first_time(iter_file(full))
-        if start is not None:
+        if header.get("run_id") == run and start is not None:
             starts.append((int(header["file_index"]), start, full))
     starts.sort()
     since = time.monotonic() - window_s  # the daemon's clock: CLOCK_MONOTONIC, this host
@@ -162,11 +135,3 @@ def _copy_window(current: str, window_s: float, dest: str) -> list[str]:
         shutil.copyfile(full, target)
         copied.append(target)
     return copied
-
-
-def _first_time(objects: Any) -> float | None:
-    """The time of a file's snapshot (its second object)."""
-    for i, obj in enumerate(objects):
-        if i == 1:
-            return float(obj[1]) if isinstance(obj, list) and len(obj) > 1 else None
-    return None

@@ -50,12 +50,15 @@ __all__ = [
     "FORMAT_VERSION",
     "TICK_FIELDS",
     "TICK_INPUT_FIELDS",
+    "TICK_OUTPUTS_AT",
     "CommandRecord",
     "Recording",
     "RecordingError",
     "VisionRecord",
     "iter_file",
     "load_recording",
+    "read_header",
+    "read_start",
     "recording_files",
     "tick_columns",
 ]
@@ -67,6 +70,8 @@ TICK_INPUT_FIELDS = ("counts_left", "counts_right", "watchdog_tripped", "outputs
 """The tick record's inputs, after its time."""
 TICK_FIELDS = StepOutput._fields
 """The tick record's outputs: :class:`StepOutput`'s fields, in order."""
+TICK_OUTPUTS_AT = 2 + len(TICK_INPUT_FIELDS)
+"""Index of the first output in a ``T`` record (after the kind, the time and the inputs)."""
 
 
 class RecordingError(ValueError):
@@ -150,6 +155,16 @@ def read_header(path: str) -> dict[str, Any]:
     for obj in iter_file(path):
         return _check_header(obj, path)
     raise RecordingError(f"{path}: empty file, not a flight recording")
+
+
+def read_start(path: str) -> tuple[dict[str, Any], float | None]:
+    """The header of one recording file and the time of its opening snapshot (None when the
+    file holds no snapshot yet); RecordingError if it is not a recording."""
+    objects = iter_file(path)
+    header = _check_header(next(objects, None), path)
+    snapshot = next(objects, None)
+    is_snapshot = isinstance(snapshot, list) and len(snapshot) > 1 and snapshot[0] == "S"
+    return header, float(snapshot[1]) if is_snapshot else None
 
 
 def _check_header(obj: object, path: str) -> dict[str, Any]:

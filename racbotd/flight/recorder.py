@@ -67,7 +67,6 @@ class FlightRecorder:
         self._buf = bytearray()
         self._file_bytes = 0
         self.rotation_due = True  # the first file is due at the first tick boundary
-        self.records = 0
 
     # --- files -------------------------------------------------------------------------------
     def begin_file(self, time_s: float, snapshot: bytes) -> None:
@@ -110,7 +109,6 @@ class FlightRecorder:
     def _append(self, data: bytes) -> None:
         self._buf += data
         self._file_bytes += len(data)
-        self.records += 1
         if len(self._buf) >= self._chunk_bytes:
             self.flush()
         if self._file_bytes >= self._max_file_bytes:

@@ -14,6 +14,7 @@ first one in detail, then a count per output.
 
 from __future__ import annotations
 
+import heapq
 import math
 import os
 from collections import Counter
@@ -28,7 +29,7 @@ from racbotd.control import StepOutput
 from racbotd.daemon.core import RobotCore
 from racbotd.flight.format import (
     TICK_FIELDS,
-    TICK_INPUT_FIELDS,
+    TICK_OUTPUTS_AT,
     RecordingError,
     iter_records,
     recording_files,
@@ -37,7 +38,8 @@ from racbotd.motion import Refused
 
 __all__ = ["Divergence", "ReplayDriver", "ReplayReport", "replay_recording"]
 
-_TICK_HEAD = 2 + len(TICK_INPUT_FIELDS)
+LONGEST_GAPS = 10
+"""Tick intervals kept in :attr:`ReplayReport.longest_gaps`."""
 _COMMAND_TYPES: dict[str, type[protocol.Message]] = {
     cls.model_fields["type"].default: cls
     for cls in (
@@ -144,11 +146,32 @@ class ReplayReport:
     diverged_ticks: int = 0
     diverged_outputs: Counter[str] = field(default_factory=Counter)
     divergences: int = 0
+    longest_gaps: list[tuple[float, float]] = field(default_factory=list)
+    """The :data:`LONGEST_GAPS` longest intervals between two recorded ticks, as (time of
+    the tick that ended it [s], interval [s]), longest first: the loop's stalls."""
 
     @property
     def identical(self) -> bool:
         """The replay reproduced every recorded output."""
         return self.divergences == 0
+
+    def as_dict(self) -> dict[str, object]:
+        """The report as JSON-compatible values (``racbotctl replay --json``)."""
+        return {
+            "identical": self.identical,
+            "files": self.files,
+            "ticks": self.ticks,
+            "commands": self.commands,
+            "frames": self.frames,
+            "tick_errors": self.tick_errors,
+            "duration_s": self.duration_s,
+            "divergences": self.divergences,
+            "diverged_ticks": self.diverged_ticks,
+            "diverged_outputs": dict(self.diverged_outputs),
+            "first_divergence": None if self.first is None else self.first.describe(),
+            "recorded_version": self.recorded_version,
+            "longest_gaps": [{"at_s": t, "gap_s": g} for t, g in self.longest_gaps],
+        }
 
     def summary(self) -> str:
         """A few lines for the operator."""
@@ -157,6 +180,11 @@ class ReplayReport:
             f"frames ({self.duration_s:.1f} s of robot time) from {len(self.files)} file(s)"
         )
         lines = [head]
+        if self.longest_gaps:
+            at_s, gap_s = self.longest_gaps[0]
+            lines.append(
+                f"longest interval between two ticks: {gap_s * 1e3:.1f} ms (to t = {at_s:.3f} s)"
+            )
         if self.recorded_version != __version__:
             lines.append(
                 f"note: recorded by racbotd {self.recorded_version}, replayed with "
@@ -198,7 +226,7 @@ def replay_recording(path: str | list[str]) -> ReplayReport:
     start_s = snapshot_record[1]
     last_s = start_s
     run_id = header.get("run_id")
-    replay = _Replay(core, driver, report)
+    replay = _Replay(core, driver, report, start_s)
     for path, position, file_header, rec in records:
         index = (path, position)
         if file_header.get("run_id") != run_id:
@@ -220,6 +248,7 @@ def replay_recording(path: str | list[str]) -> ReplayReport:
             driver.load((), False, rec[3])
             core.external_fault(rec[2], rec[1])
         # "S" of a later file: the state there is the replay's own; "G": truth, not an input.
+    replay.finish()
     report.duration_s = last_s - start_s
     return report
 
@@ -227,8 +256,25 @@ def replay_recording(path: str | list[str]) -> ReplayReport:
 class _Replay:
     """Feeds records to the rebuilt core and counts what differs in the report."""
 
-    def __init__(self, core: RobotCore, driver: ReplayDriver, report: ReplayReport) -> None:
+    def __init__(
+        self, core: RobotCore, driver: ReplayDriver, report: ReplayReport, start_s: float
+    ) -> None:
         self.core, self.driver, self.report = core, driver, report
+        self._last_tick_s = start_s
+        self._gaps: list[tuple[float, float]] = []  # min-heap of (interval, time)
+
+    def _interval(self, time_s: float) -> None:
+        gap = (time_s - self._last_tick_s, time_s)
+        self._last_tick_s = time_s
+        if len(self._gaps) < LONGEST_GAPS:
+            heapq.heappush(self._gaps, gap)
+        elif gap > self._gaps[0]:
+            heapq.heapreplace(self._gaps, gap)
+
+    def finish(self) -> None:
+        """Fill the report's longest gaps."""
+        ordered = sorted(self._gaps, reverse=True)
+        self.report.longest_gaps = [(t, g) for g, t in ordered]
 
     def diverge(self, divergence: Divergence) -> None:
         report = self.report
@@ -241,9 +287,10 @@ class _Replay:
         report = self.report
         report.ticks += 1
         time_s = rec[1]
+        self._interval(time_s)
         self.driver.load([(rec[2], rec[3])], rec[4], {})
         out = self.core.tick(time_s)  # never raises: a mismatch is a fault, found below
-        recorded = rec[_TICK_HEAD:]
+        recorded = rec[TICK_OUTPUTS_AT:]
         before = report.divergences
         if out is None:
             self.diverge(Divergence(*index, time_s, "tick", "an output", "a fault"))
@@ -283,6 +330,7 @@ class _Replay:
         self.report.ticks += 1
         self.report.tick_errors += 1
         time_s, failures, _message, counts = rec[1:5]
+        self._interval(time_s)
         self.driver.load([tuple(counts)] if counts is not None else [], False, failures)
         if self.core.tick(time_s) is not None:
             self.diverge(Divergence(*index, time_s, "tick", "a fault", "an output"))

@@ -6,11 +6,11 @@
     racbotctl viz --png FILE RECORDING                      a flight recording, headless
 
 ``--socket``, ``--config``, ``--timeout`` and ``--key-file`` are racbotctl's global options,
-resolved by ``racbotd.ctl.resolve_target`` as for every other command. matplotlib is imported only
-inside the handlers: racbotctl's start-up, and the daemon, never load it. Failures are one
-line on stderr, ``racbotctl viz: ...``: status 1 when the daemon cannot be reached, nothing
-was received or there is nothing to draw, 2 for bad arguments, configurations or files;
-130 on Ctrl-C.
+resolved by ``racbotd.ctl.resolve_target`` as for every other command. matplotlib is
+imported only inside the handlers: racbotctl's start-up, and the daemon, never load it.
+Failures raise :class:`~racbotd._cli_common.CtlError`, one ``racbotctl: ...`` line from the
+entry point: status 1 when the daemon cannot be reached, nothing was received or there is
+nothing to draw, 2 for bad arguments, configurations or files; 130 on Ctrl-C.
 """
 
 from __future__ import annotations
@@ -18,8 +18,9 @@ from __future__ import annotations
 import argparse
 import asyncio
 import math
-import sys
 from typing import TYPE_CHECKING
+
+from racbotd._cli_common import EXIT_USAGE, CtlError
 
 if TYPE_CHECKING:  # racbotd.ctl imports this module
     from racbotd.ctl import Target
@@ -28,19 +29,6 @@ __all__ = ["add_commands", "run"]
 
 DEFAULT_DURATION_S = 3.0
 """Telemetry collected for a live snapshot (``--png`` without a recording) [s]."""
-DEFAULT_TIMEOUT_S = 5.0
-"""Bound on connecting when racbotctl's ``--timeout`` is absent [s]."""
-EXIT_FAILURE = 1
-EXIT_USAGE = 2
-EXIT_INTERRUPTED = 130
-
-
-class _Failure(Exception):
-    """One line for the operator and the exit status."""
-
-    def __init__(self, message: str, status: int = EXIT_FAILURE) -> None:
-        super().__init__(message)
-        self.status = status
 
 
 def add_commands(commands: argparse._SubParsersAction) -> None:
@@ -80,22 +68,13 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """The ``viz`` handler: returns the exit status (errors are one line on stderr)."""
-    try:
-        return _run(args)
-    except _Failure as exc:
-        print(f"racbotctl viz: {exc}", file=sys.stderr)
-        return exc.status
-    except KeyboardInterrupt:
-        return EXIT_INTERRUPTED
-
-
-def _run(args: argparse.Namespace) -> int:
+    """The ``viz`` handler: its exit status; failures raise CtlError (one line, printed by
+    racbotctl's entry point, as for every command)."""
     png = getattr(args, "png", None)
     recording = getattr(args, "recording", None)
     if recording is not None:
         if png is None:
-            raise _Failure(
+            raise CtlError(
                 "a RECORDING is rendered with --png FILE (the live window shows the "
                 "daemon's telemetry)",
                 EXIT_USAGE,
@@ -103,14 +82,16 @@ def _run(args: argparse.Namespace) -> int:
         return _render_recording(recording, png)
     duration = getattr(args, "duration", DEFAULT_DURATION_S)
     if not (math.isfinite(duration) and duration > 0.0):
-        raise _Failure(f"--duration must be a positive number of seconds, got {duration!r}", 2)
+        raise CtlError(
+            f"--duration must be a positive number of seconds, got {duration!r}", EXIT_USAGE
+        )
     full_field = bool(getattr(args, "full_field", False))
     if png is None:
         from racbotd.viz.live import gui_unavailable
 
         reason = gui_unavailable()
         if reason is not None:
-            raise _Failure(f"cannot open a window: {reason}; use --png FILE for a headless view")
+            raise CtlError(f"cannot open a window: {reason}; use --png FILE for a headless view")
     from racbotd.ctl import resolve_target  # the other commands' rule (ctl imports us)
 
     target = resolve_target(args)
@@ -126,16 +107,16 @@ def _render_recording(recording: str, png: str) -> int:
     try:
         loaded = load_recording(recording)
     except RecordingError as exc:
-        raise _Failure(str(exc), EXIT_USAGE) from None
+        raise CtlError(str(exc), EXIT_USAGE) from None
     series = from_recording(loaded)
     from racbotd.viz.figures import write_overview_png
 
     try:
         out = write_overview_png(series, png, require_path=True)
     except VizError as exc:
-        raise _Failure(f"{recording}: {exc}") from None
+        raise CtlError(f"{recording}: {exc}") from None
     except OSError as exc:
-        raise _Failure(f"cannot write {png}: {exc.strerror or exc}", EXIT_USAGE) from None
+        raise CtlError(f"cannot write {png}: {exc.strerror or exc}", EXIT_USAGE) from None
     print(f"racbotctl viz: wrote {out} ({loaded.tick_count} ticks)")
     return 0
 
@@ -150,9 +131,11 @@ def _snapshot(target: Target, png: str, duration_s: float, full_field: bool) -> 
             collect_telemetry(path, duration_s, target.timeout_s, target.robot_id, target.key_file)
         )
     except ControlSocketError as exc:
-        raise _Failure(str(exc)) from None
+        from racbotd.ctl import connect_problem
+
+        raise CtlError(connect_problem(target, exc)) from None
     if not telemetry:
-        raise _Failure(
+        raise CtlError(
             f"no Telemetry from racbotd at {path} in {duration_s:g} s (telemetry.rate_hz = 0, "
             "or not localised yet?)"
         )
@@ -162,7 +145,7 @@ def _snapshot(target: Target, png: str, duration_s: float, full_field: bool) -> 
     try:
         out = render_snapshot(telemetry, png, title, full_field=full_field)
     except OSError as exc:
-        raise _Failure(f"cannot write {png}: {exc.strerror or exc}", EXIT_USAGE) from None
+        raise CtlError(f"cannot write {png}: {exc.strerror or exc}", EXIT_USAGE) from None
     print(f"racbotctl viz: wrote {out} ({len(telemetry)} telemetry messages)")
     return 0
 
@@ -176,12 +159,12 @@ def _window(target: Target, full_field: bool) -> int:
     try:
         problem = feed.wait_connected(timeout_s + 1.0)
         if problem is not None:
-            raise _Failure(problem)
+            raise CtlError(problem)
         from racbotd.viz.live import run_window
 
         try:
             return run_window(feed, f"racbotctl viz: racbotd at {path}", full_field)
         except Exception as exc:  # a toolkit that cannot open its window after all
-            raise _Failure(f"cannot open a window: {type(exc).__name__}: {exc}") from None
+            raise CtlError(f"cannot open a window: {type(exc).__name__}: {exc}") from None
     finally:
         feed.stop()

@@ -268,3 +268,20 @@ def test_the_default_directory_follows_systemd_then_xdg_then_home():
         "/x/state/racbotd/recordings"
     )
     assert default_directory({"HOME": "/h"}) == "/h/.local/state/racbotd/recordings"
+
+
+def test_replay_reports_the_loops_longest_stalls(tmp_path):
+    """A loop stalled for 40 ms (the process was not scheduled) is the recording's longest
+    tick interval, at the tick that ended it: how a field-side stall is found afterwards."""
+    rig = _recorded_rig()
+    rig.drive(0.3)
+    rig.stall(0.04)
+    ended = rig.t + 0.001
+    rig.run(0.1)
+    rig.core.recorder.flush()
+    [path] = _write(rig.core.recorder.chunks, tmp_path)
+    report = replay_recording(str(path))
+    at_s, gap_s = report.longest_gaps[0]
+    assert gap_s == pytest.approx(0.041) and at_s == pytest.approx(ended)
+    assert all(g == pytest.approx(0.001) for _, g in report.longest_gaps[1:])
+    assert "41.0 ms" in report.summary()
