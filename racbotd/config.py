@@ -12,7 +12,7 @@ validated or looked up per control tick.
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -1180,6 +1180,27 @@ class SchedulerConfig(_Frozen):
         "code right after a sleep ran 1.5-2x slower without it on this machine (the "
         "practice of cyclictest and LinuxCNC's latency tests); costs idle power.",
     )
+    realtime_priority: int = Field(
+        50,
+        ge=0,
+        le=99,
+        description="SCHED_FIFO priority of the control loop's process [1..99]; 0: the normal "
+        "scheduler. Without the permission (CAP_SYS_NICE, or LimitRTPRIO in the unit) it logs "
+        "one line and runs on the normal scheduler. Source: DESIGN.md: ros2_control's update "
+        "loop runs at FIFO 50, the priority of threaded IRQ handlers on a PREEMPT_RT kernel.",
+    )
+    cpu_affinity: list[Annotated[int, Field(ge=0, le=4095)]] = Field(
+        default_factory=list,
+        max_length=64,
+        description="CPUs the control loop's process may run on [cpu numbers]; empty: any. "
+        "Source: assumption: on the robot, pin it to a core the soft side does not favour.",
+    )
+    lock_memory: bool = Field(
+        True,
+        description="mlockall() in the control loop's process, so a page fault never stalls a "
+        "tick [-]; without the permission (LimitMEMLOCK) one log line and it runs on. Source: "
+        "DESIGN.md (ros2_control locks memory).",
+    )
     stats_window_ticks: int = Field(
         10000,
         ge=100,
@@ -1199,6 +1220,15 @@ class SafetyConfig(_Frozen):
         description="Deadman: no command (from the brain or the control socket) for this "
         "long while in velocity control -> controlled stop [s]. Source: assumption: a brain "
         "sends at 10-60 Hz; half a second is 5-30 missed commands, about 0.15 m at 0.3 m/s.",
+    )
+    soft_timeout_s: float = Field(
+        0.25,
+        gt=0.0,
+        le=10.0,
+        description="The control loop hears nothing from the daemon's soft side (links, "
+        "planner, EKF) for this long -> it halts the robot itself, a controlled stop [s]: a "
+        "stalled soft side can neither pass on a Halt nor correct the pose. Source: "
+        "assumption: 25 heartbeats (every 10 ms) missed; half the command deadman.",
     )
     require_localised: bool = Field(
         True,
@@ -1280,7 +1310,23 @@ class TelemetryConfig(_Frozen):
 
 
 class SimBackendConfig(_Frozen):
-    """The simulated robot hosted by the daemon when fpga.backend = 'sim' (SIMULATOR.md)."""
+    """The simulated robot of fpga.backend = 'sim': ``racbot-sim card`` runs it in a process
+    of its own behind a card file the daemon maps like the real card (SIMULATOR.md)."""
+
+    card_path: str = Field(
+        "",
+        description="The simulated card's file [path]: register window and information page, "
+        "created by `racbot-sim card`, mapped by the daemon; empty: /dev/shm/racbot-card-"
+        "<robot.id>. Source: assumption (tmpfs: memory, not disk).",
+    )
+    card_rate_hz: float = Field(
+        2000.0,
+        ge=500.0,
+        le=10000.0,
+        description="How often the simulated card samples its registers and integrates the "
+        "plant [Hz]: a PWM write reaches the simulated bridges within one period (the real "
+        "card: within a PWM period, 50 us). Source: `racbot-sim bench` (cost per step).",
+    )
 
     start_x_m: float = Field(
         0.0,

@@ -6,7 +6,7 @@ import os
 
 from racbotd.config import RacbotdConfig
 
-__all__ = ["SYSTEMD_CONTROL_SOCKET", "control_socket_path"]
+__all__ = ["SYSTEMD_CONTROL_SOCKET", "control_socket_path", "sim_card_path"]
 
 SYSTEMD_CONTROL_SOCKET = "/run/racbotd/control.sock"
 """The control socket of the installed service (systemd/racbotd.service, RuntimeDirectory)."""
@@ -23,3 +23,9 @@ def control_socket_path(config: RacbotdConfig, environ: dict[str, str] | None = 
     if env.get("XDG_RUNTIME_DIR"):
         return os.path.join(env["XDG_RUNTIME_DIR"], "racbotd.sock")
     return f"/tmp/racbotd-{os.getuid()}.sock"
+
+
+def sim_card_path(config: RacbotdConfig) -> str:
+    """The simulated card's file (fpga.backend = 'sim'): the configured one, else one per
+    robot id on tmpfs."""
+    return config.sim.card_path or f"/dev/shm/racbot-card-{config.robot.id}"

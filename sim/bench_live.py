@@ -1,26 +1,48 @@
 """The benchmark figures that need a live daemon, measured in one run, each next to its floor.
 
-:func:`measure_live` starts ``racbotd`` (sim backend) three times as a real process on
-loopback, each with a ``racbot-sim vision`` process photographing the daemon's truth feed at
-60 Hz and this process as the brain (a TCP server the daemon connects to), and measures:
+:func:`measure_live` runs, on loopback and in a private temporary directory, the processes of
+``racbot-sim demo``: the simulated card (``racbot-sim card``, started first and kept for the
+whole run, at SCHED_FIFO like the control loop), a ``racbot-sim vision`` photographing its
+truth feed at 60 Hz, and ``racbotd`` (its soft process and its control loop, ``python -m
+racbotd.realtime`` at SCHED_FIFO ``scheduler.realtime_priority``), started several times; this
+process is the brain (a TCP server the daemon connects to). In this order:
 
-- ``startup_s``: ``Popen`` -> ``READY=1`` on a fake ``NOTIFY_SOCKET`` (median of the starts);
-- ``jitter_us`` / ``overruns`` at 1 kHz and ``jitter_500_us`` / ``overruns_500`` at 500 Hz,
-  under load: brain SetVelocity at 100 Hz, vision at 60 Hz, Telemetry at 50 Hz, all over real
-  sockets; next to ``timer_floor_us`` / ``timer_floor_500_us``: a bare blocking timerfd loop
-  in its own process (``racbotd.daemon.timer._bare_floor``), run just before each phase;
-- ``rss_mb``: the daemon's VmRSS at the end of the 1 kHz phase;
-- ``halt_ms``: Halt ``stamp_s`` -> PWM cleared in the daemon (its ``halt_latency_us_last``;
-  one host, one CLOCK_MONOTONIC), next to ``loopback_ms``: the same client code sending the
-  same frames to a bare blocking receiver process, which answers with its receipt time;
-- ``ingest_msgs_per_s``: the highest SetVelocity rate a 1 kHz daemon Acks in full while its
-  jitter p99 stays within 1.5x the 1 kHz floor p99 of this run (``ingest_steps``: each step).
+1. **idle daemon** (no brain, no vision connected, no client): ``hard_cpu_percent`` (the
+   control loop's CPU time over >= 10 s at 1 kHz, ``/proc/PID/stat``), ``soft_cpu_percent``
+   and ``card_cpu_percent`` over the same interval;
+2. **floors before** (card and vision running, no daemon): the bare timerfd loop of
+   :mod:`sim.floor` in a process of its own under the control loop's own scheduling code
+   (mlockall, SCHED_FIFO at the same priority, PM QoS), alone, then beside one CPU-bound
+   process (:func:`sim.floor.hog`);
+3. **main daemon**: ``jitter_us`` (start jitter of the control loop: wake - deadline),
+   ``overruns`` and ``hard_tick_us`` (the control loop's own tick duration: Status
+   ``tick_p50_us``/``tick_p99_us``/``tick_max_us``) under load: brain SetVelocity at 100 Hz,
+   vision at 60 Hz, Telemetry at 50 Hz, all over real sockets; at its end ``rss_mb`` (the
+   soft process's VmRSS), ``hard_rss_mb`` (the control loop's), ``pss_total_mb`` (the PSS
+   of the two, ``/proc/PID/smaps_rollup``); then the **load phase**: the same with one
+   CPU-bound process on the machine, ``load_overruns`` / ``load_jitter_us``; then the Halts:
+   ``halt_ms`` (the brain's ``stamp_s`` = time.monotonic() just before the write -> the
+   control loop clearing the PWM: the daemon's ``halt_latency_us_last``, read after every
+   Halt, so every Halt is a sample) and ``halt_card_ms`` (stamp -> the card step that saw
+   the PWM registers at 0, its ``last_pwm_zero_s``: includes the card's 0.5 ms register
+   sampling), next to ``loopback_ms``: the same client code sending the same frames to a bare
+   blocking receiver process, which answers with its receipt time;
+4. **floors after**, the same two; each floor figure is the worse of before and after (the
+   machine's state drifts during a run), both kept under ``floor_runs``;
+5. **ingest daemon**: ``ingest_msgs_per_s``, the highest SetVelocity rate a 1 kHz daemon
+   Acks in full while its jitter p99 stays within 1.5x the floor p99 (``ingest_steps``);
+6. **start-up**: ``startup_s``, ``Popen`` -> ``READY=1`` on a fake ``NOTIFY_SOCKET``, with
+   the card running: the median over every daemon start of the run (the ones above and a
+   few more).
 
-Percentiles come from the daemon's own loop statistics, which cannot be reset remotely: each
-daemon is configured with ``scheduler.stats_window_ticks`` = phase (or step) duration x rate,
-so at the phase's end the window holds the phase's ticks only (plus as many warm-up ticks as
-ticks were missed); overruns are the difference of two Status replies. Benchmarks are not
-tests: nothing here asserts a speed. A piece that fails raises RuntimeError after cleanup.
+Percentiles come from the daemon's own loop statistics (the soft side's
+:class:`~racbotd.daemon.timer.LoopStatistics` over the control loop's tick records), which
+cannot be reset remotely: each daemon is configured with ``scheduler.stats_window_ticks`` =
+phase (or step) duration x rate, so at a phase's end the window holds that phase's ticks
+(plus as many earlier ticks as ticks were missed); overruns are the difference of two
+Status replies. The floor, the main phase and the load phase last equally long, so missed
+ticks compare as counts. Benchmarks are not tests: nothing here asserts a speed. A piece
+that fails raises RuntimeError after cleanup.
 """
 
 from __future__ import annotations
@@ -49,19 +71,29 @@ import tomli_w
 import protocol
 from protocol import Message, ProtocolError, Session
 from racbotd.daemon.streams import StreamMessages, close_writer
-from sim._procs import TIMER_FLOOR_CODE, child_env, free_port, stop_process
-from sim._procs import rss_mb as _rss_mb
+from racbotd.fpga.simcard import SimCardError, SimCardFile
+from sim import procstat
+from sim._procs import child_env, free_port, stop_process
+from sim.card import spawn_card
 
 __all__ = ["measure_live"]
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 HOST = "127.0.0.1"
+RATE_HZ = 1000.0
 START_TIMEOUT_S = 20.0
 """Bound on each start-up wait (a process listening, READY=1, the daemon localised)."""
 STOP_TIMEOUT_S = 10.0
 """Bound on a process's exit after SIGTERM; then it is killed."""
 REPLY_TIMEOUT_S = 5.0
 """Bound on one reply (Ack, Status, the loopback receiver's stamp)."""
+STATUS_RETRY_S = 2.0
+STATUS_ATTEMPTS = 3
+"""A StatusRequest unanswered for STATUS_RETRY_S is sent again, STATUS_ATTEMPTS in all."""
+HALT_SEEN_TIMEOUT_S = 1.0
+CARD_WATCH_S = 0.05
+"""After a Halt's send, how long the card's ``last_pwm_zero_s`` is watched for its clear."""
+"""Bound on the wait for a Halt's clear to show (the card's register, the daemon's counter)."""
 DRAIN_S = 1.0
 """After an ingest step, how long the last Acks may take to arrive."""
 BRAIN_RATE_HZ = 100.0
@@ -71,9 +103,11 @@ SPEED_MPS = 0.2
 ANGLE_RATE_RADPS = 0.5
 """The streamed direction turns at this rate: the robot drives a 0.4 m circle."""
 HALT_LEAD_S = 0.1
-"""SetVelocity -> Halt: the robot is moving when the Halt arrives."""
+"""SetVelocity -> Halt: the robot is moving (PWM not zero) when the Halt arrives."""
 INGEST_JITTER_FACTOR = 1.5
 """An ingest step holds while the daemon's jitter p99 <= this x the floor p99."""
+HOG_MARGIN_S = 3.0
+"""A CPU hog is started for its phase plus this; it ends by itself, or is stopped first."""
 
 _RECEIVER_CODE = """
 import socket, struct, sys, time
@@ -108,10 +142,15 @@ class _Plan:
     """Durations and counts of one run."""
 
     phase_s: float
+    """Each floor, the main phase and the load phase."""
+    cpu_s: float
+    """The idle daemon's CPU measurement (>= 10 s for the target)."""
     warmup_s: float
     halts: int
     step_s: float
     rates: tuple[int, ...]
+    extra_starts: int
+    """Daemon starts for the start-up median beyond the three of the phases."""
 
 
 def _plan(
@@ -120,26 +159,40 @@ def _plan(
     halts: int | None,
     step_s: float | None,
     rates: Sequence[int] | None,
+    cpu_s: float | None,
+    extra_starts: int | None,
 ) -> _Plan:
     default_rates = (500, 2000, 5000) if quick else (200, 500, 1000, 2000, 5000)
     plan = _Plan(
-        phase_s=phase_s if phase_s is not None else (10.0 if quick else 30.0),
+        phase_s=phase_s if phase_s is not None else (8.0 if quick else 30.0),
+        cpu_s=cpu_s if cpu_s is not None else (10.0 if quick else 30.0),
         warmup_s=0.5 if quick else 2.0,
-        halts=halts if halts is not None else (15 if quick else 30),
+        halts=halts if halts is not None else (15 if quick else 40),
         step_s=step_s if step_s is not None else (2.0 if quick else 5.0),
         rates=tuple(rates) if rates is not None else default_rates,
+        extra_starts=extra_starts if extra_starts is not None else (2 if quick else 4),
     )
-    if not (plan.phase_s > 0.0 and plan.step_s > 0.0 and plan.halts >= 1 and plan.rates):
-        raise ValueError(f"phase_s and step_s must be > 0, halts >= 1, rates not empty: {plan}")
+    if not (
+        plan.phase_s > 0.0
+        and plan.cpu_s > 0.0
+        and plan.step_s > 0.0
+        and plan.halts >= 1
+        and plan.rates
+        and plan.extra_starts >= 0
+    ):
+        raise ValueError(
+            f"phase_s, cpu_s and step_s must be > 0, halts >= 1, rates not empty: {plan}"
+        )
     if any(rate <= 0 for rate in plan.rates):
         raise ValueError(f"ingest rates must be > 0: {plan.rates}")
     return plan
 
 
 def _pcts(values: Sequence[float]) -> dict[str, float]:
-    """{p50, p99} of a sample."""
-    p50, p99 = np.percentile(np.asarray(values, dtype=float), (50.0, 99.0))
-    return {"p50": float(p50), "p99": float(p99)}
+    """{p50, p99, max} of a sample."""
+    array = np.asarray(values, dtype=float)
+    p50, p99 = np.percentile(array, (50.0, 99.0))
+    return {"p50": float(p50), "p99": float(p99), "max": float(array.max())}
 
 
 # --- processes --------------------------------------------------------------------------------
@@ -288,6 +341,7 @@ class _Brain:
         self.acks = 0
         self.errors = 0
         self.error_codes: collections.Counter[str] = collections.Counter()
+        self.status_retries = 0
         self._replies: dict[int, asyncio.Future[Message]] = {}
         self._handlers: set[asyncio.Task[Any]] = set()
 
@@ -367,27 +421,47 @@ class _Brain:
         self._replies[seq] = future
         return future
 
-    async def reply(self, future: asyncio.Future[Message], seq: int, what: str) -> Message:
+    async def reply(
+        self,
+        future: asyncio.Future[Message],
+        seq: int,
+        what: str,
+        timeout_s: float = REPLY_TIMEOUT_S,
+    ) -> Message:
         """Wait (bounded) for a registered reply."""
         try:
-            async with asyncio.timeout(REPLY_TIMEOUT_S):
+            async with asyncio.timeout(timeout_s):
                 return await future
         except TimeoutError:
             raise RuntimeError(
-                f"racbotd did not answer the {what} (seq {seq}) within {REPLY_TIMEOUT_S:g} s"
+                f"racbotd did not answer the {what} (seq {seq}) within {timeout_s:g} s"
             ) from None
         finally:
             self._replies.pop(seq, None)
 
     async def status(self) -> protocol.Status:
-        """Ask the daemon for a Status and return it."""
-        seq = self.session.next_seq()
-        future = self.expect(seq)
-        self.write(protocol.encode_frame(protocol.StatusRequest(seq=seq)))
-        message = await self.reply(future, seq, "StatusRequest")
-        if not isinstance(message, protocol.Status):
-            raise RuntimeError(f"racbotd answered a StatusRequest with {message.type}")
-        return message
+        """Ask the daemon for a Status and return it. A request left unanswered for
+        STATUS_RETRY_S is asked again (up to STATUS_ATTEMPTS times; counted in
+        ``status_retries``): a daemon whose brain send queue overflowed dropped the reply."""
+        for attempt in range(STATUS_ATTEMPTS):
+            seq = self.session.next_seq()
+            future = self.expect(seq)
+            self.write(protocol.encode_frame(protocol.StatusRequest(seq=seq)))
+            try:
+                message = await self.reply(future, seq, "StatusRequest", STATUS_RETRY_S)
+            except RuntimeError:
+                if attempt + 1 == STATUS_ATTEMPTS:
+                    raise
+                self.status_retries += 1
+                continue
+            if isinstance(message, protocol.Error) and message.code == "rate_limited":
+                self.status_retries += 1
+                await asyncio.sleep(0.1)  # links.max_status_per_s
+                continue
+            if not isinstance(message, protocol.Status):
+                raise RuntimeError(f"racbotd answered a StatusRequest with {message.type}")
+            return message
+        raise AssertionError("unreachable")
 
     def velocity_frame(self, now: float, t0: float, seq: int | None = None) -> bytes:
         """One SetVelocity frame (next seq unless given), its direction turning with time."""
@@ -439,110 +513,234 @@ class _Brain:
 
 
 @dataclass
-class _Live:
-    """A running daemon with its vision and its brain (this process)."""
+class _Daemon:
+    """A running racbotd: its soft process, its control loop's pid, its brain (or None)."""
 
     name: str
-    daemon: _Proc
-    brain: _Brain
+    proc: _Proc
+    loop_pid: int
     startup_s: float
+    brain_or_none: _Brain | None
+
+    @property
+    def brain(self) -> _Brain:
+        if self.brain_or_none is None:
+            raise RuntimeError(f"{self.name} runs without a brain")
+        return self.brain_or_none
+
+    @property
+    def pid(self) -> int:
+        return self.proc.process.pid
 
 
 @dataclass
 class _Run:
-    """One :func:`measure_live` run: its directory, processes and start-up times."""
+    """One :func:`measure_live` run: its directory, processes, the card, start-up times."""
 
     tmp: Path
     plan: _Plan
     procs: _Processes = field(init=False)
     startups: list[float] = field(default_factory=list)
+    startup_parts: list[dict[str, float]] = field(default_factory=list)
+    exit_codes: dict[str, int | None] = field(default_factory=dict)
+    card: _Proc | None = None
+    card_file: SimCardFile | None = None
+    vision_port: int = 0
+    truth_port: int = 0
+    floor_config: Path = field(init=False)
 
     def __post_init__(self) -> None:
         self.procs = _Processes(self.tmp)
+        self.card_path = str(self.tmp / "card")
 
-    async def floor(self, rate_hz: float, duration_s: float) -> dict[str, Any]:
-        """The bare timerfd loop in its own process: {p50, p99, max} [us] and overruns."""
-        proc = await self.procs.spawn(
-            f"floor-{rate_hz:.0f}",
-            ["-c", TIMER_FLOOR_CODE, str(rate_hz), str(duration_s)],
+    def _config(self, name: str, window_ticks: int) -> dict[str, Any]:
+        return {
+            "scheduler": {"rate_hz": RATE_HZ, "stats_window_ticks": window_ticks},
+            "telemetry": {"rate_hz": TELEMETRY_RATE_HZ},
+            "sim": {"truth_url": f"tcp://{HOST}:{self.truth_port}", "card_path": self.card_path},
+            "recorder": {"directory": str(self.tmp / f"recordings-{name}")},
+        }
+
+    def _write(self, name: str, config: dict[str, Any]) -> Path:
+        path = self.tmp / f"{name}.toml"
+        path.write_text(tomli_w.dumps(config))
+        return path
+
+    async def start_sim(self) -> None:
+        """The simulated card, then the vision photographing its truth feed."""
+        self.truth_port = free_port(HOST)
+        card_config = self._write("card", self._config("card", 100))
+        self.floor_config = card_config  # the same [scheduler] as every daemon's
+        log_path = self.tmp / "card.log"
+        try:
+            process = await spawn_card(
+                str(card_config), self.card_path, log_path=str(log_path), timeout_s=START_TIMEOUT_S
+            )
+        except SimCardError as exc:
+            raise RuntimeError(f"the simulated card did not start: {exc}") from None
+        self.card = _Proc("card", process, log_path, time.monotonic())
+        self.procs.started.append(self.card)
+        self.card_file = SimCardFile(self.card_path)
+        vision = await self.procs.spawn(
+            "vision",
+            [
+                "-m",
+                "sim.cli",
+                "vision",
+                "--tcp-port",
+                "0",
+                "--no-udp",
+                "--truth",
+                f"tcp://{HOST}:{self.truth_port}",
+                "--rate-hz",
+                f"{VISION_RATE_HZ:g}",
+                "--json",
+            ],
             pipe=True,
         )
+        listening = json.loads(await self.procs.read_line(vision, "its listening line"))
+        self.vision_port = int(listening["tcp"][1])
+
+    def pids(self, live: _Daemon, hog: _Proc | None = None) -> dict[str, int]:
+        """The processes whose CPU share a phase reports."""
+        import os
+
+        found = {"hard": live.loop_pid, "soft": live.pid, "bench": os.getpid()}
+        for proc in self.procs.started:
+            if proc.name in ("card", "vision") and proc.process.returncode is None:
+                found[proc.name] = proc.process.pid
+        if hog is not None:
+            found["hog"] = hog.process.pid
+        return found
+
+    def card_info(self) -> Any:
+        assert self.card_file is not None
+        return self.card_file.info()
+
+    async def floor(self, name: str, hog: bool) -> dict[str, Any]:
+        """The bare timerfd loop (sim.floor) for one phase, alone or beside a CPU hog."""
+        hog_proc = None
+        if hog:
+            hog_proc = await self._hog(f"hog-{name}")
+        proc = await self.procs.spawn(
+            f"floor-{name}",
+            [
+                "-m",
+                "sim.floor",
+                "floor",
+                "--config",
+                str(self.floor_config),
+                "--rate-hz",
+                f"{RATE_HZ:g}",
+                "--duration-s",
+                f"{self.plan.phase_s:g}",
+            ],
+            pipe=True,
+        )
+        steal0 = procstat.steal_s()
         try:
             line = await self.procs.read_line(
-                proc, "its floor figures", duration_s + START_TIMEOUT_S
+                proc, "its floor figures", self.plan.phase_s + START_TIMEOUT_S
             )
-            figures = json.loads(line)
+            figures = dict(json.loads(line))
+            figures["steal_ms"] = round((procstat.steal_s() - steal0) * 1000.0)
         except json.JSONDecodeError as exc:
             raise RuntimeError(f"{proc.name} printed no JSON ({exc}): {proc.tail()}") from None
         finally:
             await self.procs.stop(proc)
+            if hog_proc is not None:
+                await self.procs.stop(hog_proc)
         return figures
 
+    async def _hog(self, name: str) -> _Proc:
+        duration = self.plan.phase_s + self.plan.warmup_s + HOG_MARGIN_S
+        proc = await self.procs.spawn(
+            name, ["-m", "sim.floor", "hog", "--duration-s", f"{duration:g}"]
+        )
+        await asyncio.sleep(0.3)  # running, its interpreter started
+        proc.check_alive("its start")
+        return proc
+
     @contextlib.asynccontextmanager
-    async def live(self, name: str, rate_hz: float, window_ticks: int) -> AsyncIterator[_Live]:
-        """Vision, then racbotd (timed to READY=1), connected and localised; all stopped after."""
-        brain = _Brain()
+    async def daemon(self, name: str, window_ticks: int, peers: bool) -> AsyncIterator[_Daemon]:
+        """racbotd, timed to READY=1; with ``peers`` connected to the vision and to a brain
+        (this process) and localised, else with its links pointing at closed ports."""
+        brain = _Brain() if peers else None
         notify: _Notify | None = None
-        procs: list[_Proc] = []
+        proc: _Proc | None = None
         try:
-            brain_port = await brain.start()
-            truth_port = free_port(HOST)
-            vision = await self.procs.spawn(
-                f"vision-{name}",
-                [
-                    "-m",
-                    "sim.cli",
-                    "vision",
-                    "--tcp-port",
-                    "0",
-                    "--no-udp",
-                    "--truth",
-                    f"tcp://{HOST}:{truth_port}",
-                    "--rate-hz",
-                    f"{VISION_RATE_HZ:g}",
-                    "--json",
-                ],
-                pipe=True,
-            )
-            procs.append(vision)
-            listening = json.loads(await self.procs.read_line(vision, "its listening line"))
-            vision_port = int(listening["tcp"][1])
-            config = {
-                "links": {
-                    "brain_url": f"tcp://{HOST}:{brain_port}",
-                    "vision_url": f"tcp://{HOST}:{vision_port}",
-                    "control_socket_path": str(self.tmp / f"ctl-{name}.sock"),
-                    "reconnect_initial_s": 0.05,
-                    "reconnect_max_s": 0.2,
-                    # The ingest steps measure how many commands the loop absorbs: no rate
-                    # limit in the way (links.max_commands_per_s, RELIABILITY.md).
-                    "max_commands_per_s": 0.0,
-                },
-                "scheduler": {"rate_hz": float(rate_hz), "stats_window_ticks": window_ticks},
-                "telemetry": {"rate_hz": TELEMETRY_RATE_HZ},
-                "sim": {"truth_url": f"tcp://{HOST}:{truth_port}"},
-                "recorder": {"directory": str(self.tmp / f"recordings-{name}")},
+            brain_port = await brain.start() if brain is not None else free_port(HOST)
+            vision_port = self.vision_port if peers else free_port(HOST)
+            config = self._config(name, window_ticks)
+            config["links"] = {
+                "brain_url": f"tcp://{HOST}:{brain_port}",
+                "vision_url": f"tcp://{HOST}:{vision_port}",
+                "control_socket_path": str(self.tmp / f"ctl-{name}.sock"),
+                "reconnect_initial_s": 0.05,
+                "reconnect_max_s": 0.2 if peers else 1.0,
+                # The ingest steps measure how many commands the daemon absorbs: no rate
+                # limit in the way (links.max_commands_per_s, RELIABILITY.md).
+                "max_commands_per_s": 0.0,
             }
-            config_path = self.tmp / f"racbotd-{name}.toml"
-            config_path.write_text(tomli_w.dumps(config))
+            path = self._write(f"racbotd-{name}", config)
             notify = _Notify(self.tmp / f"n-{name}.sock")
-            daemon = await self.procs.spawn(
+            wall0 = time.time()
+            proc = await self.procs.spawn(
                 f"racbotd-{name}",
-                ["-m", "racbotd.cli", "--config", str(config_path)],
+                ["-m", "racbotd.cli", "--config", str(path)],
                 env={"NOTIFY_SOCKET": notify.path},
             )
-            procs.append(daemon)
-            startup_s = await notify.ready_s(daemon) - daemon.started_s
+            startup_s = await notify.ready_s(proc) - proc.started_s
             self.startups.append(startup_s)
-            await brain.wait_connected(daemon)
-            await _wait_localised(brain, daemon)
-            yield _Live(name, daemon, brain, startup_s)
+            loop_pid = procstat.control_loop_pid(proc.process.pid)
+            if loop_pid is None:
+                raise RuntimeError(f"{proc.name} is READY but has no control-loop child")
+            if brain is not None:
+                await brain.wait_connected(proc)
+                await _wait_localised(brain, proc)
+            yield _Daemon(name, proc, loop_pid, startup_s, brain)
         finally:
-            for proc in reversed(procs):  # the daemon first, then its vision
-                await self.procs.stop(proc)
+            if proc is not None:
+                self.exit_codes[proc.name] = await self.procs.stop(proc)
+                parts = _startup_parts(proc.tail(200_000), wall0)
+                if parts:
+                    self.startup_parts.append(parts)
             if notify is not None:
                 notify.close()
-            await brain.stop()
+            if brain is not None:
+                await brain.stop()
+
+
+STARTUP_MARKS = (
+    ("imports_s", "racbotd: racbotd "),  # "racbotd X starting on ...": the soft side's imports
+    ("soft_start_s", "control loop process started"),
+    ("loop_init_s", "racbotd: control loop: "),  # its scheduling event: imports, mlockall
+    ("first_tick_s", "racbotd: ready"),
+)
+"""Where a start's time goes, from the daemon's log: each part ends at its line."""
+
+
+def _startup_parts(log: str, wall0: float) -> dict[str, float] | None:
+    """The start-up's parts [s] (STARTUP_MARKS) from the log's timestamps (ms), counted from
+    the Popen (``wall0``, time.time()); None when a line is missing."""
+    import datetime
+
+    marks: dict[str, float] = {}
+    for line in log.splitlines():
+        for key, needle in STARTUP_MARKS:
+            if key not in marks and needle in line:
+                try:
+                    stamp = datetime.datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f")
+                except ValueError:
+                    continue
+                marks[key] = stamp.timestamp()
+    if len(marks) != len(STARTUP_MARKS):
+        return None
+    parts, previous = {}, wall0
+    for key, _needle in STARTUP_MARKS:
+        parts[key] = marks[key] - previous
+        previous = marks[key]
+    return parts
 
 
 async def _wait_localised(brain: _Brain, daemon: _Proc) -> None:
@@ -567,9 +765,32 @@ def _loop(status: protocol.Status) -> protocol.LoopStats:
     return status.loop
 
 
-async def _loaded_phase(live: _Live, plan: _Plan) -> dict[str, Any]:
-    """Brain at 100 Hz: warm-up, then the phase; jitter from the window, overruns a difference."""
+async def _idle_cpu(run: _Run) -> dict[str, Any]:
+    """A daemon with no peers at 1 kHz: CPU of its two processes and of the card."""
+    async with run.daemon("idle", _window_ticks(run.plan.cpu_s), peers=False) as d:
+        await asyncio.sleep(1.0)  # past the start-up
+        assert run.card is not None
+        meters = {
+            "hard": procstat.CpuMeter(d.loop_pid).start(),
+            "soft": procstat.CpuMeter(d.pid).start(),
+            "card": procstat.CpuMeter(run.card.process.pid).start(),
+        }
+        await asyncio.sleep(run.plan.cpu_s)
+        d.proc.check_alive("the CPU measurement")
+        figures = {f"{k}_cpu_percent": m.percent() for k, m in meters.items()}
+        figures["cpu_interval_s"] = meters["hard"].elapsed_s()
+        figures["hard_policy"] = procstat.policy(d.loop_pid)
+        figures["idle_hard_rss_mb"] = procstat.rss_mb(d.loop_pid)
+        figures["idle_rss_mb"] = procstat.rss_mb(d.pid)
+    return figures
+
+
+async def _loaded_phase(run: _Run, live: _Daemon, hog: bool) -> dict[str, Any]:
+    """Brain at 100 Hz (vision and Telemetry flowing), optionally beside a CPU hog: warm-up,
+    then the phase; jitter and tick from the window, overruns a difference of two Status."""
+    plan = run.plan
     brain = live.brain
+    hog_proc = await run._hog(f"hog-{live.name}") if hog else None
     stream = asyncio.create_task(brain.stream(BRAIN_RATE_HZ, 1e6))
     try:
         acks0 = brain.acks
@@ -585,14 +806,25 @@ async def _loaded_phase(live: _Live, plan: _Plan) -> dict[str, Any]:
             await asyncio.sleep(0.01)
         await asyncio.wait({stream}, timeout=plan.warmup_s)
         start = await brain.status()
+        meters = {
+            name: procstat.CpuMeter(pid).start() for name, pid in run.pids(live, hog_proc).items()
+        }
+        card0 = run.card_info()
+        steal0 = procstat.steal_s()
         await asyncio.wait({stream}, timeout=plan.phase_s)
         if stream.done():
             stream.result()  # raises why the stream ended early
+        cpu = {name: round(meter.percent(), 1) for name, meter in meters.items()}
+        steal_ms = round((procstat.steal_s() - steal0) * 1000.0)
         end = await brain.status()
+        card1 = run.card_info()
     finally:
         stream.cancel()
         await asyncio.gather(stream, return_exceptions=True)
+        if hog_proc is not None:
+            await run.procs.stop(hog_proc)
     loop0, loop1 = _loop(start), _loop(end)
+    c0, c1 = start.counters, end.counters
     return {
         "jitter_us": {
             "p50": loop1.jitter_p50_us,
@@ -600,9 +832,33 @@ async def _loaded_phase(live: _Live, plan: _Plan) -> dict[str, Any]:
             "max": loop1.jitter_max_us,
         },
         "overruns": loop1.overruns - loop0.overruns,
-        "tick_us": {
-            key: float(end.counters.get(f"tick_{key}_us", 0)) for key in ("p50", "p99", "max")
+        "ticks": loop1.ticks - loop0.ticks,
+        "hard_tick_us": {
+            key: float(end.counters.get(f"tick_{key}_us", math.nan))
+            for key in ("p50", "p99", "max")
         },
+        "hard_cpu_percent": cpu["hard"],
+        "cpu_percent": cpu,
+        "steal_ms": steal_ms,
+        "uptime_s": end.uptime_s - start.uptime_s,
+        "ticks_processed": (c1.get("ticks", 0) + c1.get("ticks_missed", 0))
+        - (c0.get("ticks", 0) + c0.get("ticks_missed", 0)),
+        "sends_dropped": c1.get("loop_sends_dropped", 0) - c0.get("loop_sends_dropped", 0),
+        "faults": c1.get("faults", 0) - c0.get("faults", 0),
+        "soft_timeouts": c1.get("soft_timeouts", 0) - c0.get("soft_timeouts", 0),
+        "status_retries": brain.status_retries,
+        "card_watchdog_trips": card1.watchdog_trips - card0.watchdog_trips,
+        "card_late_steps": card1.late_steps - card0.late_steps,
+    }
+
+
+def _memory(live: _Daemon) -> dict[str, float]:
+    """The daemon's memory now: soft VmRSS, control-loop VmRSS, the two processes' PSS."""
+    return {
+        "rss_mb": procstat.rss_mb(live.pid),
+        "hard_rss_mb": procstat.rss_mb(live.loop_pid),
+        "pss_soft_mb": procstat.pss_mb(live.pid),
+        "pss_hard_mb": procstat.pss_mb(live.loop_pid),
     }
 
 
@@ -625,51 +881,70 @@ class _Receiver:
             ) from None
 
 
-async def _halts_and_loopback(
-    run: _Run, live: _Live, count: int
-) -> tuple[list[float], list[float]]:
-    """Halt latency [ms] and one-way loopback latency [ms], ``count`` of each, interleaved.
+async def _halts_and_loopback(run: _Run, live: _Daemon, count: int) -> dict[str, list[float]]:
+    """Halt latencies [ms] and one-way loopback latencies [ms], ``count`` of each, interleaved.
 
     Each round, for the daemon and for a bare receiver process alike: SetVelocity, its reply,
-    ~100 ms, then a Halt whose ``stamp_s`` is taken just before ``write``. The daemon's figure
-    is its ``halt_latency_us_last`` (stamp -> PWM cleared, read with a StatusRequest after the
-    Ack); the receiver's is its receipt time - stamp. Which of the two goes first alternates.
+    ~100 ms (the robot moving: PWM not zero), then a Halt whose ``stamp_s`` is taken just
+    before ``write``. The daemon's figures, for every Halt: ``halt`` = its
+    ``halt_latency_us_last`` (stamp -> the control loop's clear), read with StatusRequests
+    after the Ack until it changed (the control loop's ``halt`` event reaches the soft side
+    after the Ack); ``card`` = the card's ``last_pwm_zero_s`` - stamp, once the card shows a
+    zero newer than the stamp. The receiver's is its receipt time - stamp. Which of the two
+    goes first alternates.
     """
     brain = live.brain
     proc = await run.procs.spawn("loopback", ["-c", _RECEIVER_CODE], pipe=True)
-    halts_ms: list[float] = []
-    one_way_ms: list[float] = []
+    out: dict[str, list[float]] = {"halt": [], "card": [], "loopback": [], "stamps": []}
+    missing = {"halt": 0, "card": 0}
     try:
         port = int(await run.procs.read_line(proc, "its port"))
         receiver = _Receiver(*await asyncio.open_connection(HOST, port))
         try:
-            halts_seen = (await brain.status()).counters.get("halts", 0)
+            last_us = (await brain.status()).counters.get("halt_latency_us_last")
 
             async def halt_daemon() -> None:
-                nonlocal halts_seen
+                nonlocal last_us
                 seq = brain.session.next_seq()
                 future = brain.expect(seq)
                 stamp = time.monotonic()
                 brain.write(protocol.encode_frame(protocol.Halt(seq=seq, stamp_s=stamp)))
+                out["stamps"].append(stamp)
+                # The card sees the clear if one of its steps samples the registers at 0
+                # before the next tick writes the braking PWM (a Halt is a controlled stop):
+                # watched from the send on, for CARD_WATCH_S (later zeros: the robot at rest).
+                zero_s = math.nan
+                while time.monotonic() - stamp < CARD_WATCH_S:
+                    zero_s = run.card_info().last_pwm_zero_s
+                    if zero_s >= stamp:
+                        break
+                    await asyncio.sleep(0.0002)
+                if zero_s >= stamp:
+                    out["card"].append((zero_s - stamp) * 1000.0)
+                else:
+                    missing["card"] += 1
                 reply = await brain.reply(future, seq, "Halt")
                 if not isinstance(reply, protocol.Ack):
                     code = getattr(reply, "code", reply.type)
                     raise RuntimeError(f"racbotd refused a Halt: {code}")
-                counters = (await brain.status()).counters
-                latency_us = counters.get("halt_latency_us_last")
-                if latency_us is None or counters.get("halts", 0) != halts_seen + 1:
-                    raise RuntimeError(
-                        "racbotd reported no halt_latency_us_last for the bench's Halt "
-                        "(is its clock this host's CLOCK_MONOTONIC?)"
-                    )
-                halts_seen += 1
-                halts_ms.append(latency_us / 1000.0)
+                latency_us = last_us
+                deadline = time.monotonic() + HALT_SEEN_TIMEOUT_S
+                while time.monotonic() < deadline:  # the control loop's event reaches us
+                    latency_us = (await brain.status()).counters.get("halt_latency_us_last")
+                    if latency_us is not None and latency_us != last_us:
+                        break
+                    await asyncio.sleep(0.02)  # within links.max_status_per_s
+                if latency_us is None or latency_us == last_us:
+                    missing["halt"] += 1
+                else:
+                    last_us = latency_us
+                    out["halt"].append(latency_us / 1000.0)
 
             async def halt_receiver() -> None:
                 seq = receiver.session.next_seq()
                 stamp = time.monotonic()
                 receiver.writer.write(protocol.encode_frame(protocol.Halt(seq=seq, stamp_s=stamp)))
-                one_way_ms.append((await receiver.receipt_s(proc) - stamp) * 1000.0)
+                out["loopback"].append((await receiver.receipt_s(proc) - stamp) * 1000.0)
 
             for round_ in range(count):
                 seq = brain.session.next_seq()
@@ -691,10 +966,17 @@ async def _halts_and_loopback(
             await close_writer(receiver.writer)
     finally:
         await run.procs.stop(proc)
-    return halts_ms, one_way_ms
+    if not out["halt"]:
+        raise RuntimeError(
+            "racbotd reported no halt_latency_us_last for the bench's Halts "
+            "(is its clock this host's CLOCK_MONOTONIC?)"
+        )
+    out["missing_halt"] = [float(missing["halt"])]
+    out["missing_card"] = [float(missing["card"])]
+    return out
 
 
-async def _ingest(live: _Live, plan: _Plan, floor_p99_us: float) -> tuple[int, list[_Step]]:
+async def _ingest(live: _Daemon, plan: _Plan, floor_p99_us: float) -> tuple[int, list[_Step]]:
     """Step the SetVelocity rate up against one 1 kHz daemon; the last rate that held.
 
     A step holds when every command of it was Acked (within DRAIN_S after the step), none
@@ -750,49 +1032,187 @@ async def _ingest(live: _Live, plan: _Plan, floor_p99_us: float) -> tuple[int, l
     return held_rate, steps
 
 
-def _window_ticks(duration_s: float, rate_hz: float) -> int:
+def _halt_path(directory: Path, stamps: set[float]) -> dict[str, list[float]]:
+    """Where each of the bench's Halts spent its time, from the main daemon's flight
+    recording: ``soft`` = stamp -> the soft side executing it (its ``X`` record: the TCP
+    read, the decode, the queue of callbacks before it), ``loop`` = that -> the control loop
+    clearing the PWM (the ``H`` halt event of the id the ``M`` record sent) [ms]."""
+    from racbotd.flight.format import RecordingError, iter_records, recording_files
+
+    out: dict[str, list[float]] = {"soft": [], "loop": []}
+    try:
+        files = recording_files(str(directory))
+        executed: float | None = None
+        stamp = math.nan
+        pending: dict[int, tuple[float, float]] = {}  # halt id -> (stamp, executed)
+        for _path, _pos, _header, rec in iter_records(files):
+            kind = rec[0]
+            if kind == "X" and isinstance(rec[3], dict) and rec[3].get("type") == "Halt":
+                stamp = float(rec[3].get("stamp_s", math.nan))
+                executed = float(rec[1]) if stamp in stamps else None
+            elif kind == "M" and rec[2] == "halt" and executed is not None:
+                pending[int(rec[3])] = (stamp, executed)
+                executed = None
+            elif kind == "H" and rec[1] == "halt" and int(rec[3]) in pending:
+                stamp_s, executed_s = pending.pop(int(rec[3]))
+                out["soft"].append((executed_s - stamp_s) * 1000.0)
+                out["loop"].append((float(rec[2]) - executed_s) * 1000.0)
+    except (RecordingError, OSError, IndexError, TypeError, ValueError):
+        pass  # a figure of detail: absent when the recording cannot be read
+    return out
+
+
+def _window_ticks(duration_s: float, rate_hz: float = RATE_HZ) -> int:
     """A statistics window of ``duration_s`` at ``rate_hz`` (the config's minimum is 100)."""
     return max(100, round(duration_s * rate_hz))
 
 
-async def _measure(plan: _Plan) -> dict[str, object]:
+def _worse(runs: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """Of a floor's runs (before, after), the one with the larger p99."""
+    return max(runs.values(), key=lambda f: float(f["p99"]))
+
+
+def _jitter(figures: dict[str, Any]) -> dict[str, float]:
+    return {k: float(figures[k]) for k in ("p50", "p99", "max")}
+
+
+async def _measure(plan: _Plan, say: Any) -> dict[str, object]:
     tmp = Path(tempfile.mkdtemp(prefix="rbb-", dir="/tmp"))
     run = _Run(tmp, plan)
+    floors: dict[str, dict[str, Any]] = {}
+    load_floors: dict[str, dict[str, Any]] = {}
     try:
-        floor = await run.floor(1000.0, plan.phase_s)
-        async with run.live("1000", 1000.0, _window_ticks(plan.phase_s, 1000.0)) as live:
-            loaded = await _loaded_phase(live, plan)
-            rss_mb = _rss_mb(live.daemon.process.pid)
-            halts_ms, loopback_ms = await _halts_and_loopback(run, live, plan.halts)
-        floor_500 = await run.floor(500.0, plan.phase_s)
-        async with run.live("500", 500.0, _window_ticks(plan.phase_s, 500.0)) as live:
-            loaded_500 = await _loaded_phase(live, plan)
-        async with run.live("ingest", 1000.0, _window_ticks(plan.step_s, 1000.0)) as live:
-            ingest, steps = await _ingest(live, plan, floor["p99"])
+        say("live: the simulated card and the vision ...")
+        await run.start_sim()
+        say(f"live: idle daemon, CPU over {plan.cpu_s:g} s ...")
+        idle = await _idle_cpu(run)
+        say(f"live: timer floors before ({plan.phase_s:g} s alone, {plan.phase_s:g} s + hog) ...")
+        floors["before"] = await run.floor("before", hog=False)
+        load_floors["before"] = await run.floor("load-before", hog=True)
+        say("live: racbotd with vision, brain and Telemetry: loaded phase, load phase, Halts ...")
+        async with run.daemon("main", _window_ticks(plan.phase_s), peers=True) as live:
+            loaded = await _loaded_phase(run, live, hog=False)
+            memory = _memory(live)
+            loaded_hog = await _loaded_phase(run, live, hog=True)
+            halts = await _halts_and_loopback(run, live, plan.halts)
+        halt_path = _halt_path(tmp / "recordings-main", set(halts["stamps"]))
+        say("live: timer floors after ...")
+        floors["after"] = await run.floor("after", hog=False)
+        load_floors["after"] = await run.floor("load-after", hog=True)
+        floor = _worse(floors)
+        say("live: ingest steps ...")
+        async with run.daemon("ingest", _window_ticks(plan.step_s), peers=True) as live:
+            ingest, steps = await _ingest(live, plan, float(floor["p99"]))
+        say(f"live: {plan.extra_starts} more starts (start-up time) ...")
+        for k in range(plan.extra_starts):
+            async with run.daemon(f"start{k}", 100, peers=False):
+                pass
+        card = run.card_info()
+        log_events = _log_events(run)
     finally:
+        if run.card_file is not None:
+            run.card_file.close()
         await run.procs.stop_all()
         shutil.rmtree(tmp, ignore_errors=True)
 
-    def jitter(figures: dict[str, Any]) -> dict[str, float]:
-        return {k: float(figures[k]) for k in ("p50", "p99", "max")}
-
+    load_floor = max(load_floors.values(), key=lambda f: int(f["overruns"]))
     return {
         "startup_s": statistics.median(run.startups),
-        "rss_mb": rss_mb,
+        "startup_runs_s": [round(s, 3) for s in run.startups],
+        "startup_parts_s": {
+            key: round(statistics.median(p[key] for p in run.startup_parts), 3)
+            for key, _needle in STARTUP_MARKS
+        }
+        if run.startup_parts
+        else None,
+        "rss_mb": memory["rss_mb"],
+        "hard_rss_mb": memory["hard_rss_mb"],
+        "pss_total_mb": memory["pss_soft_mb"] + memory["pss_hard_mb"],
+        "pss_soft_mb": memory["pss_soft_mb"],
+        "pss_hard_mb": memory["pss_hard_mb"],
+        "hard_cpu_percent": idle["hard_cpu_percent"],
+        "soft_cpu_percent": idle["soft_cpu_percent"],
+        "card_cpu_percent": idle["card_cpu_percent"],
+        "cpu_interval_s": idle["cpu_interval_s"],
+        "hard_policy": idle["hard_policy"],
+        "hard_cpu_loaded_percent": loaded["hard_cpu_percent"],
         "jitter_us": loaded["jitter_us"],
         "overruns": int(loaded["overruns"]),
-        "tick_us": loaded["tick_us"],
-        "jitter_500_us": loaded_500["jitter_us"],
-        "overruns_500": int(loaded_500["overruns"]),
-        "timer_floor_us": jitter(floor),
+        "phase_ticks": int(loaded["ticks"]),
+        "hard_tick_us": loaded["hard_tick_us"],
+        "timer_floor_us": _jitter(floor),
         "timer_floor_overruns": int(floor["overruns"]),
-        "timer_floor_500_us": jitter(floor_500),
-        "timer_floor_500_overruns": int(floor_500["overruns"]),
-        "halt_ms": _pcts(halts_ms),
-        "loopback_ms": _pcts(loopback_ms),
+        "load_jitter_us": loaded_hog["jitter_us"],
+        "load_overruns": int(loaded_hog["overruns"]),
+        "load_hard_tick_us": loaded_hog["hard_tick_us"],
+        "load_floor_us": _jitter(max(load_floors.values(), key=lambda f: float(f["p99"]))),
+        "load_floor_overruns": int(load_floor["overruns"]),
+        "phase_s": plan.phase_s,
+        "floor_runs": {
+            "alone": {k: _floor_summary(v) for k, v in floors.items()},
+            "hog": {k: _floor_summary(v) for k, v in load_floors.items()},
+        },
+        "halt_ms": _pcts(halts["halt"]),
+        "halt_card_ms": _pcts(halts["card"]) if halts["card"] else None,
+        "halt_soft_ms": _pcts(halt_path["soft"]) if halt_path["soft"] else None,
+        "halt_loop_ms": _pcts(halt_path["loop"]) if halt_path["loop"] else None,
+        "halts": len(halts["halt"]),
+        "halts_missing": int(halts["missing_halt"][0]),
+        "halts_card_missing": int(halts["missing_card"][0]),
+        "loopback_ms": _pcts(halts["loopback"]),
         "ingest_msgs_per_s": ingest,
         "ingest_steps": steps,
+        "phase_health": {
+            "loaded": {k: loaded[k] for k in _HEALTH},
+            "load": {k: loaded_hog[k] for k in _HEALTH},
+        },
+        "card": {
+            "watchdog_trips": card.watchdog_trips,
+            "late_steps": card.late_steps,
+            "max_step_gap_ms": round(card.max_step_gap_s * 1000.0, 2),
+            "steps": card.steps,
+        },
+        "daemon_exit_codes": dict(run.exit_codes),
+        "daemon_log_events": log_events,
     }
+
+
+_HEALTH = (
+    "cpu_percent",
+    "steal_ms",
+    "uptime_s",
+    "ticks_processed",
+    "sends_dropped",
+    "faults",
+    "soft_timeouts",
+    "status_retries",
+    "card_watchdog_trips",
+    "card_late_steps",
+)
+LOG_EVENTS = {
+    "soft_stalls": "heard nothing from this side",
+    "send_queue_full": "send queue full",
+    "records_dropped": "this side fell behind",
+    "faults": "FAULT",
+}
+"""Daemon log lines counted in ``daemon_log_events`` (evidence of stalls, per daemon)."""
+
+
+def _log_events(run: _Run) -> dict[str, dict[str, int]]:
+    """For each daemon of the run, how many log lines of each LOG_EVENTS kind it wrote."""
+    found: dict[str, dict[str, int]] = {}
+    for proc in run.procs.started:
+        if not proc.name.startswith("racbotd-"):
+            continue
+        text = proc.tail(10_000_000)
+        counts = {key: text.count(needle) for key, needle in LOG_EVENTS.items()}
+        found[proc.name] = {k: v for k, v in counts.items() if v}
+    return found
+
+
+def _floor_summary(figures: dict[str, Any]) -> dict[str, Any]:
+    keep = ("p50", "p99", "max", "overruns", "ticks", "policy", "steal_ms")
+    return {k: figures[k] for k in keep if k in figures}
 
 
 def measure_live(
@@ -802,22 +1222,27 @@ def measure_live(
     halts: int | None = None,
     step_s: float | None = None,
     rates: Sequence[int] | None = None,
+    cpu_s: float | None = None,
+    extra_starts: int | None = None,
+    progress: Any = None,
 ) -> dict[str, object]:
     """Measure the live-daemon figures (module docstring); RuntimeError when a piece fails.
 
-    ``quick``: 10 s phases, 15 Halts, three 2 s ingest steps (under a minute in all);
-    otherwise 30 s phases, 30 Halts, five 5 s steps. ``phase_s``, ``halts``, ``step_s`` and
-    ``rates`` override the plan (tests use short ones).
+    ``quick``: 8 s phases, 10 s of CPU, 15 Halts, three 2 s ingest steps, 5 starts (about
+    75 s in all); otherwise 30 s phases and CPU, 40 Halts, five 5 s steps, 7 starts. The
+    keyword arguments override the plan (tests use short ones); ``progress`` gets a line
+    per part.
     """
     if not sys.platform.startswith("linux"):
         raise RuntimeError("the live benchmark needs Linux (timerfd, /proc, AF_UNIX)")
     from racbotd.eventloop import loop_factory
 
-    plan = _plan(quick, phase_s, halts, step_s, rates)
+    plan = _plan(quick, phase_s, halts, step_s, rates, cpu_s, extra_starts)
+    say = progress or (lambda _text: None)
     factory, _name = loop_factory()
     try:
         with asyncio.Runner(loop_factory=factory) as runner:
-            return runner.run(_measure(plan))
+            return runner.run(_measure(plan, say))
     except (OSError, ProtocolError) as exc:
         raise RuntimeError(f"live benchmark failed: {type(exc).__name__}: {exc}") from exc
 

@@ -20,6 +20,12 @@ Authentication (PROTOCOL.md §9): with ``auth_key`` every frame both ways is tag
 verified by the connection's :class:`protocol.Session`; a daemon without the key (or with
 another) is refused at its Hello and counted in ``auth_failures``.
 
+Fault recovery, as a real brain does it: the daemon holds its outputs off after a fault (a
+card watchdog trip, PROTOCOL.md §5) until a new motion command clears it, so when a
+Telemetry shows mode ``fault`` the brain re-sends the motion command in force (the last
+setVelocity, setTrajectory or setPoint it sent, unless a Halt came after it), at most once
+every :data:`RESEND_PERIOD_S` while the fault lasts; counted in ``resent``.
+
 Operator injection: :meth:`BrainService.inject` sends a command at once on every live
 connection; the CLI feeds it from stdin lines in the scenario syntax
 (:func:`sim.scenario.parse_operator_line`, reader: :func:`start_stdin_reader`).
@@ -67,6 +73,9 @@ MAX_PENDING = 1024
 """Commands awaiting a reply per connection; beyond it the oldest counts as unanswered."""
 MAX_INJECTED = 64
 """Operator commands queued per connection before they are sent."""
+RESEND_PERIOD_S = 0.5
+"""While Telemetry shows a fault, the command in force is re-sent at most this often [s]."""
+MOTION_TYPES = ("SetVelocity", "SetTrajectory", "SetPoint")
 
 
 @dataclass
@@ -95,6 +104,10 @@ class BrainSummary:
     injected: int = 0
     scenarios_completed: int = 0
     """Connections on which every scenario command was sent."""
+    resent: int = 0
+    """Commands in force re-sent because Telemetry showed a fault."""
+    faults_seen: int = 0
+    """Telemetry messages that showed mode ``fault``."""
 
     def as_dict(self) -> dict[str, Any]:
         """Plain dict (for ``--json``)."""
@@ -140,6 +153,9 @@ class BrainSession:
         self._next = 0
         self._pending: collections.OrderedDict[int, _Pending] = collections.OrderedDict()
         self._injected: collections.deque[ScenarioCommand] = collections.deque(maxlen=MAX_INJECTED)
+        self._in_force: ScenarioCommand | None = None  # the motion command to re-send
+        self._resend_due = False
+        self._last_resend_s = -float("inf")
 
     @property
     def started(self) -> bool:
@@ -161,6 +177,11 @@ class BrainSession:
         """Operator commands are waiting to be sent."""
         return bool(self._injected)
 
+    @property
+    def resend_due(self) -> bool:
+        """The command in force is to be re-sent (a Telemetry showed a fault)."""
+        return self._resend_due
+
     def start(self, now_s: float) -> None:
         """The handshake is complete: the scenario's time 0 is ``now_s``."""
         self._t0 = now_s
@@ -177,7 +198,7 @@ class BrainSession:
         if self._t0 is None:
             return None
         times = []
-        if self._injected:
+        if self._injected or self._resend_due:
             return self._t0  # now
         if not self.scenario_done:
             times.append(self._t0 + self.scenario.commands[self._next].at_s)
@@ -197,6 +218,12 @@ class BrainSession:
             command = self._injected.popleft()
             self.summary.injected += 1
             out.append(self._send(command, now_s, lines, "operator"))
+        if self._resend_due:
+            self._resend_due = False
+            if self._in_force is not None:
+                self.summary.resent += 1
+                self._last_resend_s = now_s
+                out.append(self._send(self._in_force, now_s, lines, "re-sent after a fault"))
         while self._next < len(commands) and self._t0 + commands[self._next].at_s <= now_s:
             command = commands[self._next]
             self._next += 1
@@ -207,6 +234,10 @@ class BrainSession:
 
     def _send(self, command: ScenarioCommand, now_s: float, lines: list[str], when: str) -> Message:
         message = command.build(self.link.next_seq(), now_s)
+        if message.type in MOTION_TYPES:
+            self._in_force = command
+        elif message.type == "Halt":
+            self._in_force = None
         if len(self._pending) >= MAX_PENDING:
             seq, old = self._pending.popitem(last=False)
             self.summary.unanswered += 1
@@ -237,6 +268,10 @@ class BrainSession:
         summary = self.summary
         if isinstance(message, Telemetry):
             summary.telemetry += 1
+            if message.mode == "fault":
+                summary.faults_seen += 1
+                if self._in_force is not None and now_s - self._last_resend_s >= RESEND_PERIOD_S:
+                    self._resend_due = True
             pose = message.pose
             return (
                 f"telemetry seq={message.seq} mode={message.mode} localised={message.localised} "
@@ -420,7 +455,7 @@ class BrainService:
                 await writer.drain()
             wakeup = session.next_wakeup_s()
             connection.wake.clear()
-            if session.has_injected:  # injected while draining
+            if session.has_injected or session.resend_due:  # queued while draining
                 continue
             timeout = None if wakeup is None else max(0.0, wakeup - self._clock())
             try:

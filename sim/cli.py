@@ -10,9 +10,12 @@ import math
 import signal
 import sys
 from collections.abc import Awaitable, Callable
-from typing import NoReturn
+from typing import TYPE_CHECKING, NoReturn
 
 from racbotd._cli_common import dispatch, make_parser
+
+if TYPE_CHECKING:
+    from sim.live_demo import LiveDemoSummary
 
 
 def _bench(args: argparse.Namespace) -> int:
@@ -65,46 +68,95 @@ def _demo(args: argparse.Namespace) -> int:
 
     from sim.live_demo import LiveDemoError, run_live_demo
 
+    repeat = args.repeat
     if not args.json:
         print(
-            "racbot-sim demo: fake vision, racbotd (sim backend) and the fake brain as "
+            "racbot-sim demo: the simulated card, fake vision, racbotd and the fake brain as "
             "separate processes on loopback; the brain plays the built-in scenario"
+            + (f"; {repeat} runs" if repeat > 1 else "")
         )
-    try:
-        summary = run_live_demo(
-            args.duration,
-            on_progress=None if args.json else print,
-            keep_logs=Path(args.keep_logs) if args.keep_logs else None,
-        )
-    except LiveDemoError as exc:
-        print(f"racbot-sim demo: error: {exc}", file=sys.stderr)
-        return 1
+    runs = []
+    for index in range(repeat):
+        keep = Path(args.keep_logs) if args.keep_logs else None
+        if keep is not None and repeat > 1:
+            keep = keep / f"run{index + 1}"
+        try:
+            summary = run_live_demo(
+                args.duration,
+                on_progress=None if args.json or repeat > 1 else print,
+                keep_logs=keep,
+            )
+        except LiveDemoError as exc:
+            print(f"racbot-sim demo: error: {exc}", file=sys.stderr)
+            return 1
+        runs.append(summary)
+        if not args.json:
+            if repeat > 1:
+                print(_demo_run_line(index + 1, summary))
+            else:
+                _print_demo(summary)
+    passed = sum(not run.failures for run in runs)
     if args.json:
-        print(json.dumps(asdict(summary)))
-    else:
-        codes = ", ".join(f"{k} {v}" for k, v in summary.error_codes.items()) or "none"
+        if repeat == 1:
+            print(json.dumps(asdict(runs[0])))
+        else:
+            errors = [r.final_pose_error_m for r in runs if r.final_pose_error_m is not None]
+            print(
+                json.dumps(
+                    {
+                        "repeat": repeat,
+                        "passed": passed,
+                        "final_pose_error_max_m": max(errors) if errors else None,
+                        "runs": [asdict(run) for run in runs],
+                    }
+                )
+            )
+    elif repeat > 1:
+        errors = [r.final_pose_error_m for r in runs if r.final_pose_error_m is not None]
+        worst = f"; worst final setPoint error {max(errors) * 100:.2f} cm" if errors else ""
+        print(f"{passed} of {repeat} runs passed{worst}")
+    return 0 if passed == repeat else 1
+
+
+def _demo_run_line(index: int, s: LiveDemoSummary) -> str:
+    error = "-" if s.final_pose_error_m is None else f"{s.final_pose_error_m * 100:.2f} cm"
+    missed = "-" if s.missed_tick_fraction is None else f"{s.missed_tick_fraction:.2%}"
+    verdict = "ok" if not s.failures else "FAILED: " + "; ".join(s.failures)
+    return (
+        f"run {index}: setPoint error {error}, acked {s.commands_acked}/{s.commands_sent}, "
+        f"missed ticks {missed}, faults {len(s.faults)}, re-sent {s.resent}: {verdict}"
+    )
+
+
+def _print_demo(s: LiveDemoSummary) -> None:
+    codes = ", ".join(f"{k} {v}" for k, v in s.error_codes.items()) or "none"
+    print(
+        f"commands sent / acked / errors: {s.commands_sent} / {s.commands_acked} / "
+        f"{s.errors} ({codes}); unanswered {s.unanswered}"
+    )
+    if s.final_pose_error_m is not None:
+        heading = s.final_heading_error_rad
         print(
-            f"commands sent / acked / errors: {summary.commands_sent} / "
-            f"{summary.commands_acked} / {summary.errors} ({codes}); unanswered "
-            f"{summary.unanswered}"
+            f"final setPoint error (true robot): {s.final_pose_error_m * 100:.2f} cm"
+            + (f", heading {heading:.3f} rad" if heading is not None else "")
         )
-        if summary.final_pose_error_m is not None:
-            heading = summary.final_heading_error_rad
-            print(
-                f"final setPoint error (true robot): {summary.final_pose_error_m * 100:.2f} cm"
-                + (f", heading {heading:.3f} rad" if heading is not None else "")
-            )
-        for fault in summary.faults:
-            print(f"daemon fault: {fault}")
-        stop = f" (stopped {summary.halt_stop_s:.2f} s after it)" if summary.halt_stop_s else ""
-        print(f"Halt stopped the robot: {'yes' if summary.halt_ok else 'NO'}{stop}")
-        if summary.loop_overruns is not None:
-            print(
-                f"control loop: {summary.loop_rate_hz:.0f} Hz, start jitter p99 "
-                f"{summary.loop_jitter_p99_us:.0f} us, {summary.loop_overruns} overruns"
-            )
-    ok = summary.errors == 0 and summary.halt_ok and summary.unanswered == 0
-    return 0 if ok else 1
+    for fault in s.faults:
+        print(f"daemon fault: {fault}")
+    if s.resent:
+        print(f"the brain re-sent its command in force {s.resent} times after a fault")
+    stop = f" (stopped {s.halt_stop_s:.2f} s after it)" if s.halt_stop_s else ""
+    print(f"Halt stopped the robot: {'yes' if s.halt_ok else 'NO'}{stop}")
+    if s.loop_overruns is not None:
+        missed = (
+            f", {s.missed_tick_fraction:.2%} of deadlines missed"
+            if s.missed_tick_fraction is not None
+            else ""
+        )
+        print(
+            f"control loop: {s.loop_rate_hz:.0f} Hz, start jitter p99 "
+            f"{s.loop_jitter_p99_us:.0f} us, {s.loop_overruns} overruns{missed}"
+        )
+    print("passed" if not s.failures else "FAILED: " + "; ".join(s.failures))
 
 
 def _lockstep_demo(args: argparse.Namespace) -> int:
@@ -264,6 +316,16 @@ def _number(low: float, high: float, unit: str = "") -> Callable[[str], float]:
         return value
 
     return parse
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if not 1 <= value <= 1000:
+        raise argparse.ArgumentTypeError(f"expected an integer in 1..1000, got {text!r}")
+    return value
 
 
 def _robot_ids(text: str) -> tuple[int, ...]:
@@ -713,12 +775,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser, commands = make_parser("racbot-sim", "Simulator, fake services, demo and benchmarks.")
     demo = commands.add_parser(
         "demo",
-        help="the end-to-end demo: fake brain, fake vision and racbotd as processes",
-        description="Start the fake vision, racbotd on the sim backend and the fake brain "
-        "(built-in scenario: setVelocity, setTrajectory, Kick, Halt, setPoint) as separate "
-        "processes on loopback, show progress, stop everything and print a summary; exit "
-        "status 1 if a command was refused or unanswered, the Halt did not stop the robot, "
-        "or a process did not stop cleanly. --lockstep: the deterministic single-process "
+        help="the end-to-end demo: simulated card, fake vision, racbotd and fake brain",
+        description="Start the simulated card, the fake vision, racbotd on the sim backend "
+        "and the fake brain (built-in scenario: setVelocity, setTrajectory, Kick, Halt, "
+        "setPoint) as separate processes on loopback, show progress, stop everything and "
+        "print a summary; exit status 1 if a command was refused (a Kick during a fault "
+        "excepted) or unanswered, the Halt did not stop the robot, the robot ended more than "
+        "2 cm from the final setPoint, a fault was still held, or a process did not stop "
+        "cleanly. --repeat N: N runs and a summary of all. --lockstep: the deterministic "
+        "single-process "
         "version in simulated time instead.",
     )
     demo.add_argument(
@@ -736,6 +801,13 @@ def build_parser() -> argparse.ArgumentParser:
         "racbotctl replay / viz --png) here",
     )
     demo.add_argument("--lockstep", action="store_true", help="one process, simulated time")
+    demo.add_argument(
+        "--repeat",
+        type=_positive_int,
+        default=1,
+        metavar="N",
+        help="run the live demo N times and summarise them (exit 1 unless all pass)",
+    )
     demo.add_argument("--seed", type=int, default=1, help="--lockstep camera seed (default 1)")
     demo.set_defaults(handler=_demo)
     robot = commands.add_parser(
@@ -748,6 +820,9 @@ def build_parser() -> argparse.ArgumentParser:
     robot.add_argument("--config", metavar="PATH", default=None, help="racbotd TOML file")
     robot.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     robot.set_defaults(handler=_robot)
+    from sim.card import add_parser as add_card_parser  # the handler lives in sim/card.py
+
+    add_card_parser(commands)
     bench = commands.add_parser("bench", help="measure speed figures next to their floors")
     bench.add_argument("--quick", action="store_true", help="fewer repetitions")
     bench.add_argument("--json", action="store_true", help="one JSON object on stdout")

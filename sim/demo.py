@@ -1,13 +1,14 @@
 """Lock-step demo: a scripted brain drives the daemon's code on the simulated robot.
 
 Everything on the robot's side is the real code: the brain's commands are encoded to frames,
-cut into small chunks and decoded by the sans-IO codec, each answered with an encoded
-``Ack``; the ``ControlStep`` runs at 1 kHz with the EKF fusing a noisy, 80 ms late camera;
-its PWM words go through the real HOSTMOT-4 driver into the simulated card, whose outputs
-drive the motor plant. The true robot is 20 % heavier and has 25 % more inertia than the
-configuration says, so the adaptive layer has work to do. No sockets and no wall clock: the
-run is deterministic (seeded) and faster than real time. The daemon issue turns this into
-separate processes on loopback.
+cut into small chunks and decoded by the sans-IO codec, executed by the daemon's soft core
+and each answered with an encoded ``Ack`` or ``Error``; the daemon's hard core ticks at
+1 kHz on the real HOSTMOT-4 driver over the simulated card, whose outputs drive the motor
+plant, and the soft core's EKF fuses a noisy, 80 ms late camera (:class:`sim.lockstep
+.Lockstep`: the same wiring as the live daemon, in one process). The true robot is 20 %
+heavier and has 25 % more inertia than the configuration says, so the adaptive layer has
+work to do. No sockets and no wall clock: the run is deterministic (seeded) and faster than
+real time. ``racbot-sim demo`` runs the same code as separate processes on loopback.
 """
 
 from __future__ import annotations
@@ -18,10 +19,11 @@ from dataclasses import dataclass, field
 
 import protocol
 from racbotd.config import RacbotdConfig
-from racbotd.control import Pose, StepOutput, VisionSample
-from racbotd.estimation import OdometryVisionEKF
-from racbotd.motion import Accepted, Kicker, KickPulse, MotionPlanner
-from sim.lockstep import LockstepSim
+from racbotd.control import Pose
+from racbotd.daemon.core import COMMAND_TYPES
+from racbotd.motion import Accepted, KickPulse
+from racbotd.realtime.records import TickRecord
+from sim.lockstep import Lockstep
 from sim.plant import PlantState
 from sim.plant_config import plant_config_from_control
 from sim.vision_model import VisionModel
@@ -121,22 +123,19 @@ def run_demo(
         true_mass_kg=plant.body.mass_kg,
     )
     camera = VisionModel(seed, latency_s=DEMO_CAMERA_LATENCY_S)
-    estimator = OdometryVisionEKF(config.estimator, config.control.geometry)
-    planner = MotionPlanner(config.motion, config.control.kinematic, config.control.geometry)
-    kicker = Kicker(config.kicker)
     robot_decoder, brain_decoder = protocol.FrameDecoder(), protocol.FrameDecoder()
     pending = list(DEMO_SCRIPT)
     robot_seq = 0
     last_point: protocol.SetPoint | None = None
 
-    def observe(time_s: float, truth: PlantState, _step: object) -> VisionSample | None:
-        sample, _ = camera.observe(time_s, truth.x_m, truth.y_m, truth.h_rad)
-        summary.vision_frames_fused += sample is not None
-        return sample
-
-    def on_tick(tick: int, out: StepOutput, truth: PlantState) -> None:
+    def on_tick(tick: int, record: TickRecord, truth: PlantState) -> None:
         nonlocal robot_seq, last_point
-        now = tick / DEMO_TICK_HZ
+        out = record.output
+        now = record.inputs.time_s
+        sample, _ = camera.observe(now, truth.x_m, truth.y_m, truth.h_rad)
+        if sample is not None:
+            summary.vision_frames_fused += 1
+            sim.fuse(sample)
         summary.max_abs_duty = max(summary.max_abs_duty, abs(out.duty_left), abs(out.duty_right))
         summary.saturated_ticks += out.saturated
         summary.faults += out.fault
@@ -150,12 +149,8 @@ def run_demo(
             for offset in range(0, len(frame), CHUNK_BYTES):
                 robot_decoder.feed(frame[offset : offset + CHUNK_BYTES])
                 while (received := robot_decoder.next_message()) is not None:
-                    if isinstance(received, protocol.Kick):
-                        result = kicker.request(received.power, now)
-                    else:
-                        pose = Pose(out.x_m, out.y_m, out.h_rad)
-                        velocity = (out.v_mps, out.w_radps) if math.isfinite(out.v_mps) else (0, 0)
-                        result = planner.command(received, pose, now, velocity)
+                    assert isinstance(received, COMMAND_TYPES)
+                    result = sim.command(received)
                     if isinstance(result, Accepted | KickPulse):
                         if isinstance(received, protocol.SetPoint):
                             last_point = received
@@ -171,8 +166,6 @@ def run_demo(
                         )
                     robot_seq += 1
                     brain_decoder.feed(protocol.encode_frame(reply))
-        # The kicker bit as the daemon writes it every tick (takes effect from this tick on).
-        sim.driver.set_kicker(kicker.output(now))
         while (answer := brain_decoder.next_message()) is not None:
             if isinstance(answer, protocol.Ack):
                 summary.commands_acked += 1
@@ -189,25 +182,14 @@ def run_demo(
             if on_progress is not None:
                 on_progress(line)
 
-    sim = LockstepSim(
-        planner,
-        control=config.control,
-        plant=plant,
-        fpga=config.fpga,
-        start=DEMO_START,
-        seed=seed,
-        tick_hz=DEMO_TICK_HZ,
-        estimator=estimator,
-        observe=observe,
-        on_tick=on_tick,
-    )
+    sim = Lockstep(config, plant=plant, start=DEMO_START, seed=seed, on_tick=on_tick)
     result = sim.run(duration_s, record=False)
     truth = result.final_truth
-    estimate = estimator.pose
+    estimate = sim.soft.estimator.pose
     summary.sim_speed_x = result.sim_speed_x
     summary.kicker_pulses = result.kicker_pulses
     summary.estimate_error_m = math.hypot(estimate.x_m - truth.x_m, estimate.y_m - truth.y_m)
-    summary.final_mass_estimate_kg = sim.step.dynamics.m_hat
+    summary.final_mass_estimate_kg = sim.hard.step.dynamics.m_hat
     if last_point is not None:
         summary.final_pose_error_m = math.hypot(
             truth.x_m - last_point.x_m, truth.y_m - last_point.y_m

@@ -1,19 +1,24 @@
-"""The README's main job: brain, vision and racbotd as separate processes on loopback.
+"""The README's main job: the simulated card, vision, racbotd and the brain as processes.
 
 ``racbot-sim demo`` starts, on free loopback ports and a private temporary directory:
 
-1. the fake vision (``racbot-sim vision``), photographing the daemon's ground-truth feed;
-2. ``racbotd`` on the sim backend (the simulated robot lives in its process and publishes
-   its true pose), configured by a generated TOML file;
-3. once the daemon reports itself localised on its control socket, the fake brain
+1. the simulated card (``racbot-sim card``): the plant and the HOSTMOT-4 register model
+   behind a card file, on its own clock, publishing the true pose on a truth feed;
+2. the fake vision (``racbot-sim vision``), photographing that truth feed;
+3. ``racbotd`` on the sim backend (it maps the card file like the robot's card; its control
+   loop runs in a process of its own), configured by a generated TOML file;
+4. once the daemon reports itself localised on its control socket, the fake brain
    (``racbot-sim brain``) with the built-in scenario: streamed setVelocity, setTrajectory,
-   Kick, Halt, StatusRequest, and a final setPoint.
+   Kick, Halt, StatusRequest, and a final setPoint. Like a real brain it re-sends its
+   command in force when Telemetry shows a fault.
 
 While it runs, this process watches the daemon's Telemetry on the control socket and the
 true pose on the truth feed and prints a line a second. At the end it asks for a Status
-(loop overruns), stops the brain, the daemon and the vision with SIGTERM (each must exit 0),
-reads the brain's JSON summary and reports: commands sent/acked/errors, the true distance to
-the final setPoint, whether the Halt stopped the robot, loop overruns.
+(loop statistics), stops the brain, the daemon, the vision and the card with SIGTERM (each
+must exit 0), reads the brain's JSON summary and judges the run (:func:`judge`): every
+command answered, the Halt stopped the robot, the robot within :data:`GOAL_TOLERANCE_M` of
+the final setPoint, no fault still held, no refusal other than a Kick during a fault.
+``--repeat N`` runs it N times and summarises all of them.
 """
 
 from __future__ import annotations
@@ -37,7 +42,9 @@ import tomli_w
 
 import protocol
 from racbotd.control_client import ControlClient, ControlSocketError
+from racbotd.fpga.simcard import SimCardError
 from sim._procs import free_port, stop_process
+from sim.card import spawn_card
 from sim.scenario import Scenario, demo_scenario_path, load_scenario
 from sim.truth import TruthSubscriber
 
@@ -47,12 +54,22 @@ START_TIMEOUT_S = 20.0
 """Bound on each start-up wait (a process listening, the daemon localised)."""
 STOP_TIMEOUT_S = 10.0
 """Bound on a process's exit after SIGTERM; then it is killed and the demo fails."""
-SETTLE_S = 7.0
-"""Run this long after the scenario's last command (the setPoint needs a few seconds)."""
+SETTLE_MIN_S = 5.0
+SETTLE_MAX_S = 20.0
+"""After the scenario's last command the run goes on at least SETTLE_MIN_S, then ends once
+the robot has been at rest (true speed below AT_REST_MPS) for AT_REST_FOR_S, at the latest
+after SETTLE_MAX_S (the final setPoint needs a few seconds, more from far away)."""
+AT_REST_MPS = 0.005
+AT_REST_FOR_S = 1.0
 HALT_STOPPED_MPS = 0.02
 """True speed below which the robot counts as stopped after the Halt."""
 HALT_STOP_WITHIN_S = 1.5
 """The robot must be below HALT_STOPPED_MPS this soon after the daemon reports "halted"."""
+GOAL_TOLERANCE_M = 0.02
+"""A run fails when the true robot ends farther than this from the final setPoint [m]."""
+TOLERATED_ERRORS = frozenset({"fault_active"})
+"""Refusals that do not fail a run: a Kick refused while a fault held the outputs (the brain
+then re-sends its command in force, which clears the fault)."""
 
 
 class LiveDemoError(RuntimeError):
@@ -82,6 +99,14 @@ class LiveDemoSummary:
     faults: list[str] = field(default_factory=list)
     """Distinct faults the daemon reported in Telemetry (a stall > 20 ms trips the card)."""
     exit_codes: dict[str, int] = field(default_factory=dict)
+    fault_held: bool = False
+    """The last Telemetry still showed a fault (the outputs held off)."""
+    missed_tick_fraction: float | None = None
+    """Control-loop deadlines missed over the loop's statistics window."""
+    resent: int = 0
+    """Commands the brain re-sent because Telemetry showed a fault."""
+    failures: list[str] = field(default_factory=list)
+    """Why the run failed (empty: it passed), from :func:`judge`."""
 
 
 @dataclass
@@ -150,10 +175,13 @@ async def _run(
 ) -> LiveDemoSummary:
     scenario = load_scenario(demo_scenario_path())
     goal = _last_setpoint(scenario)
-    run_s = duration_s if duration_s is not None else scenario.duration_s + SETTLE_S
+    fixed = duration_s is not None
+    run_s = duration_s if duration_s is not None else scenario.duration_s + SETTLE_MAX_S
+    settle_from_s = scenario.duration_s + SETTLE_MIN_S
     tmp = Path(tempfile.mkdtemp(prefix="racbot-demo-"))
     brain_port, vision_port, truth_port = free_port(), free_port(), free_port()
     control_path = str(tmp / "control.sock")
+    card_path = str(tmp / "card")
     config: dict[str, Any] = {
         "links": {
             "brain_url": f"tcp://127.0.0.1:{brain_port}",
@@ -161,7 +189,7 @@ async def _run(
             "control_socket_path": control_path,
             "reconnect_max_s": 0.5,
         },
-        "sim": {"truth_url": f"tcp://127.0.0.1:{truth_port}"},
+        "sim": {"truth_url": f"tcp://127.0.0.1:{truth_port}", "card_path": card_path},
         "recorder": {"directory": str(tmp / "recordings")},
     }
     config_path = tmp / "racbotd.toml"
@@ -173,7 +201,14 @@ async def _run(
     watcher: asyncio.Task[None] | None = None
     state: dict[str, Any] = {"mode": None, "localised": False, "halted_at": None}
     speeds: list[tuple[float, float]] = []  # (time, true speed)
+    card: asyncio.subprocess.Process | None = None
     try:
+        try:
+            card = await spawn_card(
+                str(config_path), card_path, log_path=str(tmp / "card.log"), timeout_s=20.0
+            )
+        except SimCardError as exc:
+            raise LiveDemoError(f"the simulated card did not start: {exc}") from None
         vision = await _spawn(
             "vision",
             [
@@ -234,7 +269,8 @@ async def _run(
         await _wait_for(lambda: state["localised"], "racbotd to be localised by vision", procs)
         on_progress(
             f"racbotd is up and localised; starting the brain ({len(scenario.commands)} "
-            f"commands over {scenario.duration_s:g} s), running {run_s:g} s"
+            f"commands over {scenario.duration_s:g} s), running "
+            + (f"{run_s:g} s" if fixed else f"until the robot rests (at most {run_s:g} s)")
         )
         brain = await _spawn(
             "brain",
@@ -262,6 +298,8 @@ async def _run(
             if now >= next_line:
                 next_line += 1.0
                 on_progress(_progress_line(now - t0, state, poses))
+            if not fixed and now - t0 >= settle_from_s and _at_rest(speeds, now):
+                break
         seq = control.send(protocol.StatusRequest(seq=0))
         with contextlib.suppress(TimeoutError):
             async with asyncio.timeout(5.0):
@@ -282,6 +320,13 @@ async def _run(
             summary.loop_overruns = status.loop.overruns
             summary.loop_rate_hz = status.loop.rate_hz
             summary.loop_jitter_p99_us = status.loop.jitter_p99_us
+            ticks = status.counters.get("ticks", 0)
+            missed = status.counters.get("ticks_missed", 0)
+            if ticks + missed > 0:
+                summary.missed_tick_fraction = missed / (ticks + missed)
+        last = state.get("telemetry")
+        if isinstance(last, protocol.Telemetry):
+            summary.fault_held = last.mode == "fault" or bool(last.faults)
         halted_at = state["halted_at"]
         if halted_at is not None:
             stopped = [t for t, v in speeds if t >= halted_at and v < HALT_STOPPED_MPS]
@@ -297,6 +342,9 @@ async def _run(
         await truth.stop()
         for proc in reversed(procs):  # brain, daemon, vision
             summary.exit_codes[proc.name] = await _stop(proc)
+        if card is not None:
+            code = await stop_process(card, STOP_TIMEOUT_S)
+            summary.exit_codes["card"] = -signal.SIGKILL if code is None else code
         if keep_logs is not None:
             keep_logs.mkdir(parents=True, exist_ok=True)
             for log in tmp.glob("*.log"):
@@ -325,7 +373,37 @@ async def _run(
     summary.error_codes = dict(brain_summary["errors"])
     summary.errors = sum(summary.error_codes.values())
     summary.unanswered = brain_summary["unanswered"]
+    summary.resent = brain_summary.get("resent", 0)
+    summary.failures = judge(summary)
     return summary
+
+
+def judge(summary: LiveDemoSummary) -> list[str]:
+    """Why a run failed (empty: it passed); see the module docstring."""
+    failures = []
+    if summary.unanswered:
+        failures.append(f"{summary.unanswered} commands unanswered")
+    bad = {k: v for k, v in summary.error_codes.items() if k not in TOLERATED_ERRORS}
+    if bad:
+        failures.append(f"commands refused: {bad}")
+    if not summary.halt_ok:
+        failures.append("the Halt did not stop the robot")
+    if summary.final_pose_error_m is None:
+        failures.append("no final setPoint error (no truth at the end)")
+    elif summary.final_pose_error_m > GOAL_TOLERANCE_M:
+        failures.append(
+            f"the robot ended {summary.final_pose_error_m * 100:.1f} cm from the final setPoint "
+            f"(limit {GOAL_TOLERANCE_M * 100:g} cm)"
+        )
+    if summary.fault_held:
+        failures.append(f"a fault was still held at the end: {summary.faults}")
+    return failures
+
+
+def _at_rest(speeds: list[tuple[float, float]], now: float) -> bool:
+    """The true speed stayed below AT_REST_MPS over the last AT_REST_FOR_S."""
+    recent = [v for t, v in speeds[-200:] if t >= now - AT_REST_FOR_S]
+    return len(recent) >= 5 and max(recent) < AT_REST_MPS
 
 
 def _progress_line(t_s: float, state: dict[str, Any], poses: Any) -> str:

@@ -1,21 +1,24 @@
-"""Deterministic lock-step runner: the real driver and control step on the simulated robot.
+"""Deterministic lock-step runs: the daemon's two cores on the simulated card, in one process.
 
-Per tick (period dt, tick k at t = k dt)::
+The live daemon runs :class:`~racbotd.realtime.core.HardCore` (the tick) in a process of its
+own and :class:`~racbotd.daemon.core.SoftCore` (planner, EKF, rules) in the asyncio one;
+here both run in this process in simulated time, with the card's register model in-process
+too, so a run is bit-identical for a seed. The records between the cores are the live
+ones (plans encoded and decoded, corrections, kicks), in the one order the live daemon
+follows at best::
 
-    robot.advance(dt)                      # physics with last tick's PWM, watchdog counts
-    vision = observe(t, truth, step)       # optional hook: a vision model (or None)
-    counts = driver.latch_and_read_counts()
-    out = step.step(*counts, t, reference(t), vision=vision)
-    driver.write_pwm(out.pwm_word_left, out.pwm_word_right)
-    driver.reload_watchdog()
-    on_tick(k, out, truth)                 # optional recording hook
+    robot.advance(dt)                 # physics with the PWM of the last tick, watchdog
+    soft outbox -> hard               # plans, corrections, kicks offered for this tick
+    hard.tick(t)                      # takes the offers, latches, steps, writes PWM
+    hard events -> soft.on_event      # faults, deadman, halts
+    soft.on_tick(record)              # the EKF propagates on the tick's odometry
+    on_tick(k, record, truth)         # the caller's hook: camera frames, commands, plots
 
-``driver`` is the daemon's :class:`~racbotd.fpga.hostmot4.Hostmot4Driver` over the robot's
-:class:`~sim.hostmot4_model.SimulatedHostmot4`, exactly as the daemon would run it over the
-real card. No wall clock except to report the wall time of :meth:`LockstepSim.run`; no I/O.
+A camera frame fused in tick k's hook changes the correction the hard side takes at tick
+k + 1; a command's plan likewise; a Halt reaches the card in the call that sends it
+(:meth:`Lockstep.command`). No wall clock except to report the wall time of a run; no I/O.
 The seed draws the counters' power-up values (so runs cross the 32-bit wrap at different
-points) and is handed to the observation hook's owner via :attr:`LockstepSim.rng`; the same
-seed gives bit-identical runs.
+points) and is handed to the caller via :attr:`Lockstep.rng`.
 """
 
 from __future__ import annotations
@@ -26,31 +29,30 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
-from racbotd.config import ControlConfig, FpgaConfig
-from racbotd.control import ControlStep
+import protocol
+from racbotd.config import RacbotdConfig
 from racbotd.control.interfaces import (
     ORIGIN,
     Pose,
-    PoseEstimator,
-    Reference,
     ReferenceSource,
     StepOutput,
     VisionSample,
 )
 from racbotd.control.references import circular_arc
+from racbotd.daemon.core import CommandSource, SoftCore
 from racbotd.fpga.hostmot4 import Hostmot4Driver
+from racbotd.motion import Accepted, KickPulse, PlanJob, Refused
+from racbotd.realtime.core import HardCore
+from racbotd.realtime.records import TickRecord, TickTiming
 from sim.disturbances import Disturbance
 from sim.plant import PlantState
 from sim.plant_config import PlantConfig, plant_config_from_control
 from sim.robot import RobotWiring, SimulatedRobot
 
-__all__ = ["LockstepResult", "LockstepSim", "measure_sim_speed_x"]
+__all__ = ["Lockstep", "LockstepResult", "TickHook", "measure_sim_speed_x"]
 
-TickCallback = Callable[[int, StepOutput, PlantState], None]
-"""on_tick(tick, step output, ground truth after the tick's physics)."""
-ObservationHook = Callable[[float, PlantState, ControlStep], VisionSample | None]
-"""observe(time_s, ground truth, control step) -> the camera pose that arrived this tick
-(or None); it is passed to ``ControlStep.step(..., vision=...)`` (the EKF estimator uses it)."""
+TickHook = Callable[[int, TickRecord, PlantState], None]
+"""on_tick(tick index, the tick's record, ground truth after the tick's physics)."""
 
 
 @dataclass
@@ -71,115 +73,169 @@ class LockstepResult:
         return self.sim_time_s / self.wall_time_s if self.wall_time_s > 0.0 else math.inf
 
 
-class LockstepSim:
+class Lockstep:
     """A seeded, deterministic closed loop of the daemon's code on the simulated robot.
 
     Args:
-        reference: a :class:`ReferenceSource` or a callable ``time_s -> Reference``.
-        control: the daemon's control configuration (default ``ControlConfig()``).
-        plant: the true robot (default: built from ``control``, no mismatch).
-        fpga: the daemon's FPGA configuration (default ``FpgaConfig()``).
-        wiring: the robot's real wiring (default: what ``fpga`` describes).
+        config: the daemon's configuration (default ``RacbotdConfig()``); its control rate
+            is ``scheduler.rate_hz``.
+        plant: the true robot (default: built from ``config.control``, no mismatch).
+        wiring: the robot's real wiring (default: what ``config.fpga`` describes).
         schedule: disturbances.
-        start: true start pose; the estimator starts there too.
+        start: true start pose; the EKF starts there, localised (``localised=False``: it
+            waits for a camera frame, as a daemon that was just started).
         seed: drives the counters' power-up values; exposed as :attr:`rng`.
-        tick_hz: control rate [Hz].
-        estimator: a :class:`PoseEstimator` for the step (dead reckoning when None).
-        observe: optional hook called each tick before the step; its return value (a
-            ``VisionSample`` or None) goes to the step's ``vision`` argument.
-        on_tick: optional recording hook called after each tick.
+        reference: a :class:`ReferenceSource` (or ``time -> Reference``) the control loop
+            tracks instead of plans (tests and experiments on the control law).
+        on_tick: the hook called after every tick.
     """
 
     def __init__(
         self,
-        reference: ReferenceSource | Callable[[float], Reference],
-        control: ControlConfig | None = None,
+        config: RacbotdConfig | None = None,
+        *,
         plant: PlantConfig | None = None,
-        fpga: FpgaConfig | None = None,
         wiring: RobotWiring | None = None,
         schedule: Sequence[Disturbance] = (),
         start: Pose = ORIGIN,
         seed: int = 0,
-        tick_hz: float = 1000.0,
-        estimator: PoseEstimator | None = None,
-        observe: ObservationHook | None = None,
-        on_tick: TickCallback | None = None,
+        localised: bool = True,
+        reference: ReferenceSource | Callable[[float], object] | None = None,
+        on_tick: TickHook | None = None,
     ) -> None:
-        self.control = control if control is not None else ControlConfig()
-        self.fpga = fpga if fpga is not None else FpgaConfig()
+        self.config = config = config if config is not None else RacbotdConfig()
         self.rng = random.Random(seed)
-        mask = (1 << self.control.encoder.counter_bits) - 1
+        mask = (1 << config.control.encoder.counter_bits) - 1
         power_up = (self.rng.getrandbits(32) & mask, self.rng.getrandbits(32) & mask)
         self.robot = SimulatedRobot(
-            plant if plant is not None else plant_config_from_control(self.control),
-            wiring if wiring is not None else RobotWiring.matching(self.fpga),
+            plant if plant is not None else plant_config_from_control(config.control),
+            wiring if wiring is not None else RobotWiring.matching(config.fpga),
             schedule,
             start.x_m,
             start.y_m,
             start.h_rad,
             power_up,
         )
-        self.driver = Hostmot4Driver(self.robot.card, self.fpga)
-        self.step = ControlStep(self.control, estimator)
-        sample = getattr(reference, "sample", None)
-        self._reference: Callable[[float], Reference] = (
-            sample if callable(sample) else reference  # type: ignore[assignment]
-        )
-        self._observe = observe
-        self._on_tick = on_tick
-        self.dt_s = 1.0 / tick_hz
-        self.tick = 0
-        self.driver.configure()
-        self.step.reset(*self.driver.latch_and_read_counts(), 0.0, pose=start)
+        self.driver = Hostmot4Driver(self.robot.card, config.fpga)
+        self.hard = HardCore(config, self.driver)
+        self.soft = SoftCore(config)
+        self.dt_s = 1.0 / config.scheduler.rate_hz
+        self.tick_index = 0
+        self.on_tick = on_tick
+        self.last: TickRecord | None = None
+        self.hard.start(0.0)
+        self.soft.start(0.0, pose=start if localised else None)
+        if reference is not None:
+            self.hard.track(reference)
 
     @property
     def time_s(self) -> float:
         """Simulated time of the last tick [s]."""
-        return self.tick * self.dt_s
+        return self.tick_index * self.dt_s
+
+    @property
+    def truth(self) -> PlantState:
+        """The true state of the robot now."""
+        return self.robot.state
+
+    # --- between ticks -----------------------------------------------------------------------
+    def command(
+        self,
+        message: protocol.Command,
+        source: CommandSource = "brain",
+        may_release_halt: bool = True,
+        now_s: float | None = None,
+    ) -> Accepted | KickPulse | Refused:
+        """Execute a command now (after the last tick; ``now_s``: a time before the next
+        one): compiled at once, its plan taken by the next tick; a Halt clears the PWM on
+        the card before this returns."""
+        now = self.time_s if now_s is None else now_s
+        result = self.soft.command(message, source, now, may_release_halt)
+        if isinstance(result, PlanJob):
+            while not result.advance():
+                pass
+            result = self.soft.finish(result)
+        self._deliver(halts_only=True, now_s=now)
+        return result
+
+    def fuse(self, sample: VisionSample) -> None:
+        """A camera pose (capture time on the local clock) arrives now."""
+        self.soft.fuse(sample)
+
+    def vision_frame(self, frame: protocol.VisionFrame) -> None:
+        """A camera frame arrives now (through the vision clock, as on the live link)."""
+        self.soft.vision_frame(frame, self.time_s)
+
+    # --- ticks --------------------------------------------------------------------------------
+    def tick(self) -> TickRecord:
+        """One control period: physics, offers, the hard tick, the soft side's update."""
+        k = self.tick_index + 1
+        t = k * self.dt_s
+        self.robot.advance(self.dt_s)
+        self.tick_index = k
+        hard = self.hard
+        self._deliver(halts_only=False, now_s=t)
+        hard.soft_alive(t)
+        inputs, out = hard.tick(t)
+        record = TickRecord(TickTiming(t, 0, math.nan), inputs, out)
+        self._events()
+        self.soft.on_tick(record)
+        self.last = record
+        if self.on_tick is not None:
+            self.on_tick(k, record, self.robot.state)
+        return record
 
     def run(self, duration_s: float, record: bool = True) -> LockstepResult:
         """Run ``duration_s`` more of simulated time; ``record`` keeps every tick's output
         and true pose (off for benchmarks)."""
         n = round(duration_s / self.dt_s)
-        dt = self.dt_s
-        robot, driver, step = self.robot, self.driver, self.step
-        advance = robot.advance
-        latch = driver.latch_and_read_counts
-        write_pwm = driver.write_pwm
-        reload = driver.reload_watchdog
-        control = step.step
-        ref = self._reference
-        observe, on_tick = self._observe, self._on_tick
-        plant = robot.plant
+        plant = self.robot.plant
         outputs: list[StepOutput] = []
         truth: list[tuple[float, float, float, float]] = []
-        k0 = self.tick
+        tick = self.tick
         wall0 = time.perf_counter()
-        for k in range(k0 + 1, k0 + n + 1):
-            t = k * dt
-            advance(dt)
-            c_l, c_r = latch()
-            if observe is None:
-                out = control(c_l, c_r, t, ref(t))
-            else:
-                out = control(c_l, c_r, t, ref(t), vision=observe(t, plant.state, step))
-            write_pwm(out.pwm_word_left, out.pwm_word_right)
-            reload()
+        for _ in range(n):
+            rec = tick()
             if record:
-                outputs.append(out)
-                truth.append((t, *plant.pose()))
-            if on_tick is not None:
-                on_tick(k, out, plant.state)
+                outputs.append(rec.output)
+                truth.append((rec.inputs.time_s, *plant.pose()))
         wall = time.perf_counter() - wall0
-        self.tick = k0 + n
         return LockstepResult(
-            n, n * dt, wall, plant.state, outputs, truth, list(robot.kicker_pulses)
+            n, n * self.dt_s, wall, plant.state, outputs, truth, list(self.robot.kicker_pulses)
         )
+
+    def stall(self, duration_s: float) -> None:
+        """Simulated time passes and the robot moves, but the control loop does not tick (a
+        process held up): the card's watchdog counts down."""
+        for _ in range(round(duration_s / self.dt_s)):
+            self.robot.advance(self.dt_s)
+            self.tick_index += 1
+
+    def _deliver(self, halts_only: bool, now_s: float) -> None:
+        """The soft side's messages to the hard side, as the channel carries them."""
+        soft, hard = self.soft, self.hard
+        if not soft.outbox:
+            return
+        keep: list[list[object]] = []
+        for message in soft.outbox:
+            if halts_only and message[0] != "halt":
+                keep.append(message)
+                continue
+            hard.handle(message, now_s)
+        soft.outbox[:] = keep
+        self._events()
+
+    def _events(self) -> None:
+        events = self.hard.events
+        if events:
+            for event in events:
+                self.soft.on_event(event)
+            events.clear()
 
 
 def measure_sim_speed_x(duration_s: float = 10.0, seed: int = 0) -> float:
-    """Simulated seconds per wall second of a 1 kHz lock-step run with the full control step
-    (dead reckoning), the real driver over the register model and the full plant (4 kHz
-    sub-steps) on a 0.5 m arc at 0.3 m/s. Not a test: depends on the machine."""
-    sim = LockstepSim(circular_arc(Pose(0.0, 0.0, 0.0), 0.3, 0.5), seed=seed)
+    """Simulated seconds per wall second of a 1 kHz lock-step run with both cores (the EKF
+    propagating, no camera), the real driver over the register model and the full plant on a
+    0.5 m arc at 0.3 m/s. Not a test: depends on the machine."""
+    sim = Lockstep(seed=seed, reference=circular_arc(Pose(0.0, 0.0, 0.0), 0.3, 0.5))
     return sim.run(duration_s, record=False).sim_speed_x

@@ -370,7 +370,9 @@ class Plant:
         if not dt_s > 0.0:
             return
         self._apply_schedule()
-        n = math.ceil(dt_s / self._substep - 1e-9)
+        # At least one sub-step: an interval split at a watchdog trip can leave a remainder
+        # of a few ulps, for which ceil(dt / substep - 1e-9) would be 0.
+        n = max(math.ceil(dt_s / self._substep - 1e-9), 1)
         h = dt_s / n
         if h != self._alpha_h:
             self._alpha_h = h

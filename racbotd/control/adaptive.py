@@ -27,12 +27,19 @@ each projected onto its bounds, and frozen on ticks where the motor block satura
 
 from __future__ import annotations
 
-from racbotd.config import AdaptiveConfig, DynamicsConfig, RobotGeometryConfig
+from typing import TYPE_CHECKING
+
+from racbotd.control.state import Stateful
+
+if TYPE_CHECKING:  # pydantic models at type-check time only: the control loop's
+    # process never imports pydantic (it gets the validated values as plain attributes)
+    from racbotd.config import AdaptiveConfig, DynamicsConfig, RobotGeometryConfig
+
 
 __all__ = ["AdaptiveDynamics"]
 
 
-class AdaptiveDynamics:
+class AdaptiveDynamics(Stateful):
     """Computed-torque velocity loop with adaptive m, I and viscous friction estimates.
 
     Use: ``torques(...)`` with the current estimates, send them through the motor block,
@@ -74,6 +81,20 @@ class AdaptiveDynamics:
         "dw_hat",
         "i_hat",
         "m_hat",
+    )
+    _STATE = (
+        "m_hat",
+        "i_hat",
+        "cv_hat",
+        "cw_hat",
+        "dv_hat",
+        "dw_hat",
+        "_a_v",
+        "_a_w",
+        "_e_v",
+        "_e_w",
+        "_v",
+        "_w",
     )
 
     def __init__(

@@ -33,9 +33,14 @@ read (a counter that jumped stays jumped; a single bad read costs two rejections
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
-from racbotd.config import DrivetrainConfig, EncoderConfig, RobotGeometryConfig
 from racbotd.control.conventions import TWO_PI
+from racbotd.control.state import Stateful
+
+if TYPE_CHECKING:  # pydantic models at type-check time only: the control loop's
+    # process never imports pydantic (it gets the validated values as plain attributes)
+    from racbotd.config import DrivetrainConfig, EncoderConfig, RobotGeometryConfig
 
 __all__ = ["GLITCH_SLACK_COUNTS", "AlphaBetaTracker", "WheelEncoders", "counter_delta"]
 
@@ -51,10 +56,11 @@ def counter_delta(new: int, old: int, bits: int = 32) -> int:
     return ((new - old + half) % (1 << bits)) - half
 
 
-class AlphaBetaTracker:
+class AlphaBetaTracker(Stateful):
     """Fading-memory alpha-beta tracker of one angle (any unit) and its rate."""
 
     __slots__ = ("_alpha", "_beta", "_dt", "_tau", "omega", "theta")
+    _STATE = ("_dt", "_alpha", "_beta", "theta", "omega")
 
     def __init__(self, time_constant_s: float) -> None:
         self._tau = time_constant_s
@@ -87,7 +93,7 @@ class AlphaBetaTracker:
         return self.omega
 
 
-class WheelEncoders:
+class WheelEncoders(Stateful):
     """Both wheels' counters -> rim displacements [m] and rim speeds [m/s], left first."""
 
     __slots__ = (
@@ -104,6 +110,7 @@ class WheelEncoders:
         "_total_r",
         "glitches",
     )
+    _STATE = ("glitches", "_left", "_right", "_old_l", "_old_r", "_total_l", "_total_r")
 
     def __init__(
         self, encoder: EncoderConfig, drivetrain: DrivetrainConfig, geometry: RobotGeometryConfig

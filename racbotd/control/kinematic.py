@@ -16,8 +16,14 @@ back to clamping each rate separately, and it says so in its flag.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
-from racbotd.config import KinematicControllerConfig, RobotGeometryConfig
+from racbotd.control.state import Stateful
+
+if TYPE_CHECKING:  # pydantic models at type-check time only: the control loop's
+    # process never imports pydantic (it gets the validated values as plain attributes)
+    from racbotd.config import KinematicControllerConfig, RobotGeometryConfig
+
 
 __all__ = ["KanayamaController", "VelocityLimiter", "kanayama_law"]
 
@@ -63,7 +69,7 @@ class KanayamaController:
         return kanayama_law(x_e, y_e, h_e, v_r, w_r, self._k_x, self._k_y, self._k_h, self._scaled)
 
 
-class VelocityLimiter:
+class VelocityLimiter(Stateful):
     """Speed, wheel-speed and acceleration envelope that keeps the curvature when it can.
 
     State: the previous limited command (v, w). ``limit`` returns the new command, its
@@ -72,6 +78,7 @@ class VelocityLimiter:
     """
 
     __slots__ = ("_a_max", "_alpha_max", "_half_b", "_v", "_v_max", "_w", "_w_max", "_wheel_max")
+    _STATE = ("_v", "_w")
 
     def __init__(self, config: KinematicControllerConfig, geometry: RobotGeometryConfig) -> None:
         self._v_max = config.max_speed_mps

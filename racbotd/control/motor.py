@@ -25,9 +25,12 @@ resolution is 1/1023 of full scale.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
-from racbotd.config import DrivetrainConfig, MotorConfig
+if TYPE_CHECKING:  # pydantic models at type-check time only: the control loop's
+    # process never imports pydantic (it gets the validated values as plain attributes)
+    from racbotd.config import DrivetrainConfig, MotorConfig
+
 
 __all__ = [
     "MotorCommand",

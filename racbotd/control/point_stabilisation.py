@@ -23,10 +23,16 @@ in (0, 1]) keeps it non-positive. Without a goal heading the theta term is dropp
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
-from racbotd.config import PointStabilisationConfig
 from racbotd.control.conventions import wrap_angle
 from racbotd.control.interfaces import Mode
+from racbotd.control.state import Stateful
+
+if TYPE_CHECKING:  # pydantic models at type-check time only: the control loop's
+    # process never imports pydantic (it gets the validated values as plain attributes)
+    from racbotd.config import PointStabilisationConfig
+
 
 __all__ = ["PointStabiliser", "aicardi_law", "polar_coordinates"]
 
@@ -58,7 +64,7 @@ def aicardi_law(
     return v, w
 
 
-class PointStabiliser:
+class PointStabiliser(Stateful):
     """Aicardi approach, then in-place alignment, with hysteresis on both switches."""
 
     __slots__ = (
@@ -73,6 +79,7 @@ class PointStabiliser:
         "_tol",
         "_tol_leave",
     )
+    _STATE = ("_near", "_aligned")
 
     def __init__(self, config: PointStabilisationConfig) -> None:
         self._gamma = config.gamma_per_s

@@ -17,8 +17,8 @@ still integrates the exact counter deltas so the pose is not lost.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
-from racbotd.config import ControlConfig
 from racbotd.control.adaptive import AdaptiveDynamics
 from racbotd.control.encoders import WheelEncoders
 from racbotd.control.interfaces import (
@@ -36,6 +36,10 @@ from racbotd.control.motor import MotorDriver
 from racbotd.control.odometry import DeadReckoning
 from racbotd.control.point_stabilisation import PointStabiliser
 from racbotd.control.pose_error import pose_error
+
+if TYPE_CHECKING:  # pydantic models at type-check time only: the control loop's
+    # process never imports pydantic (it gets the validated values as plain attributes)
+    from racbotd.config import ControlConfig
 
 __all__ = ["ControlStep"]
 
@@ -79,6 +83,45 @@ class ControlStep:
         self._ff_tau = config.dynamics.feedforward_time_constant_s
         self._dv_ff = 0.0  # low-passed feed-forward accelerations (dv_d, dw_d)
         self._dw_ff = 0.0
+
+    def state(self) -> list[object]:
+        """The evolving state as plain values (flight-recorder snapshots; the estimator is
+        its owner's to save)."""
+        target = self._last_target
+        return [
+            self._initialised,
+            self._t,
+            None if target is None else list(target),
+            self._acc_v,
+            self._acc_w,
+            self._dv_ff,
+            self._dw_ff,
+            self.encoders.state(),
+            self.limiter.state(),
+            self.point.state(),
+            self.dynamics.state(),
+        ]
+
+    def restore(self, state: list[object]) -> None:
+        """Set the state from :meth:`state` (the estimator's is restored by its owner)."""
+        (
+            self._initialised,
+            self._t,
+            target,
+            self._acc_v,
+            self._acc_w,
+            self._dv_ff,
+            self._dw_ff,
+            encoders,
+            limiter,
+            point,
+            dynamics,
+        ) = state
+        self._last_target = None if target is None else PointTarget(*target)  # type: ignore[misc]
+        self.encoders.restore(encoders)  # type: ignore[arg-type]
+        self.limiter.restore(limiter)  # type: ignore[arg-type]
+        self.point.restore(point)  # type: ignore[arg-type]
+        self.dynamics.restore(dynamics)  # type: ignore[arg-type]
 
     def reset(
         self,

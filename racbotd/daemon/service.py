@@ -1,23 +1,33 @@
-"""The asyncio shell around :class:`~racbotd.daemon.core.RobotCore`: clock, sockets, systemd.
+"""The asyncio shell of racbotd's soft side, and the supervisor of its control loop.
 
-One event loop (uvloop where available) runs everything; the control tick is a synchronous
-callback of the :class:`~racbotd.daemon.timer.PeriodicTimer` (timerfd, absolute deadlines),
-so nothing else can start while a tick runs and a tick never waits for I/O. Messages are
-handled synchronously in the reader task that decoded them: a Halt reaches the card in the
-same callback (no queue hop, no tick boundary).
+racbotd is two processes (DESIGN.md, "Hard and soft tasks"): this one (asyncio, uvloop)
+runs the links, the codec, the control socket, Telemetry and Status, the flight recorder,
+the planner and the EKF around a :class:`~racbotd.daemon.core.SoftCore`; the control loop
+(:mod:`racbotd.realtime`) runs the 1 kHz tick in a process of its own, started and watched
+by :class:`~racbotd.daemon.hard.ControlLoop`. They exchange bounded records over a socket
+pair: tick records and events in, plans, corrections, kicks and Halts out.
+
+Message handlers are synchronous: a Halt is sent to the control loop in the callback that
+decoded it (the control loop clears the PWM when it reads it, between ticks). A
+setTrajectory with many waypoints is compiled one segment at a time between other
+callbacks (:class:`_Commands`), so a Halt behind it still acts at once.
 
 Start-up order (a bad step stops the start before anything moves):
-  [auth] key file read -> backend opened -> control socket checked and bound -> links
-  started -> ground-truth feed (sim) -> start-up objects frozen for the collector, PM QoS
-  request -> card configured, counters latched -> timer started -> first tick ran ->
-  READY=1 (sent from that tick).
-Shutdown (SIGTERM/SIGINT or :meth:`Daemon.request_stop`): timer stopped -> PWM cleared and
-outputs disabled -> STOPPING=1 -> links and control clients closed -> backend closed.
+  [auth] key file read -> control socket checked and bound -> the card's window mapped (the
+  robot's card, or the simulated card's file, which must be running) -> links started
+  -> start-up objects frozen for the collector -> control loop started (it configures the
+  card and ticks) -> first tick record -> READY=1.
+Shutdown (SIGTERM/SIGINT or :meth:`Daemon.request_stop`): the control loop stops (PWM
+cleared, outputs disabled, its process exits) -> STOPPING=1 -> links and control clients
+closed -> window unmapped. If the control loop's process dies on its own, the soft side
+clears the PWM through its own mapping of the card and exits with status 1 (systemd
+restarts the service).
 """
 
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import ctypes
 import gc
@@ -27,10 +37,10 @@ import os
 import random
 import socket
 import stat
-import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import protocol
 from protocol import Error, Message, ProtocolError, Session, error_for
@@ -42,8 +52,9 @@ from racbotd.daemon.core import (
     RATE_LIMITED,
     UNEXPECTED_MESSAGE,
     CommandSource,
-    RobotCore,
+    SoftCore,
 )
+from racbotd.daemon.hard import ControlLoop
 from racbotd.daemon.limits import ConnectionLimits
 from racbotd.daemon.links import Backoff, ClientLink, LinkStats, parse_link_url
 from racbotd.daemon.notify import Notifier
@@ -54,11 +65,12 @@ from racbotd.daemon.security import (
     load_auth_key,
 )
 from racbotd.daemon.streams import LatestQueue, StreamMessages, close_writer
-from racbotd.daemon.timer import LoopSnapshot, PeriodicTimer, TickInfo
+from racbotd.daemon.timer import LoopSnapshot, LoopStatistics
 from racbotd.flight.recorder import FlightRecorder
 from racbotd.flight.writer import RecordingWriter, default_directory
-from racbotd.motion import Refused
+from racbotd.motion import PlanJob, Refused
 from racbotd.paths import control_socket_path
+from racbotd.realtime.records import TickRecord
 
 __all__ = ["Daemon", "control_socket_path"]
 
@@ -67,9 +79,16 @@ log = logging.getLogger("racbotd")
 CONTROL_QUEUE_FRAMES = 64
 """Frames queued towards one racbotctl client (newest wins beyond it)."""
 STATUS_PERIOD_S = 1.0
+"""How often the systemd STATUS= line is refreshed [s]."""
 LOOP_STATS_MAX_AGE_S = 0.5
 """Loop statistics are recomputed at most this often [s] (a snapshot sorts the window)."""
-"""How often the systemd STATUS= line is refreshed [s]."""
+START_TIMEOUT_S = 10.0
+"""The control loop must report its first tick within this [s]."""
+PLAN_SLICE_S = 0.0005
+"""A setTrajectory is compiled in slices of about this much time (whole segments, ~0.5 ms
+each) before other callbacks run [s]."""
+MAX_QUEUED_COMMANDS = 64
+"""Commands waiting behind one being compiled (more are refused rate_limited)."""
 
 
 @dataclass(eq=False)  # hashed by identity: kept in a set
@@ -85,13 +104,24 @@ class _ControlClient:
     of the Halt it sent. Only a client that has seen the latest Halt may release it."""
 
 
+@dataclass
+class _Pending:
+    """A command waiting behind one being compiled, with what answering it needs."""
+
+    message: protocol.Command
+    source: CommandSource
+    session: Session
+    send: Callable[[Message], object]
+    client: _ControlClient | None
+
+
 class Daemon:
     """racbotd: one robot's control service (see the module docstring for the order of things).
 
     Args:
         config: the validated configuration.
         notifier: systemd notification (default: from the environment).
-        clock: the daemon's clock (CLOCK_MONOTONIC: the timer's and the links' clock).
+        clock: the daemon's clock (CLOCK_MONOTONIC: the control loop's and the links' clock).
     """
 
     def __init__(
@@ -104,14 +134,17 @@ class Daemon:
         self.notifier = notifier if notifier is not None else Notifier.from_env()
         self.clock = clock
         self.backend: Backend | None = None
-        self.core: RobotCore | None = None
-        self.timer: PeriodicTimer | None = None
+        self.core = SoftCore(config)
+        self.loop: ControlLoop | None = None
+        self.stats = LoopStatistics(config.scheduler.stats_window_ticks)
         self.recording: RecordingWriter | None = None
+        self.recorder: FlightRecorder | None = None
         self.brain: ClientLink | None = None
         self.vision: ClientLink | None = None
         self.control_path = control_socket_path(config)
         self.ready = asyncio.Event()
         self.started_s = clock()
+        self.exit_status = 0
         self._stop = asyncio.Event()
         self._tasks: list[asyncio.Task[None]] = []
         self._control_server: asyncio.AbstractServer | None = None
@@ -124,10 +157,11 @@ class Daemon:
         self.rate_limited = 0
         """Messages refused with rate_limited, every connection (racbotd.daemon.limits)."""
         self._brain_limits: ConnectionLimits | None = None  # renewed on every brain connection
+        self._commands = _Commands(self)
         self._watchdog_due_s = 0.0
         self._exceptions_at_watchdog = 0
+        self._ticks_at_watchdog = 0
         self._status_due_s = 0.0
-        self._pm_qos_fd: int | None = None
         self._auth_key: bytes | None = None
         self.control_auth_failures = 0
         """Control-socket connections or frames that failed authentication (PROTOCOL.md §9)."""
@@ -138,29 +172,38 @@ class Daemon:
         self._loop_snapshot: LoopSnapshot | None = None  # the one behind the cache
         self._brain_scratch = Session("robot", config.robot.id, accept_roles=())
         self._halt_generation = 0  # operator Halts so far (see _ControlClient)
+        self._halt_stamps: dict[int, float] = {}  # halt id -> the Halt message's stamp_s
         self.halt_latency_us: int | None = None
-        """Last Halt's stamp_s -> PWM cleared [us], when the stamp is on this host's clock."""
+        """Last Halt's stamp_s -> the control loop clearing the PWM [us], when the stamp is
+        on this host's clock."""
         truth_rate = config.recorder.truth_rate_hz
         self._truth_record_period_s = 1.0 / truth_rate if truth_rate > 0.0 else math.inf
         self._truth_record_due_s = 0.0
+        self._scheduling: list[str] = []
+        self._first_tick = asyncio.Event()
 
     # --- lifecycle ---------------------------------------------------------------------------
-    def request_stop(self) -> None:
-        """Ask :meth:`run` to shut down (signal handlers call this)."""
+    def request_stop(self, status: int | None = None) -> None:
+        """Ask :meth:`run` to shut down (signal handlers call this); ``status``: the exit
+        status :meth:`run` returns (kept if an error already set one)."""
+        if status is not None and self.exit_status == 0:
+            self.exit_status = status
         self._stop.set()
 
     async def run(self) -> int:
-        """Start everything, serve until asked to stop, shut down safely; returns 0.
+        """Start everything, serve until asked to stop, shut down safely; returns the exit
+        status (0, or 1 when the control loop died).
 
-        Raises what prevents a start (an FpgaOpenError, a control socket in use) before
-        the motors were ever enabled, after undoing what was already started.
+        Raises what prevents a start (an FpgaOpenError, a SimCardError, a control socket in
+        use, a control loop that does not start) before the motors were ever enabled, after
+        undoing what was already started.
         """
         try:
             await self._start()
             await self._stop.wait()
         finally:
             await self._shutdown()
-        return 0
+        return self.exit_status
 
     async def _start(self) -> None:
         config = self.config
@@ -168,16 +211,11 @@ class Daemon:
         self._auth_key = load_auth_key(config)
         for level, line in exposure_warnings(config):
             log.log(level, "%s", line)
-        self.backend = backend = open_backend(config)
-        log.info(
-            "backend %s opened%s",
-            backend.name,
-            f" ({config.fpga.device_path})" if backend.name == "hostmot4" else "",
-        )
-        self.core = core = RobotCore(config, backend.driver)
-        if config.recorder.enabled:
-            self._start_recorder(core)
         await self._start_control_socket()
+        self.backend = backend = open_backend(config)
+        log.info("card: %s (%s)", backend.name, backend.window[0])
+        if config.recorder.enabled:
+            self._start_recorder()
         links = config.links
         backoff = Backoff(
             initial_s=links.reconnect_initial_s,
@@ -212,42 +250,44 @@ class Daemon:
         )
         for link in (self.brain, self.vision):
             self._tasks.append(asyncio.create_task(link.run(), name=f"link-{link.name}"))
-        await backend.start_truth()
-        # Everything built so far (modules, models, configuration: ~90 000 objects) lives as
-        # long as the process: a full collection scanning them takes 60-75 ms here, three
-        # times the card's watchdog. Freezing moves them out of the collector's sight.
+        # Everything built so far (modules, models, configuration) lives as long as the
+        # process: a full collection scanning it took 60-75 ms here. Frozen, the collector
+        # never looks at it again.
         gc.collect()
         gc.freeze()
         _release_free_heap()
-        self._pm_qos_fd = _hold_cpu_dma_latency(config.scheduler.cpu_dma_latency_us)
-        # The card is configured (watchdog armed) immediately before the first period starts.
-        now = self.clock()
-        backend.sync(now)
-        core.start(now)
-        self._drain_events()
-        self.timer = PeriodicTimer(
-            config.scheduler.rate_hz,
+        self.loop = ControlLoop(
+            config,
+            backend.window,
             self._on_tick,
-            mechanism=config.scheduler.mechanism,
-            on_error=self._on_timer_error,
-            stats_capacity=config.scheduler.stats_window_ticks,
+            self._on_event,
+            self._on_loop_exit,
+            clock=self.clock,
         )
-        self.timer.start()
+        await self.loop.start()
+        try:
+            async with asyncio.timeout(START_TIMEOUT_S):
+                await self._first_tick.wait()
+        except TimeoutError:
+            raise OSError(f"the control loop did not tick within {START_TIMEOUT_S:g} s") from None
+        if self.exit_status:
+            raise OSError("the control loop failed at start (see the log)")
         log.info(
-            "control loop at %.0f Hz (%s); brain %s, vision %s, control socket %s",
-            self.timer.rate_hz,
-            self.timer.mechanism,
+            "control loop at %.0f Hz (pid %s); brain %s, vision %s, control socket %s",
+            config.scheduler.rate_hz,
+            self.loop.pid,
             links.brain_url,
             links.vision_url,
             self.control_path,
         )
-        async with asyncio.timeout(5.0):
-            await self.ready.wait()
+        self.ready.set()
+        self.notifier.ready(self._status_line())
+        self._status_due_s = self.clock() + STATUS_PERIOD_S
         log.info("ready")
 
-    def _start_recorder(self, core: RobotCore) -> None:
-        """The flight recorder: the core packs, a writer thread writes (raises OSError when
-        the directory cannot be used: before anything else started)."""
+    def _start_recorder(self) -> None:
+        """The flight recorder: the soft side packs, a writer thread writes (raises OSError
+        when the directory cannot be used: before anything else started)."""
         rec = self.config.recorder
         directory = rec.directory or default_directory()
         max_file = int(rec.max_file_mb * 2**20)
@@ -272,21 +312,19 @@ class Daemon:
                 "(set another, or recorder.enabled = false)",
             ) from None
         recorder.set_sink(self.recording.submit)
-        core.recorder = recorder
+        self.recorder = recorder
         log.info("flight recorder: %s (run %s)", directory, recorder.run_id)
 
     async def _shutdown(self) -> None:
-        if self.timer is not None:
-            self.timer.stop()
-        if self.core is not None:
-            try:
-                self.core.shutdown()
-                log.info("PWM cleared, outputs disabled")
-            except Exception:
-                log.exception("fail-safe shutdown of the card failed")
+        self._commands.drop_all("the daemon is stopping")
+        if self.loop is not None:
+            status = await self.loop.stop()
+            log.info("control loop stopped (status %s): PWM cleared, outputs disabled", status)
+            if status != 0:
+                self._fail_safe("the control loop did not stop cleanly")
         if self.recording is not None:
-            if self.core is not None and self.core.recorder is not None:
-                self.core.recorder.flush()
+            if self.recorder is not None:
+                self.recorder.flush()
             self.recording.close()
             log.info(
                 "flight recorder: %d bytes in %s",
@@ -294,98 +332,162 @@ class Daemon:
                 self.recording.current_path,
             )
         self.notifier.stopping()
-        if self._pm_qos_fd is not None:
-            os.close(self._pm_qos_fd)  # releases the PM QoS request
-            self._pm_qos_fd = None
         for task in self._tasks:
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
         self._tasks.clear()
         await self._stop_control_socket()
         if self.backend is not None:
-            await self.backend.close()
+            self.backend.close()
         self.notifier.close()
-        if self.core is not None:
-            self._drain_events()
-            c = self.core.counters
-            log.info(
-                "stopped: %d ticks, %d commands (%d refused), %d halts, %d faults",
-                c.ticks,
-                c.commands,
-                c.refusals,
-                c.halts,
-                c.faults,
-            )
+        self._drain_events()
+        c = self.core.counters
+        log.info(
+            "stopped: %d ticks, %d commands (%d refused), %d halts, %d faults",
+            c.ticks,
+            c.commands,
+            c.refusals,
+            c.halts,
+            c.faults,
+        )
 
-    # --- the control tick ----------------------------------------------------------------------
-    def _on_tick(self, info: TickInfo) -> None:
-        core, backend = self.core, self.backend
-        assert core is not None and backend is not None
-        now = info.woke_s
-        backend.sync(now)
-        core.tick(now)
+    def _fail_safe(self, why: str) -> None:
+        """Clear the PWM from this side (the control loop is gone or unreachable)."""
+        if self.backend is None:
+            return
+        try:
+            self.backend.clear_pwm()
+            log.error("%s: PWM cleared from the soft side", why)
+        except Exception:
+            log.exception("%s, and clearing the PWM from the soft side failed", why)
+
+    def _on_loop_exit(self, status: int) -> None:
+        """The control loop's process ended on its own: motors off, exit non-zero."""
+        log.error("the control loop's process exited (status %d) while running", status)
+        self._fail_safe("the control loop died")
+        self.request_stop(1)
+        self._first_tick.set()  # a start waiting for it fails now
+
+    # --- records from the control loop -------------------------------------------------------
+    def _on_tick(self, record: TickRecord) -> None:
+        core = self.core
+        core.on_tick(record)
+        timing, inputs = record.timing, record.inputs
+        self.stats.record(
+            inputs.time_s - timing.deadline_s, timing.tick_us * 1e-6, inputs.time_s, timing.missed
+        )
+        recorder = self.recorder
+        if recorder is not None:
+            recorder.tick(record)
+        self._flush_outbox()
         if core.events:
             self._drain_events()
-        if now >= self._truth_record_due_s and core.recorder is not None:
-            self._record_truth(now)
-        if not self.ready.is_set():
-            # READY=1 from the first tick itself: the backend is open and the loop runs.
-            self.ready.set()
-            self.notifier.ready(self._status_line())
-            self._status_due_s = now + STATUS_PERIOD_S
+        now = inputs.time_s
+        if not self._first_tick.is_set():
+            self._first_tick.set()
             return
-        # After the actuation, at most one piece of periodic background work per tick: it
-        # runs in the slack before the next deadline instead of at a random moment that
-        # may collide with one (each costs tens to hundreds of microseconds).
+        if now >= self._truth_record_due_s and recorder is not None:
+            self._record_truth(now)
         if now >= self._watchdog_due_s:
             self._watchdog(now)
-        elif now >= self._telemetry_due_s:
+        if now >= self._telemetry_due_s:
             self._telemetry_due_s = max(self._telemetry_due_s + self._telemetry_period_s, now)
             self._send_telemetry(now)
-        elif backend.truth_due(now):
-            backend.publish_truth(now)
+
+    def _on_event(self, event: list[Any]) -> None:
+        name = event[0]
+        if self.recorder is not None:
+            self.recorder.event(event)
+        if name == "started":
+            self.core.start(event[1])
+        elif name == "scheduling":
+            self._scheduling = list(event[2])
+            log.info("control loop: %s", "; ".join(self._scheduling))
+        elif name == "fatal":
+            log.error("control loop: %s", event[2])
+            self.request_stop(1)
+        elif name == "halt":
+            stamp = self._halt_stamps.pop(event[2], None)
+            if stamp is not None:
+                latency_s = event[1] - stamp
+                if 0.0 <= latency_s < 1.0:
+                    self.halt_latency_us = round(latency_s * 1e6)
+        elif name == "dropped":
+            log.warning("control loop: %d tick records dropped (this side fell behind)", event[2])
+            if self.recorder is not None:
+                self.recorder.request_rotation()
+        elif name == "snapshot":
+            if self.recorder is not None:
+                self.recorder.begin_file(event[1], self._snapshot_state(event[2]))
+        elif name == "stopped":
+            log.info("control loop: stopped (%d tick records dropped in all)", event[3])
+        self.core.on_event(event)
+        self._flush_outbox()
+        if self.core.events:
+            self._drain_events()
+
+    def _snapshot_state(self, hard_state: dict[str, Any] | None) -> dict[str, Any]:
+        """What a new recording file starts with (explicit state; replay starts there): the
+        control loop's, taken when it handled the request, and this side's, now (after
+        every record the control loop sent before it)."""
+        return {"hard": hard_state, "soft": self.core.state()}
+
+    def _flush_outbox(self) -> None:
+        """The soft core's messages to the control loop; a Halt that cannot be delivered is
+        done here, on this side's mapping of the card."""
+        core, loop = self.core, self.loop
+        if not core.outbox:
+            return
+        recorder = self.recorder
+        for message in core.outbox:
+            delivered = loop is not None and loop.send(message)
+            if recorder is not None:
+                recorder.sent(message, delivered)
+            if not delivered and message[0] == "halt":
+                self._fail_safe("a Halt could not reach the control loop")
+        core.outbox.clear()
 
     def _record_truth(self, now: float) -> None:
         """The simulated robot's true pose into the recording (visualiser, scenario plots)."""
         self._truth_record_due_s = now + self._truth_record_period_s
-        backend, core = self.backend, self.core
-        if backend is None or backend.robot is None or core is None or core.recorder is None:
+        backend, recorder = self.backend, self.recorder
+        pose = None if backend is None else backend.true_pose()
+        if pose is None or recorder is None:
             self._truth_record_due_s = math.inf  # not a simulated robot: nothing to record
             return
-        x, y, h = backend.robot.plant.pose()
-        core.recorder.truth(now, x, y, h)
+        recorder.truth(now, *pose)
 
     def _watchdog(self, now: float) -> None:
         """WATCHDOG=1 only from a healthy loop: ticking, and no tick raised since the last."""
         core = self.core
-        assert core is not None
-        recording, recorder = self.recording, core.recorder
+        recording, recorder = self.recording, self.recorder
         if recording is not None and recorder is not None and recording.take_dropped():
             recorder.request_rotation()  # the file has a gap: the next one replays
+        if recorder is not None and recorder.rotation_due and self.loop is not None:
+            self.loop.send(["snapshot"])  # the new file starts at the snapshot's tick
+            recorder.rotation_requested()
         interval = self.notifier.watchdog_interval_s
         self._watchdog_due_s = now + (interval if interval is not None else STATUS_PERIOD_S)
+        card = self.backend.card if self.backend is not None else None
+        if card is not None and not card.alive():
+            # Our mapping is of a card that stopped (or was replaced by a new one, which
+            # this process never mapped): nothing here drives a robot any more.
+            log.error("the simulated card at %s is gone (its process ended): stopping", card.path)
+            self.request_stop(1)
+            return
         exceptions = core.counters.tick_exceptions
-        healthy = exceptions == self._exceptions_at_watchdog and not core.card_dead
+        ticking = core.counters.ticks > self._ticks_at_watchdog
+        healthy = ticking and exceptions == self._exceptions_at_watchdog and not core.card_dead
         self._exceptions_at_watchdog = exceptions
+        self._ticks_at_watchdog = core.counters.ticks
         if healthy and interval is not None:
             self.notifier.watchdog()
         if now >= self._status_due_s:
             self._status_due_s = now + STATUS_PERIOD_S
             self.notifier.status(self._status_line())
 
-    def _on_timer_error(self, exc: BaseException) -> None:
-        """The tick callback itself raised (the core never does): zero the motors, fault."""
-        log.error("control loop stopped by %s: %s", type(exc).__name__, exc)
-        if self.core is not None:
-            self.core.external_fault(
-                f"control loop stopped: {type(exc).__name__}: {exc}", self.clock()
-            )
-            self._drain_events()
-        self.request_stop()
-
     def _drain_events(self) -> None:
         core = self.core
-        assert core is not None
         while core.events:
             event = core.events.popleft()
             (log.error if event.startswith("FAULT") else log.info)("%s", event)
@@ -400,10 +502,11 @@ class Daemon:
         )
 
     def _on_vision_message(self, message: Message, receive_s: float) -> None:
-        core = self.core
-        assert core is not None
         if isinstance(message, protocol.VisionFrame):
-            core.vision_frame(message, receive_s)
+            if self.recorder is not None:
+                self.recorder.vision(receive_s, self.core.frame_record(message))
+            self.core.vision_frame(message, receive_s)
+            self._flush_outbox()
         elif isinstance(message, protocol.Error):
             log.warning("vision says %s: %s", message.code, message.reason)
 
@@ -420,8 +523,6 @@ class Daemon:
         """Answer one message from a commander (the brain or a control client); ``limits``:
         that connection's rate limits (a message over them gets ``rate_limited``);
         ``client``: the control connection it came from."""
-        core, backend = self.core, self.backend
-        assert core is not None and backend is not None
         if limits is not None and (over := limits.refusal(message, receive_s)) is not None:
             self.rate_limited += 1
             if limits.limited == 1 or limits.limited % 1000 == 0:
@@ -429,36 +530,7 @@ class Daemon:
             send(session.error(RATE_LIMITED, over, in_reply_to=message.seq))
             return
         if isinstance(message, COMMAND_TYPES):
-            now = self.clock()
-            backend.sync(now)
-            # An operator Halt is released only by the connection that sent it or by one
-            # opened after it: not by the next repeat of another operator's stream.
-            may_release = client is None or client.halt_generation == self._halt_generation
-            result = core.command(message, source, now, may_release_halt=may_release)
-            if client is not None and isinstance(message, protocol.Halt):
-                self._halt_generation += 1
-                client.halt_generation = self._halt_generation
-            if core.events:
-                self._drain_events()
-            if isinstance(result, Refused):
-                log.info(
-                    "%s %s seq %d refused: %s: %s",
-                    source,
-                    message.type,
-                    message.seq,
-                    result.code,
-                    result.reason,
-                )
-                send(session.error(result.code, result.reason, in_reply_to=message.seq))
-            else:
-                if isinstance(message, protocol.Halt):
-                    # Sender's stamp to PWM cleared: meaningful when the sender shares this
-                    # host's CLOCK_MONOTONIC (a bench, a local brain); kept when plausible.
-                    latency_s = self.clock() - message.stamp_s
-                    if 0.0 <= latency_s < 1.0:
-                        self.halt_latency_us = round(latency_s * 1e6)
-                    log.info("%s Halt seq %d: PWM cleared", source, message.seq)
-                send(protocol.Ack(seq=session.next_seq(), in_reply_to=message.seq))
+            self._commands.take(_Pending(message, source, session, send, client))
         elif isinstance(message, protocol.StatusRequest):
             send(self.status(session.next_seq(), message.seq))
         elif isinstance(message, protocol.Error):
@@ -474,17 +546,61 @@ class Daemon:
                 )
             )
 
+    def _execute(self, pending: _Pending) -> Any:
+        """Run one command through the soft core now: a result, or a PlanJob to run."""
+        message, client = pending.message, pending.client
+        now = self.clock()
+        # An operator Halt is released only by the connection that sent it or by one
+        # opened after it: not by the next repeat of another operator's stream.
+        may_release = client is None or client.halt_generation == self._halt_generation
+        if self.recorder is not None:
+            self.recorder.execute(now, pending.source, message, may_release)
+        result = self.core.command(message, pending.source, now, may_release_halt=may_release)
+        if isinstance(message, protocol.Halt):
+            if client is not None:
+                self._halt_generation += 1
+                client.halt_generation = self._halt_generation
+            halt_id = self.core.outbox[-1][1] if self.core.outbox else None
+            if halt_id is not None:
+                self._halt_stamps[halt_id] = message.stamp_s
+                if len(self._halt_stamps) > 64:
+                    self._halt_stamps.pop(next(iter(self._halt_stamps)))
+        self._flush_outbox()
+        if self.core.events:
+            self._drain_events()
+        return result
+
+    def _answer(self, pending: _Pending, result: Any) -> None:
+        """Send the Ack or Error of a finished command."""
+        message, session, send = pending.message, pending.session, pending.send
+        if self.recorder is not None:
+            self.recorder.command(self.clock(), pending.source, message, result)
+        if isinstance(result, Refused):
+            log.info(
+                "%s %s seq %d refused: %s: %s",
+                pending.source,
+                message.type,
+                message.seq,
+                result.code,
+                result.reason,
+            )
+            send(session.error(result.code, result.reason, in_reply_to=message.seq))
+            return
+        if isinstance(message, protocol.Halt):
+            log.info("%s Halt seq %d: sent to the control loop", pending.source, message.seq)
+        send(protocol.Ack(seq=session.next_seq(), in_reply_to=message.seq))
+
     # --- reports -------------------------------------------------------------------------------
     def loop_stats(self, fresh: bool = False) -> protocol.LoopStats | None:
-        """The control loop's statistics as the wire's LoopStats (None before the timer);
-        at most LOOP_STATS_MAX_AGE_S old unless ``fresh`` (a Status always is)."""
-        if self.timer is None:
+        """The control loop's statistics as the wire's LoopStats (None before its first
+        tick); at most LOOP_STATS_MAX_AGE_S old unless ``fresh`` (a Status always is)."""
+        if not len(self.stats):
             return None
         now = self.clock()
         cached = self._loop_stats_cache
         if not fresh and cached is not None and now - cached[0] < LOOP_STATS_MAX_AGE_S:
             return cached[1]
-        snap = self.timer.stats.snapshot()  # percentiles over the window: ~0.6 ms
+        snap = self.stats.snapshot()  # percentiles over the window
         self._loop_snapshot = snap
 
         def f(value: float) -> float:
@@ -513,12 +629,11 @@ class Daemon:
     def status(self, seq: int, in_reply_to: int) -> protocol.Status:
         """The Status answering a StatusRequest."""
         core = self.core
-        assert core is not None
         counters = {k: v for k, v in vars(core.counters).items() if isinstance(v, int)}
         loop = self.loop_stats(fresh=True)  # one snapshot (a sort of the window) per Status
-        if self.timer is not None:
-            counters["loop_overruns"] = self.timer.stats.overruns
-            snap = self._loop_snapshot
+        counters["loop_overruns"] = self.stats.overruns
+        snap = self._loop_snapshot
+        if snap is not None:
             for name in ("tick_p50_us", "tick_p99_us", "tick_max_us"):
                 value = getattr(snap, name)
                 if math.isfinite(value):
@@ -538,6 +653,9 @@ class Daemon:
         counters["brain_auth_failures"] = brain_auth
         counters["control_auth_failures"] = self.control_auth_failures
         counters["auth_failures"] = brain_auth + self.control_auth_failures
+        if self.loop is not None:
+            counters["loop_records_in"] = self.loop.records_in
+            counters["loop_sends_dropped"] = self.loop.sends_dropped
         if self.recording is not None:
             for name, value in vars(self.recording.stats).items():
                 counters[f"recorder_{name}"] = value
@@ -559,7 +677,6 @@ class Daemon:
     def _reliability_counters(self) -> dict[str, int]:
         """Limits and rejected input, every link together (RELIABILITY.md)."""
         core = self.core
-        assert core is not None
         streams = [self.control_stats] + [
             link.stats for link in (self.brain, self.vision) if link is not None
         ]
@@ -571,7 +688,7 @@ class Daemon:
             "rate_limited": self.rate_limited,
             "control_connects": self.control_stats.connects,
             "control_refused": self.control_refused,
-            "encoder_glitches": core.step.encoders.glitches,
+            "encoder_glitches": core.encoder_glitches,
             "vision_frames_dropped": est.frames_dropped_too_old
             + est.frames_dropped_future
             + est.frames_dropped_not_finite,
@@ -580,8 +697,6 @@ class Daemon:
 
     def _status_line(self) -> str:
         core = self.core
-        if core is None:
-            return "starting"
         links = " ".join(f"{k}={v}" for k, v in self.link_states().items())
         loop = self.loop_stats()
         timing = (
@@ -594,12 +709,8 @@ class Daemon:
 
     def _send_telemetry(self, now: float) -> None:
         """One Telemetry to the brain (if enabled) and to every control client."""
-        core = self.core
-        assert core is not None
-        robot = self.backend.robot if self.backend is not None else None
-        # The sim backend's true pose, for the visualiser (omitted off the field's bounds).
-        truth = robot.plant.pose() if robot is not None else None
-        telemetry = core.telemetry(0, now, self.loop_stats(), self.link_states(), truth)
+        truth = self.backend.true_pose() if self.backend is not None else None
+        telemetry = self.core.telemetry(0, now, self.loop_stats(), self.link_states(), truth)
         if telemetry is None:
             return
         brain = self.brain
@@ -766,6 +877,104 @@ class Daemon:
             await writer.drain()
 
 
+class _Commands:
+    """Commands in arrival order, with a Halt that never waits.
+
+    Most commands are executed in the callback that decoded them. A setTrajectory that does
+    not compile in one step (many waypoints: ~0.5 ms a segment) runs as a task, one
+    :data:`PLAN_SLICE_S` slice of segments at a time, and the commands that arrive meanwhile
+    (from any connection) wait behind it, in order, so that a later command never takes
+    effect before an earlier one. A Halt does not wait: it acts at once, the job being
+    compiled and everything waiting are dropped and answered ``superseded``, then the
+    Halt's own Ack.
+    """
+
+    def __init__(self, daemon: Daemon) -> None:
+        self._daemon = daemon
+        self._waiting: collections.deque[_Pending] = collections.deque()
+        self._job: tuple[PlanJob, _Pending] | None = None
+        self._task: asyncio.Task[None] | None = None
+
+    def take(self, pending: _Pending) -> None:
+        """A command arrived (see the class docstring)."""
+        daemon = self._daemon
+        if isinstance(pending.message, protocol.Halt):
+            # The Halt acts first (it reaches the control loop in _execute), then what it
+            # supersedes is dropped and answered, then the Halt itself: answers stay in order.
+            halted = daemon._execute(pending)
+            self.drop_all("a Halt arrived while this command was being planned")
+            daemon._answer(pending, halted)
+            return
+        if self._job is not None or self._waiting:
+            if len(self._waiting) >= MAX_QUEUED_COMMANDS:
+                daemon.rate_limited += 1
+                pending.send(
+                    pending.session.error(
+                        RATE_LIMITED,
+                        f"{MAX_QUEUED_COMMANDS} commands already wait behind a setTrajectory "
+                        "being planned",
+                        in_reply_to=pending.message.seq,
+                    )
+                )
+                return
+            self._waiting.append(pending)
+            return
+        self._run(pending)
+
+    def _run(self, pending: _Pending) -> None:
+        daemon = self._daemon
+        result = daemon._execute(pending)
+        if not isinstance(result, PlanJob):
+            daemon._answer(pending, result)
+            return
+        if not isinstance(pending.message, protocol.SetTrajectory) and result.advance():
+            daemon._answer(pending, daemon.core.finish(result))  # compiled in one step
+            daemon._flush_outbox()
+            return
+        self._job = (result, pending)
+        self._task = asyncio.create_task(self._compile(), name="plan")
+
+    async def _compile(self) -> None:
+        daemon = self._daemon
+        clock = time.perf_counter
+        while self._job is not None:
+            job, pending = self._job
+            end = clock() + PLAN_SLICE_S
+            finished = False
+            while True:
+                if job.advance():
+                    finished = True
+                    break
+                if clock() >= end:
+                    break
+            if finished:
+                self._job = None
+                daemon._answer(pending, daemon.core.finish(job))
+                daemon._flush_outbox()
+                while self._waiting and self._job is None:
+                    self._run(self._waiting.popleft())
+                if self._job is None:
+                    return
+                continue
+            await asyncio.sleep(0)
+
+    def drop_all(self, why: str) -> None:
+        """Drop the job being compiled and every waiting command; each answered
+        ``superseded``."""
+        daemon = self._daemon
+        if self._job is not None:
+            job, pending = self._job
+            self._job = None
+            job.drop()
+            daemon._answer(pending, daemon.core.finish(job))
+        if self._task is not None:
+            self._task.cancel()
+            self._task = None
+        while self._waiting:
+            pending = self._waiting.popleft()
+            daemon._answer(pending, daemon.core.superseded(why))
+
+
 async def _flush_then_cancel(task: asyncio.Task[None], client: _ControlClient) -> None:
     """Give the writer a moment to send what is queued (the last Ack), then stop it."""
     with contextlib.suppress(TimeoutError):
@@ -774,34 +983,6 @@ async def _flush_then_cancel(task: asyncio.Task[None], client: _ControlClient) -
                 await asyncio.sleep(0.005)
     task.cancel()
     await asyncio.gather(task, return_exceptions=True)
-
-
-CPU_DMA_LATENCY_PATH = "/dev/cpu_dma_latency"
-
-
-def _hold_cpu_dma_latency(latency_us: int, path: str = CPU_DMA_LATENCY_PATH) -> int | None:
-    """Ask the kernel (PM QoS) to keep CPU wake-up latency under ``latency_us``; the request
-    lives as long as the returned descriptor stays open. None: not requested or refused
-    (logged once: the daemon runs on, with slower wake-ups)."""
-    if latency_us < 0:
-        return None
-    try:
-        fd = os.open(path, os.O_WRONLY | os.O_CLOEXEC)
-    except OSError as exc:
-        log.info(
-            "no PM QoS request (%s: %s): CPU idle states add to the wake-up latency",
-            path,
-            exc.strerror or exc,
-        )
-        return None
-    try:
-        os.write(fd, struct.pack("i", latency_us))
-    except OSError as exc:
-        os.close(fd)
-        log.info("no PM QoS request (%s: %s)", path, exc.strerror or exc)
-        return None
-    log.info("holding %s at %d us (CPUs kept out of deep idle states)", path, latency_us)
-    return fd
 
 
 def _release_free_heap() -> None:

@@ -112,3 +112,24 @@ class VisionClock:
         """:meth:`observe` then :meth:`to_local`: the one call per received frame."""
         self.observe(capture_time_s, receive_time_s)
         return self.to_local(capture_time_s)
+
+    # --- explicit state (flight-recorder snapshots) -------------------------------------------
+    def state(self) -> list[object]:
+        """What evolves, as plain values: window, sample index, inconsistent samples,
+        counters."""
+        return [
+            [[i, d] for i, d in self._window],
+            self._index,
+            list(self._inconsistent),
+            self.clock_jumps,
+            self.samples_rejected,
+        ]
+
+    def restore(self, state: list[object]) -> None:
+        """Set the state from :meth:`state`."""
+        window, index, inconsistent, jumps, rejected = state
+        self._window = deque((int(i), float(d)) for i, d in window)  # type: ignore[attr-defined]
+        self._index = int(index)  # type: ignore[arg-type]
+        self._inconsistent = [float(d) for d in inconsistent]  # type: ignore[attr-defined]
+        self.clock_jumps = int(jumps)  # type: ignore[arg-type]
+        self.samples_rejected = int(rejected)  # type: ignore[arg-type]

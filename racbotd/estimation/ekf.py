@@ -26,17 +26,21 @@ from __future__ import annotations
 
 import functools
 import math
+import struct
 from bisect import bisect_left
-from typing import NamedTuple
+from itertools import chain
+from typing import Any, NamedTuple
 
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter
 
 from racbotd.config import EstimatorConfig, InitialPoseConfig, RobotGeometryConfig
 from racbotd.control.conventions import wrap_angle
 from racbotd.control.interfaces import ORIGIN, Pose, VisionSample
+from racbotd.estimation._scipy_stats import import_filterpy_ekf
 from racbotd.estimation.gating import RelocationDetector, chi_square_threshold
 from racbotd.estimation.history import Record, compose, split_ticks
+
+ExtendedKalmanFilter = import_filterpy_ekf()  # filterpy's, without its scipy.stats import
 
 __all__ = ["EstimatorStatus", "OdometryVisionEKF"]
 
@@ -397,6 +401,11 @@ class OdometryVisionEKF:
         )
 
     @property
+    def wheel_scales(self) -> tuple[float, float]:
+        """The odometry's wheel scale factors (left, right): learned when calibrating, else 1."""
+        return self._kl, self._kr
+
+    @property
     def covariance(self) -> np.ndarray:
         """Copy of the full covariance P at the last closed interval."""
         return self._ekf.P.copy()
@@ -405,6 +414,68 @@ class OdometryVisionEKF:
     def state(self) -> np.ndarray:
         """Copy of the state x at the last closed interval (column)."""
         return self._ekf.x.copy()
+
+    # --- explicit state (flight-recorder snapshots) ---------------------------------------
+
+    def snapshot(self) -> dict[str, Any]:
+        """Everything that evolves, as plain msgpack-able values, bit for bit: the filter's
+        x and P, the history records (interval, ticks, composed increment, frames,
+        posterior), the base state, the open interval, the cached pose terms, counters,
+        the relocation run, the localised flag and the times. Arrays are ``[shape, bytes]``
+        (float64, little-endian); per-tick travels are packed float64 triples."""
+        ekf = self._ekf
+        return {
+            "x": _array_state(ekf.x),
+            "P": _array_state(ekf.P),
+            "t": self._t,
+            "records": [_record_state(r) for r in self._records],
+            "base": [_array_state(self._base_x), _array_state(self._base_p), self._base_t],
+            "open": [
+                self._open_t0,
+                _ticks_state(self._open_ticks),
+                self._obx,
+                self._oby,
+                self._obh,
+            ],
+            "cached": [self._x, self._y, self._h, self._c, self._s, self._kl, self._kr],
+            "last_fused_t": self._last_fused_t,
+            "localised": self._localised,
+            "counters": [
+                self.frames_accepted,
+                self.frames_rejected_outlier,
+                self.frames_dropped_too_old,
+                self.frames_dropped_not_finite,
+                self.frames_dropped_future,
+                self.relocations,
+            ],
+            "relocation": self._reloc.state(),
+        }
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Set the state from :meth:`snapshot` (same configuration)."""
+        ekf = self._ekf
+        ekf.x = _array(state["x"])
+        ekf.P = _array(state["P"])
+        if ekf.x.shape != (self._n, 1):
+            raise ValueError(f"estimator state of dimension {ekf.x.shape}, expected {self._n}")
+        self._t = float(state["t"])
+        self._records = [_record_from_state(r) for r in state["records"]]
+        base_x, base_p, self._base_t = state["base"]
+        self._base_x, self._base_p = _array(base_x), _array(base_p)
+        self._open_t0, ticks, self._obx, self._oby, self._obh = state["open"]
+        self._open_ticks = _ticks(ticks)
+        self._x, self._y, self._h, self._c, self._s, self._kl, self._kr = state["cached"]
+        self._last_fused_t = float(state["last_fused_t"])
+        self._localised = bool(state["localised"])
+        (
+            self.frames_accepted,
+            self.frames_rejected_outlier,
+            self.frames_dropped_too_old,
+            self.frames_dropped_not_finite,
+            self.frames_dropped_future,
+            self.relocations,
+        ) = state["counters"]
+        self._reloc.restore(state["relocation"])
 
     # --- internals ---------------------------------------------------------------------
 
@@ -552,3 +623,75 @@ class OdometryVisionEKF:
         self._obx, self._oby, self._obh = compose(
             self._open_ticks, self._inv_b, self._kl, self._kr
         )[:3]
+
+
+# --- explicit state helpers ------------------------------------------------------------------
+_TICK = struct.Struct("<3d")
+
+
+_F8 = np.dtype("<f8")
+
+
+def _array_state(value: object) -> list[object] | None:
+    """A float64 array as ``[shape, bytes]`` (little-endian; None stays None)."""
+    if value is None:
+        return None
+    array = value
+    if type(array) is not np.ndarray or array.dtype != _F8 or not array.flags.c_contiguous:
+        array = np.ascontiguousarray(value, dtype=_F8)
+    return [list(array.shape), array.tobytes()]
+
+
+def _array(state: Any) -> Any:
+    """An array back from :func:`_array_state` (a writable float64 copy)."""
+    if state is None:
+        return None
+    shape, data = state
+    return np.frombuffer(data, dtype=_F8).reshape(shape).astype(np.float64)
+
+
+def _ticks_state(ticks: list[tuple[float, float, float]]) -> bytes:
+    """Per-tick travels (time, left, right) as packed float64 triples."""
+    return struct.pack(f"<{3 * len(ticks)}d", *chain.from_iterable(ticks))
+
+
+def _ticks(data: bytes) -> list[tuple[float, float, float]]:
+    return list(_TICK.iter_unpack(data))  # type: ignore[arg-type]
+
+
+def _record_state(rec: Record) -> list[object]:
+    return [
+        rec.t0_s,
+        rec.t1_s,
+        _ticks_state(rec.ticks),
+        [
+            rec.bx_m,
+            rec.by_m,
+            rec.bh_rad,
+            rec.sum_left_m,
+            rec.sum_right_m,
+            rec.abs_d_m,
+            rec.abs_h_rad,
+        ],
+        [_array_state(z) for z in rec.frames],
+        _array_state(rec.x),
+        _array_state(rec.p),
+    ]
+
+
+def _record_from_state(state: list[Any]) -> Record:
+    t0, t1, ticks, composed, frames, x, p = state
+    rec = Record.__new__(Record)  # the composed values are restored, not recomputed
+    rec.t0_s, rec.t1_s, rec.ticks = t0, t1, _ticks(ticks)
+    (
+        rec.bx_m,
+        rec.by_m,
+        rec.bh_rad,
+        rec.sum_left_m,
+        rec.sum_right_m,
+        rec.abs_d_m,
+        rec.abs_h_rad,
+    ) = composed
+    rec.frames = [_array(z) for z in frames]
+    rec.x, rec.p = _array(x), _array(p)
+    return rec

@@ -2,7 +2,7 @@
 
 Gate: a frame whose squared Mahalanobis distance d^2 = y^T S^-1 y (y the wrapped innovation,
 S = H P H^T + R) exceeds the chi-square quantile of 3 degrees of freedom is rejected. The
-quantile comes from scipy (a filterpy dependency) once, at construction.
+quantile comes from scipy.special (a filterpy dependency) once, at construction.
 
 Relocation: a robot lifted and put down makes every frame inconsistent with the estimate.
 ``relocation_frames`` consecutive rejected frames that agree with each other (all within a
@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 
-from scipy.stats import chi2
+from scipy.special import chdtri
 
 from racbotd.config import GatingConfig
 from racbotd.control.conventions import angle_diff
@@ -24,7 +24,7 @@ __all__ = ["RelocationDetector", "chi_square_threshold"]
 
 def chi_square_threshold(probability: float, dof: int = 3) -> float:
     """The chi-square quantile: P(d^2 <= threshold) = ``probability`` for a consistent frame."""
-    return float(chi2.ppf(probability, dof))
+    return float(chdtri(dof, 1.0 - probability))  # chi2.ppf, from scipy.special (lighter)
 
 
 class RelocationDetector:
@@ -60,3 +60,12 @@ class RelocationDetector:
                 return False
         run.clear()
         return True
+
+    # --- explicit state (flight-recorder snapshots) -------------------------------------------
+    def state(self) -> list[list[float]]:
+        """The run of rejected frames, as plain lists (msgpack-able)."""
+        return [list(frame) for frame in self._run]
+
+    def restore(self, state: list[list[float]]) -> None:
+        """Set the run from :meth:`state`."""
+        self._run = [(float(x), float(y), float(h)) for x, y, h in state]

@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 __all__ = ["Record", "Tick", "compose", "split_ticks"]
 
 Tick = tuple[float, float, float]
@@ -62,50 +60,6 @@ class Record:
         self.frames: list[object] = []  # measurement vectors fused at t1, in fusion order
         self.x: object = None  # posterior state at t1 (numpy column), set by the filter
         self.p: object = None  # posterior covariance at t1
-
-    def __reduce__(self) -> tuple[object, tuple[object, ...]]:
-        """Pickle the slots with the numpy arrays as raw bytes: the history is most of a
-        flight-recorder snapshot, and this halves its cost (~0.7 ms instead of ~1.5 ms)."""
-        return (
-            _rebuild_record,
-            (
-                tuple(getattr(self, name) for name in _PLAIN_SLOTS),
-                [_array_state(f) for f in self.frames],
-                _array_state(self.x),
-                _array_state(self.p),
-            ),
-        )
-
-
-_PLAIN_SLOTS = tuple(name for name in Record.__slots__ if name not in ("frames", "x", "p"))
-_ArrayState = tuple[bytes, tuple[int, ...], str] | None
-
-
-def _array_state(value: object) -> _ArrayState:
-    if value is None:
-        return None
-    array = np.asarray(value)
-    return (array.tobytes(), array.shape, array.dtype.str)
-
-
-def _array(state: _ArrayState) -> np.ndarray | None:
-    if state is None:
-        return None
-    data, shape, dtype = state
-    return np.frombuffer(data, dtype=dtype).reshape(shape).copy()
-
-
-def _rebuild_record(
-    plain: tuple[object, ...], frames: list[_ArrayState], x: _ArrayState, p: _ArrayState
-) -> Record:
-    """Unpickle a :class:`Record` (see ``Record.__reduce__``)."""
-    record = Record.__new__(Record)
-    for name, value in zip(_PLAIN_SLOTS, plain, strict=True):
-        setattr(record, name, value)
-    record.frames = [_array(f) for f in frames]
-    record.x = _array(x)
-    record.p = _array(p)
-    return record
 
 
 def compose(

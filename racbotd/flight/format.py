@@ -3,33 +3,56 @@
 A recording is one or more files of one daemon run (the recorder rotates them by size, see
 :mod:`racbotd.flight.recorder`). Each file is a concatenation of msgpack objects:
 
-1. a **header** map: ``format`` (= :data:`FORMAT_NAME`), ``format_version``,
-   ``racbotd_version``, ``robot_id``, ``run_id`` (hex, same for every file of a run),
-   ``file_index`` (0, 1, ...), ``created_unix_s`` and ``config`` (the validated
-   configuration as JSON-compatible values: what a replay rebuilds the daemon from);
-2. **records**, each an array whose first element is a one-letter kind:
+1. a **header** map: ``format`` (= :data:`FORMAT_NAME`), ``format_version`` (=
+   :data:`FORMAT_VERSION`), ``racbotd_version``, ``robot_id``, ``run_id`` (hex, same for
+   every file of a run), ``file_index`` (0, 1, ...), ``created_unix_s`` and ``config`` (the
+   validated configuration as JSON-compatible values: what a replay rebuilds both cores
+   from);
+2. **records**, each an array whose first element is a one-letter kind. They are in the
+   order the soft side (the daemon's asyncio process) saw them: a replay walks them in
+   file order.
 
 =====  ===========================================================================
 kind   fields after the kind
 =====  ===========================================================================
-``S``  t_s, snapshot: the core's state at a tick boundary (Python pickle, for replay by
-       the same racbotd version; first record of every file)
-``T``  t_s, counts_left, counts_right, watchdog_tripped, outputs_held, then the 43
-       fields of :class:`racbotd.control.StepOutput` in order (:data:`TICK_FIELDS`): one
-       control tick, inputs then outputs
-``E``  t_s, failures (card accesses that raised: method -> text), message, counts
-       (``[left, right]`` or nil): a tick that raised, or a tick of a dead card
-``C``  t_s, source (``brain``/``control``), message (the wire map), result
-       (``ack``/``refused``), code (refusal code or nil), counts (``[l, r]`` latched while
-       clearing a fault, or nil), failures (card accesses that raised: method -> text),
-       may_release_halt (bool): one command
-``V``  receive_s, frame (the wire map of a VisionFrame): one camera frame, as received
-``F``  t_s, reason, failures: a fault entered from outside a tick (the shell)
+``S``  t_s, ``{"hard": HardCore.state(), "soft": SoftCore.state()}``: both cores'
+       explicit state (plain values, arrays as ``[shape, bytes]``, no pickle); the
+       second object of every file: a replay starts there
+``P``  name, fields: a message sent to the control loop before this file began (the
+       newest ``plan``, ``correction`` and ``kick``): payloads for the hard side's
+       replay if their ids first appear in this file; not compared
+``R``  the fields of a ``T``: the previous file's last tick, when the control loop ran it
+       after taking the snapshot (in the same pass of its loop): replayed by the hard
+       side only (the soft side's state already has it)
+``N``  chunk: the number of the write chunk this record starts (1, 2, ...; the chunk
+       holding the header is 0): a missing number is a hole (the writer dropped data)
+``T``  the :class:`~racbotd.realtime.records.TickTiming` fields, the
+       :class:`~racbotd.realtime.records.TickInputs` fields (:data:`TICK_INPUT_FIELDS`),
+       then the 43 :class:`~racbotd.control.StepOutput` fields (:data:`TICK_FIELDS`):
+       one control tick as the soft side received it
+``H``  name, t_s, fields: an event of the control loop (``racbotd.realtime.records.
+       EVENTS``, snapshots excepted: they open files): ``fault`` (reason, failures:
+       card access -> text, new), ``fault_cleared`` (plan id, reason, counts latched
+       while reconfiguring), ``halt`` (halt id), ``deadman``/``soft_timeout`` (plan id,
+       quiet time), ``dropped`` (tick records lost: the hard side's replay pauses until
+       the next file) ...
+``M``  delivered, name, fields: a message the soft side sent to the control loop
+       (``alive`` excepted; ``delivered`` False: the channel was full)
+``X``  t_s, source (``brain``/``control``), message (the wire map), may_release_halt:
+       a command handed to ``SoftCore.command`` (its answer is a later ``C``: at once,
+       or once a long setTrajectory has compiled)
+``C``  t_s, source, message, result (``ack``/``refused``), code (refusal code or nil):
+       a command's answer (a ``superseded`` one may have no ``X``: it was queued)
+``V``  receive_s, frame (this robot's part of the VisionFrame's wire map): a camera
+       frame handed to ``SoftCore.vision_frame``
+``U``  t_s, capture_s, x_m, y_m, h_rad: a camera pose handed to ``SoftCore.fuse``
+       directly (lock-step runs with a camera model; capture time on the local clock)
 ``G``  t_s, x_m, y_m, h_rad: the true pose (simulated robot only)
 =====  ===========================================================================
 
 Times are the daemon's clock (CLOCK_MONOTONIC) [s]. Counts are the raw 32-bit counter
-reads. Floats are float64, so a replay can compare bit for bit.
+reads. Floats are float64, so a replay can compare bit for bit. Version 1 (a pickled
+single-process core) is refused: replay it with the racbotd that wrote it.
 """
 
 from __future__ import annotations
@@ -44,6 +67,7 @@ import msgpack
 import numpy as np
 
 from racbotd.control import StepOutput
+from racbotd.realtime.records import TickInputs, TickTiming
 
 __all__ = [
     "FORMAT_NAME",
@@ -51,6 +75,7 @@ __all__ = [
     "TICK_FIELDS",
     "TICK_INPUT_FIELDS",
     "TICK_OUTPUTS_AT",
+    "TICK_RECORD_LENGTH",
     "CommandRecord",
     "Recording",
     "RecordingError",
@@ -64,14 +89,16 @@ __all__ = [
 ]
 
 FORMAT_NAME = "racbotd-flight-recording"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 FILE_SUFFIX = ".rec"
-TICK_INPUT_FIELDS = ("counts_left", "counts_right", "watchdog_tripped", "outputs_held")
-"""The tick record's inputs, after its time."""
+TICK_INPUT_FIELDS = TickTiming._fields + TickInputs._fields
+"""The tick record's timing and inputs, in record order (after the kind)."""
 TICK_FIELDS = StepOutput._fields
 """The tick record's outputs: :class:`StepOutput`'s fields, in order."""
-TICK_OUTPUTS_AT = 2 + len(TICK_INPUT_FIELDS)
-"""Index of the first output in a ``T`` record (after the kind, the time and the inputs)."""
+TICK_OUTPUTS_AT = 1 + len(TICK_INPUT_FIELDS)
+"""Index of the first output in a ``T`` record (after the kind, the timing and the inputs)."""
+TICK_RECORD_LENGTH = TICK_OUTPUTS_AT + len(TICK_FIELDS)
+"""Elements of a ``T`` record, its kind included."""
 
 
 class RecordingError(ValueError):
@@ -102,9 +129,12 @@ class VisionRecord:
 class Recording:
     """A loaded recording: the header of its first file and its records by kind.
 
-    ``ticks`` maps every name of :data:`TICK_INPUT_FIELDS` and :data:`TICK_FIELDS`, plus
-    ``time_s`` (the tick time, equal to the StepOutput's), to one numpy array with a value
-    per tick. ``truth`` is an (n, 4) array of t, x, y, h (empty without a simulated robot).
+    ``ticks`` maps every name of :data:`TICK_INPUT_FIELDS` and :data:`TICK_FIELDS` (one
+    ``time_s``: the tick time, the inputs' and the StepOutput's) to one numpy array with a
+    value per tick. ``truth`` is an (n, 4) array of t, x, y, h (empty without a simulated
+    robot). ``faults`` are the control loop's ``fault`` events (time, reason), ``errors``
+    the same with the card accesses that raised (time, failures, reason), ``events`` every
+    event of the control loop as recorded (``[name, time_s, ...]``).
     """
 
     header: dict[str, Any]
@@ -114,7 +144,8 @@ class Recording:
     vision: list[VisionRecord] = field(default_factory=list)
     truth: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
     faults: list[tuple[float, str]] = field(default_factory=list)
-    errors: list[tuple[float, str, str]] = field(default_factory=list)
+    errors: list[tuple[float, dict[str, str], str]] = field(default_factory=list)
+    events: list[list[Any]] = field(default_factory=list)
 
     @property
     def tick_count(self) -> int:
@@ -172,8 +203,15 @@ def _check_header(obj: object, path: str) -> dict[str, Any]:
         raise RecordingError(f"{path}: not a flight recording (no '{FORMAT_NAME}' header)")
     version = obj.get("format_version")
     if version != FORMAT_VERSION:
+        why = (
+            " (one-process racbotd, pickled snapshots: replay it with the racbotd that wrote "
+            f"it, {obj.get('racbotd_version', '?')})"
+            if version == 1
+            else ""
+        )
         raise RecordingError(
-            f"{path}: recording format version {version}, this racbotd reads {FORMAT_VERSION}"
+            f"{path}: recording format version {version}, this racbotd reads only version "
+            f"{FORMAT_VERSION}{why}"
         )
     return obj
 
@@ -224,25 +262,36 @@ def load_recording(path: str | list[str]) -> Recording:
     vision: list[VisionRecord] = []
     truth: list[list[float]] = []
     faults: list[tuple[float, str]] = []
-    errors: list[tuple[float, str, str]] = []
+    errors: list[tuple[float, dict[str, str], str]] = []
+    events: list[list[Any]] = []
     robot_id = 0
-    for _, _, header, rec in iter_records(files):
+    for path_, position, header, rec in iter_records(files):
         if first is None:
             first = header
             robot_id = int(header.get("robot_id", 0))
         kind = rec[0]
         if kind == "T":
+            if len(rec) != TICK_RECORD_LENGTH:
+                raise RecordingError(
+                    f"{path_}: record {position}: a tick record of {len(rec)} fields, "
+                    f"expected {TICK_RECORD_LENGTH}"
+                )
             rows.append(rec)
+        elif kind == "H":
+            event = rec[1:]
+            events.append(event)
+            if event[0] == "fault" and len(event) >= 4:
+                faults.append((event[1], event[2]))
+                errors.append((event[1], event[3], event[2]))
         elif kind == "C":
             commands.append(CommandRecord(rec[1], rec[2], rec[3], rec[4], rec[5]))
         elif kind == "V":
             vision.append(VisionRecord(rec[1], rec[2], _observation(rec[2], robot_id)))
+        elif kind == "U":
+            pose = (float(rec[3]), float(rec[4]), float(rec[5]))
+            vision.append(VisionRecord(rec[1], {"capture_time_s": rec[2]}, pose))
         elif kind == "G":
             truth.append(rec[1:5])
-        elif kind == "F":
-            faults.append((rec[1], rec[2]))
-        elif kind == "E":
-            errors.append((rec[1], rec[2], rec[3]))
     if first is None:
         if files:
             read_header(files[0])  # raises if it is not a recording at all
@@ -257,17 +306,19 @@ def load_recording(path: str | list[str]) -> Recording:
         truth=np.array(truth, dtype=float).reshape(-1, 4),
         faults=faults,
         errors=errors,
+        events=events,
     )
 
 
 def tick_columns(rows: list[list[Any]] | np.ndarray, first: int = 1) -> dict[str, np.ndarray]:
     """:attr:`Recording.ticks` from tick rows laid out as ``T`` records: from index ``first``
-    (1: after the record's kind) the tick time, :data:`TICK_INPUT_FIELDS`, then
-    :data:`TICK_FIELDS`. ``rows`` may also be a 2-D numeric array (a lock-step run's ticks,
-    converted at its end), sliced column by column."""
-    names = ("time_s", *TICK_INPUT_FIELDS, *TICK_FIELDS)
+    (1: after the record's kind) :data:`TICK_INPUT_FIELDS`, then :data:`TICK_FIELDS`
+    (``time_s`` is taken from the inputs). ``rows`` may also be a 2-D numeric array (a
+    lock-step run's ticks, converted at its end), sliced column by column."""
     columns: dict[str, np.ndarray] = {}
-    for i, name in enumerate(names, start=first):
+    for i, name in enumerate((*TICK_INPUT_FIELDS, *TICK_FIELDS), start=first):
+        if name in columns:
+            continue  # the output's time_s: the inputs' already
         if isinstance(rows, np.ndarray):
             columns[name] = rows[:, i].astype(_dtype(name))
         else:
@@ -275,17 +326,37 @@ def tick_columns(rows: list[list[Any]] | np.ndarray, first: int = 1) -> dict[str
     return columns
 
 
-def _dtype(name: str) -> type:
-    if name in ("counts_left", "counts_right", "pwm_word_left", "pwm_word_right", "mode"):
-        return np.int64
-    if name in (
+_INTEGERS = frozenset(
+    {
+        "missed",
+        "counts_left",
+        "counts_right",
+        "status",
+        "plan_id",
+        "correction_id",
+        "kick_id",
+        "encoder_glitches",
+        "pwm_word_left",
+        "pwm_word_right",
+        "mode",
+    }
+)
+_BOOLEANS = frozenset(
+    {
         "watchdog_tripped",
         "outputs_held",
         "velocity_limited",
         "saturated",
         "adaptation_frozen",
         "fault",
-    ):
+    }
+)
+
+
+def _dtype(name: str) -> type:
+    if name in _INTEGERS:
+        return np.int64
+    if name in _BOOLEANS:
         return np.bool_
     return np.float64
 

@@ -9,13 +9,11 @@
   runs unchanged on the robot and in every simulated test.
 """
 
-from racbotd.config import FpgaConfig
 from racbotd.fpga.hostmot4 import Hostmot4Driver
 from racbotd.fpga.mmap_window import MmapRegisterWindow
 from racbotd.fpga.window import FpgaError, FpgaOpenError, RegisterAccessError, RegisterWindow
 
 __all__ = [
-    "FpgaConfig",
     "FpgaError",
     "FpgaOpenError",
     "Hostmot4Driver",

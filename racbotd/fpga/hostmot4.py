@@ -14,9 +14,15 @@ methods are looked up once in ``__init__``.
 
 from __future__ import annotations
 
-from racbotd.config import FpgaConfig
+import time
+from typing import TYPE_CHECKING
+
 from racbotd.control.motor import pwm_word_to_register
-from racbotd.fpga.window import RegisterWindow
+from racbotd.fpga.window import RegisterAccessError, RegisterWindow
+
+if TYPE_CHECKING:  # pydantic models at type-check time only: the control loop's
+    # process never imports pydantic (it gets the validated values as plain attributes)
+    from racbotd.config import FpgaConfig
 
 __all__ = [
     "CCR_BASE",
@@ -121,6 +127,10 @@ GMODE_IRQ_MASK = 1 << 5
 GMODE_IRQ_STATUS = 1 << 6  # status
 GMODE_STOP_ON_WATCHDOG = 1 << 7  # SOT
 
+CONFIGURE_SETTLE_S = 0.05
+"""How long :meth:`Hostmot4Driver.configure` waits for the watchdog to run after its reload
+[s] (the simulated card takes up to one step, 0.5 ms; a busy machine more)."""
+CONFIGURE_POLL_S = 0.0002
 _MASK32 = 0xFFFFFFFF
 _WORD_LIMIT = 32767  # |word| the driver ever writes (see _invert_word)
 
@@ -227,6 +237,10 @@ class Hostmot4Driver:
            (signed, enabled: still no output, global PWM enable is off).
         5. Kicker: port bit low first, then its DDR bit to output (no glitch high).
         6. GModeReg = counters + PWMs enabled + SOT; reload the watchdog once more.
+        7. WDTimer must read non-zero (the watchdog runs): at once on the card; within one
+           of its steps on the simulated card, which samples its registers periodically.
+           Waits at most :data:`CONFIGURE_SETTLE_S`, then raises: a card whose watchdog
+           does not run would look tripped at the first tick.
         Counters are not cleared: the control step latches its own baseline and differences
         modulo 2**32, so the power-up value does not matter.
         """
@@ -245,6 +259,16 @@ class Hostmot4Driver:
         self._write32(self._kick_ddr, ddr | self._kick_mask)
         w16(REG_GMODEREG, RUN_MODE)
         w16(REG_GCONTREG, GCONT_RELOAD_WATCHDOG)
+        deadline = time.monotonic() + CONFIGURE_SETTLE_S
+        while self._read16(REG_WDTIMER) == 0:
+            if time.monotonic() > deadline:
+                raise RegisterAccessError(
+                    REG_WDTIMER,
+                    16,
+                    f"the watchdog does not run {CONFIGURE_SETTLE_S * 1e3:g} ms after a reload "
+                    "(WDTimer reads 0): is the card alive?",
+                )
+            time.sleep(CONFIGURE_POLL_S)
 
     def shutdown(self) -> None:
         """Fail-safe stop: PWMs cleared FIRST, then channels and global PWM disabled, kicker

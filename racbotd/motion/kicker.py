@@ -77,3 +77,15 @@ class Kicker:
     def cancel(self) -> None:
         """Drop the output now (fail-safe stop); the recharge lock-out stays."""
         self._pulse = None
+
+    # --- explicit state (flight-recorder snapshots) -------------------------------------------
+    def state(self) -> list[object]:
+        """The pulse (``[start, end]`` or None) and the time the lock-out ends."""
+        p = self._pulse
+        return [None if p is None else [p.start_s, p.end_s], self._ready_s]
+
+    def restore(self, state: list[object]) -> None:
+        """Set the state from :meth:`state`."""
+        pulse, ready = state
+        self._pulse = None if pulse is None else KickPulse(*pulse)  # type: ignore[misc]
+        self._ready_s = float(ready)  # type: ignore[arg-type]

@@ -5,31 +5,36 @@ the same inputs give the same references. The daemon calls :meth:`MotionPlanner.
 the callback that received a command (and answers ``Ack``/``Error`` from its result) and
 :meth:`MotionPlanner.sample` once per control tick.
 
-A command is compiled into a short list of *phases*, each valid from its start time until the
-next one starts (the last one forever):
-
-- ``_Hold``: a constant reference (a :class:`PointTarget` or ``None``),
-- ``_Line``: virtual points along a world direction with a speed ramp (setVelocity, and the
-  run-out after a trajectory that ends moving),
-- ``_Curve``: one cubic Hermite segment (setTrajectory), with point-target hand-overs where
-  its speed is below ``min_tracking_speed_mps`` (next to a zero-velocity end).
-
-Everything is computed at command time; :meth:`sample` finds the phase by a cursor (bisect
-when time jumps) and evaluates one closed form, allocating only the returned tuple. The rules
+A command is compiled into a :class:`~racbotd.motion.plan.Plan`: a short list of phases
+(hold a point target or halt, a line of virtual points with a speed ramp, cubic Hermite
+segments with point-target hand-overs), each valid from its start time. Everything is
+computed at command time: the control loop only samples the plan (another process, which
+receives it as plain data). A setTrajectory of many waypoints takes a while to compile
+(~0.5 ms a segment), so :meth:`MotionPlanner.start` returns a :class:`PlanJob` that a shell
+runs one segment at a time, letting a Halt through in between. The rules
 and their justifications are in MOTION.md.
 """
 
 from __future__ import annotations
 
 import math
-from bisect import bisect_right
-from typing import Literal
+from collections.abc import Generator
 
 import protocol
 from racbotd.config import KinematicControllerConfig, MotionConfig, RobotGeometryConfig
 from racbotd.control.conventions import wrap_angle
 from racbotd.control.interfaces import PointTarget, Pose, Reference, ReferenceSample
 from racbotd.motion.hermite import HermiteSegment, PlanLimits, SegmentCheck, choose_duration
+from racbotd.motion.plan import (
+    IDLE_PLAN,
+    Curve,
+    Hold,
+    Line,
+    MotionMode,
+    Phase,
+    Plan,
+    PlanSampler,
+)
 from racbotd.motion.results import (
     EXCEEDS_LIMIT,
     INFEASIBLE_TRAJECTORY,
@@ -39,10 +44,7 @@ from racbotd.motion.results import (
     Refused,
 )
 
-__all__ = ["MotionMode", "MotionPlanner"]
-
-MotionMode = Literal["idle", "velocity", "trajectory", "point", "halted"]
-"""The protocol ``Mode`` strings the planner can be in (``fault`` is the daemon's)."""
+__all__ = ["MotionMode", "MotionPlanner", "PlanJob"]
 
 _cos = math.cos
 _sin = math.sin
@@ -52,87 +54,6 @@ _atan2 = math.atan2
 _SAME_POINT_M = 1e-6
 """Waypoints closer than this (and with equal velocities) are one point: the segment is
 dropped (a brain repeating the robot's position as the first waypoint)."""
-
-
-class _Hold:
-    """A constant reference: a point target, or None (halt)."""
-
-    __slots__ = ("target",)
-
-    def __init__(self, target: PointTarget | None) -> None:
-        self.target = target
-
-    def sample(self, time_s: float) -> Reference:
-        return self.target
-
-
-class _Line:
-    """Virtual points from (x0, y0) along heading h, speed ramped from v0 to v1 at |a|."""
-
-    __slots__ = ("a", "c", "d_ramp", "h", "s", "t0", "t_ramp", "v0", "v1", "x0", "y0")
-
-    def __init__(
-        self,
-        t0_s: float,
-        x0_m: float,
-        y0_m: float,
-        h_rad: float,
-        v0_mps: float,
-        v1_mps: float,
-        accel_mps2: float,
-    ) -> None:
-        self.t0, self.x0, self.y0, self.h = t0_s, x0_m, y0_m, h_rad
-        self.c, self.s = _cos(h_rad), _sin(h_rad)
-        self.v0, self.v1 = v0_mps, v1_mps
-        self.a = math.copysign(accel_mps2, v1_mps - v0_mps)
-        self.t_ramp = abs(v1_mps - v0_mps) / accel_mps2
-        self.d_ramp = 0.5 * (v0_mps + v1_mps) * self.t_ramp
-
-    def sample(self, time_s: float) -> ReferenceSample:
-        tau = time_s - self.t0
-        if tau < 0.0:
-            tau = 0.0
-        if tau < self.t_ramp:
-            a = self.a
-            v = self.v0 + a * tau
-            d = tau * (self.v0 + 0.5 * a * tau)
-        else:
-            a = 0.0
-            v = self.v1
-            d = self.d_ramp + v * (tau - self.t_ramp)
-        return ReferenceSample(self.x0 + d * self.c, self.y0 + d * self.s, self.h, v, 0.0, a, 0.0)
-
-
-class _Curve:
-    """A Hermite segment from ``t0``; point targets where its speed is below v_min."""
-
-    __slots__ = ("end_target", "seg", "start_target", "t0", "tau_a", "tau_b")
-
-    def __init__(
-        self,
-        t0_s: float,
-        seg: HermiteSegment,
-        tau_a_s: float,
-        tau_b_s: float,
-        start_target: PointTarget | None,
-        end_target: PointTarget | None,
-    ) -> None:
-        self.t0, self.seg, self.tau_a, self.tau_b = t0_s, seg, tau_a_s, tau_b_s
-        self.start_target, self.end_target = start_target, end_target
-
-    def sample(self, time_s: float) -> Reference:
-        tau = time_s - self.t0
-        if tau < self.tau_a:
-            return self.start_target
-        if tau > self.tau_b:
-            if self.end_target is not None:
-                return self.end_target
-            tau = self.tau_b
-        return ReferenceSample(*self.seg.reference(tau))
-
-
-_Phase = _Hold | _Line | _Curve
-_HALT = _Hold(None)
 
 
 class MotionPlanner:
@@ -166,53 +87,45 @@ class MotionPlanner:
             min_tracking_speed_mps=motion.min_tracking_speed_mps,
         )
         self.config = motion
-        self._starts: list[float] = [-math.inf]
-        self._phases: list[_Phase] = [_HALT]
-        self._cursor = 0
-        self._mode: MotionMode = "idle"
-        self._duration_s: float | None = None
-        self._waypoint_times: tuple[float, ...] = ()
+        self._plan = IDLE_PLAN
+        self._sampler = PlanSampler(IDLE_PLAN)
 
     # --- queries ----------------------------------------------------------------------------
+    @property
+    def plan(self) -> Plan:
+        """The compiled command in force (what the control loop samples)."""
+        return self._plan
+
     @property
     def mode(self) -> MotionMode:
         """What the planner executes: idle (no command yet), velocity, trajectory, point,
         halted."""
-        return self._mode
+        return self._plan.mode
 
     @property
     def planned_duration_s(self) -> float | None:
         """Planned duration of the current trajectory (None for other commands)."""
-        return self._duration_s
+        return self._plan.duration_s
 
     @property
     def waypoint_times_s(self) -> tuple[float, ...]:
         """Planned time [s] at which the reference passes each waypoint of the current
         trajectory (empty for other commands)."""
-        return self._waypoint_times
+        return self._plan.waypoint_times_s
 
     def sample(self, time_s: float) -> Reference:
-        """The reference at ``time_s`` (called every control tick; O(1) while time moves on)."""
-        starts = self._starts
-        i = self._cursor
-        n = len(starts)
-        if not (starts[i] <= time_s and (i + 1 == n or time_s < starts[i + 1])):
-            i = bisect_right(starts, time_s) - 1
-            if i < 0:
-                i = 0
-            self._cursor = i
-        return self._phases[i].sample(time_s)
+        """The reference at ``time_s`` (O(1) while time moves on)."""
+        return self._sampler.sample(time_s)
 
     def virtual_points(self, time_s: float, n: int) -> list[ReferenceSample | PointTarget]:
         """The next ``n`` references from ``time_s``, ``virtual_point_spacing_s`` apart (for
         telemetry and the visualiser); halted or idle: an empty list. Does not move the
         cursor of :meth:`sample`."""
         out: list[ReferenceSample | PointTarget] = []
-        starts, phases = self._starts, self._phases
+        plan = self._plan
         dt = self.config.virtual_point_spacing_s
         for k in range(n):
-            t = time_s + k * dt
-            ref = phases[max(bisect_right(starts, t) - 1, 0)].sample(t)
+            ref = plan.sample(time_s + k * dt)
             if ref is not None:
                 out.append(ref)
         return out
@@ -220,7 +133,12 @@ class MotionPlanner:
     # --- commands ---------------------------------------------------------------------------
     def halt(self, time_s: float) -> None:
         """Abort everything: the reference is None (halt) from ``time_s`` on."""
-        self._install([(time_s, _HALT)], "halted", None)
+        self.install(Plan.halted(time_s))
+
+    def install(self, plan: Plan) -> None:
+        """Make ``plan`` the command in force (a compiled command, or a halt)."""
+        self._plan = plan
+        self._sampler = PlanSampler(plan)
 
     def command(
         self,
@@ -234,25 +152,46 @@ class MotionPlanner:
 
         SetVelocity, SetTrajectory, SetPoint and Halt are executed; anything else (Kick goes
         to the :class:`~racbotd.motion.Kicker`) is refused with ``unsupported_command``.
+        The whole compilation runs here; :meth:`start` splits a long one into steps.
         """
+        job = self.start(message, pose, time_s, velocity)
+        while not job.advance():
+            pass
+        assert job.result is not None
+        return job.result
+
+    def start(
+        self,
+        message: object,
+        pose: Pose,
+        time_s: float,
+        velocity: tuple[float, float] = (0.0, 0.0),
+    ) -> PlanJob:
+        """:meth:`command` as a job: each :meth:`PlanJob.advance` plans one trajectory
+        segment (well under a millisecond), so a shell can interleave other work (a Halt)
+        between them. The plan is installed when the job finishes, unless it was dropped."""
+        return PlanJob(self, self._compile(message, pose, time_s, velocity))
+
+    def _compile(
+        self, message: object, pose: Pose, time_s: float, velocity: tuple[float, float]
+    ) -> Generator[None, None, tuple[Accepted | Refused, Plan | None]]:
         if isinstance(message, protocol.Halt):
-            self.halt(time_s)
-            return Accepted()
+            return Accepted(), Plan.halted(time_s)
         if isinstance(message, protocol.SetVelocity):
             return self._set_velocity(message, pose, time_s, velocity[0])
         if isinstance(message, protocol.SetTrajectory):
-            return self._set_trajectory(message, pose, time_s, velocity[0])
+            return (yield from self._set_trajectory(message, pose, time_s, velocity[0]))
         if isinstance(message, protocol.SetPoint):
             h = None if message.heading_rad is None else wrap_angle(message.heading_rad)
-            self._install([(time_s, _Hold(PointTarget(message.x_m, message.y_m, h)))], "point")
-            return Accepted()
+            target = PointTarget(message.x_m, message.y_m, h)
+            return Accepted(), Plan("point", [(time_s, Hold(target))], time_s)
         kind = getattr(message, "type", type(message).__name__)
-        return Refused(UNSUPPORTED_COMMAND, f"the motion planner does not execute {kind}")
+        return Refused(UNSUPPORTED_COMMAND, f"the motion planner does not execute {kind}"), None
 
     # --- setVelocity ------------------------------------------------------------------------
     def _set_velocity(
         self, msg: protocol.SetVelocity, pose: Pose, time_s: float, v_mps: float
-    ) -> Accepted:
+    ) -> tuple[Accepted, Plan]:
         lim = self.limits
         a = lim.accel_mps2
         angle = wrap_angle(msg.angle_rad)
@@ -267,8 +206,7 @@ class MotionPlanner:
             # Come to rest where braking at the planning deceleration ends, and hold it.
             d = v_mps * abs(v_mps) / (2.0 * a)
             target = PointTarget(x + d * _cos(h), y + d * _sin(h), None)
-            self._install([(time_s, _Hold(target))], "velocity")
-            return Accepted(clamped, note)
+            return Accepted(clamped, note), Plan("velocity", [(time_s, Hold(target))], time_s)
         v_min = min(lim.min_tracking_speed_mps, speed)
         delta = wrap_angle(angle - h)
         if abs(delta) <= self.config.velocity_max_heading_error_rad:
@@ -285,22 +223,20 @@ class MotionPlanner:
                 x0, y0 = x, y
                 v_start = v_mps * _cos(delta)
             v_start = min(max(v_start, v_min), lim.speed_mps)
-            line = _Line(time_s, x0, y0, angle, v_start, speed, a)
-            self._install([(time_s, line)], "velocity")
-            return Accepted(clamped, note)
+            line = Line(time_s, x0, y0, angle, v_start, speed, a)
+            return Accepted(clamped, note), Plan("velocity", [(time_s, line)], time_s)
         # Nearly opposite: stop, turn in place towards the new direction, then go.
         v_fwd = max(v_mps, 0.0)
         d = v_fwd * v_fwd / (2.0 * a)
         xs, ys = x + d * _cos(h), y + d * _sin(h)
         t_turn = time_s + v_fwd / a + self.config.stop_settle_s * (v_fwd > 0.0)
         t_go = t_turn + abs(delta) / self.config.turn_rate_radps
-        phases: list[tuple[float, _Phase]] = []
+        phases: list[tuple[float, Phase]] = []
         if t_turn > time_s:
-            phases.append((time_s, _Hold(PointTarget(xs, ys, None))))
-        phases.append((t_turn, _Hold(PointTarget(xs, ys, angle))))
-        phases.append((t_go, _Line(t_go, xs, ys, angle, v_min, speed, a)))
-        self._install(phases, "velocity")
-        return Accepted(clamped, note)
+            phases.append((time_s, Hold(PointTarget(xs, ys, None))))
+        phases.append((t_turn, Hold(PointTarget(xs, ys, angle))))
+        phases.append((t_go, Line(t_go, xs, ys, angle, v_min, speed, a)))
+        return Accepted(clamped, note), Plan("velocity", phases, time_s)
 
     def _velocity_continuation(
         self, pose: Pose, time_s: float, angle_rad: float
@@ -309,24 +245,21 @@ class MotionPlanner:
         reference point now and its speed along the new direction; None when no line is in
         force or its reference is more than ``max_handover_distance_m`` from the robot (it
         was pushed, or lags: anchor at the robot instead)."""
-        if self._mode != "velocity":
+        plan = self._plan
+        if plan.mode != "velocity":
             return None
-        phase = self._phases[self._index_at(time_s)]
-        if not isinstance(phase, _Line):
+        phase = plan.phases[plan.index_at(time_s)]
+        if not isinstance(phase, Line):
             return None
         ref = phase.sample(time_s)
         if _hypot(ref.x_m - pose.x_m, ref.y_m - pose.y_m) > self.config.max_handover_distance_m:
             return None
         return ref.x_m, ref.y_m, ref.v_mps * _cos(wrap_angle(angle_rad - phase.h))
 
-    def _index_at(self, time_s: float) -> int:
-        """Index of the phase in force at ``time_s`` (does not move the sampling cursor)."""
-        return max(bisect_right(self._starts, time_s) - 1, 0)
-
     # --- setTrajectory ----------------------------------------------------------------------
     def _set_trajectory(
         self, msg: protocol.SetTrajectory, pose: Pose, time_s: float, v_mps: float
-    ) -> Accepted | Refused:
+    ) -> Generator[None, None, tuple[Accepted | Refused, Plan | None]]:
         lim = self.limits
         cfg = self.config
         v_min = lim.min_tracking_speed_mps
@@ -337,18 +270,20 @@ class MotionPlanner:
         for i, wp in enumerate(msg.waypoints):
             speed = _hypot(wp.vx_mps, wp.vy_mps)
             if speed > lim.speed_mps:
-                return Refused(
+                refused = Refused(
                     EXCEEDS_LIMIT,
                     f"waypoint {i} at ({wp.x_m:g}, {wp.y_m:g}): speed {speed:.3g} m/s is above "
                     f"the limit {lim.speed_mps:.3g} m/s (motion.limit_fraction * "
                     "control.kinematic.max_speed_mps)",
                 )
+                return refused, None
             points.append((wp.x_m, wp.y_m))
             vels.append((wp.vx_mps, wp.vy_mps) if speed >= v_min else (0.0, 0.0))
 
-        phases: list[tuple[float, _Phase]] = []
+        phases: list[tuple[float, Phase]] = []
         t = time_s
         if v0 != (0.0, 0.0) and len(points) > 1:
+            yield
             seg, _ = choose_duration(
                 points[0],
                 v0,
@@ -365,7 +300,7 @@ class MotionPlanner:
                 d = v_mps * v_mps / (2.0 * lim.accel_mps2)
                 points[0] = (x + d * _cos(h), y + d * _sin(h))
                 vels[0] = (0.0, 0.0)
-                phases.append((t, _Hold(PointTarget(*points[0], None))))
+                phases.append((t, Hold(PointTarget(*points[0], None))))
                 t += v_mps / lim.accel_mps2 + cfg.stop_settle_s
         h_prev = h  # heading the robot has when a stop's turn begins
         times: list[float] = []
@@ -374,6 +309,7 @@ class MotionPlanner:
             if _hypot(p1[0] - p0[0], p1[1] - p0[1]) < _SAME_POINT_M and w0 == w1:
                 times.append(t)
                 continue
+            yield  # one segment per step (DoS worst case: 256 of them, ~0.5 ms each)
             seg, check = choose_duration(
                 p0,
                 w0,
@@ -386,21 +322,23 @@ class MotionPlanner:
             )
             if seg is None:
                 src = "robot" if k == 0 else f"waypoint {k - 1}"
-                return Refused(
+                refused = Refused(
                     INFEASIBLE_TRAJECTORY,
                     f"segment {k} ({src} at ({p0[0]:g}, {p0[1]:g}) -> waypoint {k} at "
                     f"({p1[0]:g}, {p1[1]:g})): {check.violation} for every duration up to "
                     f"{check.handover_end_s:.3g} s",
                 )
+                return refused, None
             gap = self._handover_gap_m(seg, check, p0, p1, w0, w1)
             if gap is not None:
-                return Refused(
+                refused = Refused(
                     INFEASIBLE_TRAJECTORY,
                     f"segment {k} (-> waypoint {k} at ({p1[0]:g}, {p1[1]:g})): its reference "
                     f"stays below motion.min_tracking_speed_mps for {gap:.3g} m at a stop, "
                     f"more than motion.max_handover_distance_m = {cfg.max_handover_distance_m:g}"
                     " m (a waypoint speed barely above that threshold on a long, slow segment)",
                 )
+                return refused, None
             start_target = None
             if w0 == (0.0, 0.0):
                 h_dep = seg.reference(check.handover_start_s)[2]
@@ -409,7 +347,7 @@ class MotionPlanner:
                 settle = 0.0 if k == 0 else cfg.stop_settle_s
                 dwell = settle + abs(wrap_angle(h_dep - h_prev)) / cfg.turn_rate_radps
                 if dwell > 0.0:
-                    phases.append((t, _Hold(start_target)))
+                    phases.append((t, Hold(start_target)))
                     t += dwell
             end_target = None
             if w1 == (0.0, 0.0):
@@ -418,7 +356,7 @@ class MotionPlanner:
             phases.append(
                 (
                     t,
-                    _Curve(
+                    Curve(
                         t,
                         seg,
                         check.handover_start_s,
@@ -432,21 +370,35 @@ class MotionPlanner:
             times.append(t)
         w_last = vels[-1]
         if w_last == (0.0, 0.0):
-            phases.append((t, _Hold(PointTarget(*points[-1], None))))
+            phases.append((t, Hold(PointTarget(*points[-1], None))))
         else:
             speed = _hypot(*w_last)
             heading = _atan2(w_last[1], w_last[0])
-            phases.append((t, _Line(t, *points[-1], heading, speed, speed, lim.accel_mps2)))
+            phases.append((t, Line(t, *points[-1], heading, speed, speed, lim.accel_mps2)))
         duration = t - time_s
         if duration > cfg.max_trajectory_duration_s:
-            return Refused(
+            refused = Refused(
                 TRAJECTORY_TOO_LONG,
                 f"planned duration {duration:.1f} s exceeds motion.max_trajectory_duration_s "
                 f"= {cfg.max_trajectory_duration_s:g} s",
             )
-        self._install(phases, "trajectory", duration)
-        self._waypoint_times = tuple(times)
-        return Accepted(duration_s=duration)
+            return refused, None
+        plan = Plan("trajectory", phases, time_s, duration, tuple(times))
+        return Accepted(duration_s=duration), plan
+
+    # --- explicit state (flight-recorder snapshots) -------------------------------------------
+    def state(self) -> list[object]:
+        """The plan in force as plain data (:func:`~racbotd.motion.plan.encode_plan`)."""
+        from racbotd.motion.plan import encode_plan
+
+        return encode_plan(self._plan)
+
+    def restore(self, state: list[object]) -> None:
+        """Install the plan of :meth:`state` (rebuilt with the same arithmetic: it samples
+        bit for bit as the original)."""
+        from racbotd.motion.plan import decode_plan
+
+        self.install(decode_plan(state))
 
     # --- internals --------------------------------------------------------------------------
     def _handover_gap_m(
@@ -472,14 +424,40 @@ class MotionPlanner:
             worst = max(worst, _hypot(x - p1[0], y - p1[1]))
         return worst if worst > limit else None
 
-    def _install(
-        self, phases: list[tuple[float, _Phase]], mode: MotionMode, duration_s: float | None = None
+
+class PlanJob:
+    """A command being compiled: :meth:`advance` runs one step (one trajectory segment);
+    when it returns True, :attr:`result` is the answer and the plan is installed (unless
+    :meth:`drop` was called: a Halt arrived meanwhile)."""
+
+    __slots__ = ("_planner", "_steps", "dropped", "plan", "result")
+
+    def __init__(
+        self,
+        planner: MotionPlanner,
+        steps: Generator[None, None, tuple[Accepted | Refused, Plan | None]],
     ) -> None:
-        """Replace the current command by ``phases`` (the first one also covers all earlier
-        times, so a late tick never sees the old command again)."""
-        self._starts = [-math.inf] + [t for t, _ in phases[1:]]
-        self._phases = [p for _, p in phases]
-        self._cursor = 0
-        self._mode = mode
-        self._duration_s = duration_s
-        self._waypoint_times = ()
+        self._planner = planner
+        self._steps = steps
+        self.result: Accepted | Refused | None = None
+        self.plan: Plan | None = None
+        self.dropped = False
+
+    def advance(self) -> bool:
+        """Run one step; True when the job is finished (then see :attr:`result`)."""
+        if self.result is not None or self.dropped:
+            return True
+        try:
+            next(self._steps)
+        except StopIteration as done:
+            self.result, self.plan = done.value
+            if self.plan is not None and not self.dropped:
+                self._planner.install(self.plan)
+            return True
+        return False
+
+    def drop(self) -> None:
+        """Stop compiling and never install (a later Halt overrides it); :attr:`result`
+        stays None when the job had not finished."""
+        self.dropped = True
+        self._steps.close()

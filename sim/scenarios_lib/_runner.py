@@ -1,13 +1,11 @@
 """One lock-step run of the daemon's real pieces, recorded for the scenario metrics and plots.
 
-Wiring as :mod:`sim.demo`: timed protocol commands go through the daemon's
-:class:`~racbotd.motion.MotionPlanner` (given the step's current estimate and measured twist,
-exactly as the daemon calls it), the :class:`~racbotd.control.ControlStep` runs at 1 kHz with
-the :class:`~racbotd.estimation.OdometryVisionEKF` fusing a seeded
-:class:`~sim.vision_model.VisionModel`, and :class:`~sim.lockstep.LockstepSim` drives the real
-HOSTMOT-4 driver over the simulated card and the full motor plant. The codec is not in the
-loop here (the demo and the protocol tests cover it); the commands are the protocol's typed
-messages.
+The daemon's own two cores in :class:`~sim.lockstep.Lockstep`: timed protocol commands go
+through the soft core (its planner compiles them into plans), the hard core's tick runs at
+1 kHz on the real HOSTMOT-4 driver over the simulated card and the full motor plant, and the
+soft core's EKF fuses a seeded :class:`~sim.vision_model.VisionModel` and hands the tick its
+corrections, exactly as in the daemon. The codec is not in the loop here (the demo and the
+protocol tests cover it); the commands are the protocol's typed messages.
 
 ``open_loop_duty`` is the filter-test's hook: after each tick the step's PWM words are
 overwritten (through the same driver) by a fixed duty, so the robot runs on a constant motor
@@ -16,8 +14,9 @@ voltage while the step still does odometry and the EKF still fuses vision.
 Every run is also kept as a flight :class:`~racbotd.flight.format.Recording`
 (:attr:`Trace.recording`), the same object ``racbotctl viz`` loads from a daemon's files, so a
 scenario's overview figure is the recording's figure with every panel filled. Cost: each tick
-packs its inputs, true pose and :class:`~racbotd.control.StepOutput` into one ``struct`` of
-float64 (~1 us, 408 bytes, no Python objects kept alive for the garbage collector to walk);
+packs its true pose and its tick record (timing, inputs, :class:`~racbotd.control.StepOutput`)
+into one ``struct`` of float64 (~1 us, 528 bytes, no Python objects kept alive for the
+garbage collector to walk);
 the columns are built with numpy at the end. Float64 holds every field exactly (counts are
 32-bit, PWM words 16-bit, the mode and flags small integers).
 """
@@ -35,9 +34,8 @@ import numpy as np
 import protocol
 from racbotd import __version__
 from racbotd.config import RacbotdConfig
-from racbotd.control import Pose, StepOutput, VisionSample
+from racbotd.control import Pose
 from racbotd.control.interfaces import ORIGIN
-from racbotd.estimation import OdometryVisionEKF
 from racbotd.flight.format import (
     FORMAT_NAME,
     FORMAT_VERSION,
@@ -48,10 +46,10 @@ from racbotd.flight.format import (
     VisionRecord,
     tick_columns,
 )
-from racbotd.fpga.hostmot4 import Hostmot4Driver
-from racbotd.motion import Accepted, MotionPlanner, Refused
+from racbotd.motion import Accepted, KickPulse, Refused
+from racbotd.realtime.records import TickRecord
 from sim.disturbances import Disturbance
-from sim.lockstep import LockstepSim
+from sim.lockstep import Lockstep
 from sim.plant import PlantState
 from sim.plant_config import PlantConfig, plant_config_from_control
 from sim.vision_model import VisionModel
@@ -66,11 +64,12 @@ ROBOT_ID = 0
 """The recorded robot's id (the camera frames carry this robot's observation only)."""
 
 _TRUE_FIELDS = ("t_s", "x_m", "y_m", "h_rad", "v_mps", "w_radps")
-"""Per tick, before the counts and the step's output: the tick time and the true state."""
-_TICK_ROW = struct.Struct(f"<{len(_TRUE_FIELDS) + 2 + len(TICK_FIELDS)}d")
-"""One tick as packed during the run: true state, counts (left, right), StepOutput."""
-_OUT = len(_TRUE_FIELDS) + 2
-"""Column of the first StepOutput field in a packed tick."""
+"""Per tick, before the tick record: the tick time and the true state."""
+_TICK_ROW = struct.Struct(f"<{len(_TRUE_FIELDS) + len(TICK_INPUT_FIELDS) + len(TICK_FIELDS)}d")
+"""One tick as packed during the run: true state, then the tick record laid out as a ``T``
+record (TickTiming, TickInputs, StepOutput)."""
+_REC = len(_TRUE_FIELDS)
+"""Column of the tick record's first field in a packed tick."""
 
 
 @dataclass(frozen=True)
@@ -141,8 +140,6 @@ def run_lockstep(
     time order; ``camera=None`` means no vision at all (odometry only)."""
     config = config if config is not None else RacbotdConfig()
     plant = plant if plant is not None else plant_config_from_control(config.control)
-    estimator = OdometryVisionEKF(config.estimator, config.control.geometry)
-    planner = MotionPlanner(config.motion, config.control.kinematic, config.control.geometry)
     model: VisionModel | None = None
     if camera is not None:
         model = VisionModel(
@@ -166,21 +163,19 @@ def run_lockstep(
     )
     pack = _TICK_ROW.pack
 
-    def observe(time_s: float, truth: PlantState, _step: object) -> VisionSample | None:
-        if model is None:
-            return None
-        sample, frames = model.observe(time_s, truth.x_m, truth.y_m, truth.h_rad)
-        vision.extend((f.capture_time_s, f.x_m, f.y_m, f.h_rad, time_s) for f in frames)
-        return sample
-
-    def on_tick(tick: int, out: StepOutput, truth: PlantState) -> None:
+    def on_tick(_tick: int, record: TickRecord, truth: PlantState) -> None:
         nonlocal refused
-        now = tick / TICK_HZ
+        inputs, out = record.inputs, record.output
+        now = inputs.time_s
+        if model is not None:
+            sample, frames = model.observe(now, truth.x_m, truth.y_m, truth.h_rad)
+            vision.extend((f.capture_time_s, f.x_m, f.y_m, f.h_rad, now) for f in frames)
+            if sample is not None:
+                sim.fuse(sample)
         while pending and pending[0][0] <= now:
             message = pending.pop(0)[1]
-            velocity = (out.v_mps, out.w_radps) if math.isfinite(out.v_mps) else (0.0, 0.0)
-            result = planner.command(message, Pose(out.x_m, out.y_m, out.h_rad), now, velocity)
-            refused += not isinstance(result, Accepted)
+            result = sim.command(message)
+            refused += isinstance(result, Refused)
             commands.append(_command_record(now, message, result))
         if override is not None:
             sim.driver.write_pwm(*override)
@@ -192,33 +187,27 @@ def run_lockstep(
                 truth.h_rad,
                 truth.v_mps,
                 truth.w_radps,
-                *counting.counts,
+                *record.timing,
+                *inputs,
                 *out,
             )
         )
 
-    sim = LockstepSim(
-        planner,
-        control=config.control,
+    sim = Lockstep(
+        config,
         plant=plant,
-        fpga=config.fpga,
         schedule=schedule,
         start=start,
         seed=seed,
-        tick_hz=TICK_HZ,
-        estimator=estimator,
-        observe=observe,
         on_tick=on_tick,
     )
-    counting = _CountingDriver(sim.driver)
-    sim.driver = counting  # type: ignore[assignment]
     sim.run(duration_s, record=False)
     a = np.frombuffer(b"".join(packed), dtype=float).reshape(-1, _TICK_ROW.size // 8)
     packed.clear()  # the bytes are in `a` now
     recording = _recording(a, vision, commands, override, full_scale, config, seed, duration_s)
     ticks = recording.ticks
     vis = np.asarray(vision, dtype=float).reshape(-1, 5)
-    # A frame is captured on a tick (observe runs before the step), whose true pose is row k-1.
+    # A frame is captured on a tick (the hook runs after the tick), whose true pose is row k-1.
     idx = np.clip(np.rint(vis[:, 0] * TICK_HZ).astype(int) - 1, 0, len(a) - 1)
     return Trace(
         *(a[:, i].copy() for i in range(len(_TRUE_FIELDS))),
@@ -240,31 +229,8 @@ def run_lockstep(
     )
 
 
-class _CountingDriver:
-    """The run's :class:`~racbotd.fpga.hostmot4.Hostmot4Driver`, keeping the counts of its
-    last latch: the step's inputs of the tick, for the recording. LockstepSim calls only
-    these three methods in its loop; anything else goes to the driver."""
-
-    __slots__ = ("_latch", "counts", "driver", "reload_watchdog", "write_pwm")
-
-    def __init__(self, driver: Hostmot4Driver) -> None:
-        self.driver = driver
-        self._latch = driver.latch_and_read_counts
-        self.write_pwm = driver.write_pwm
-        self.reload_watchdog = driver.reload_watchdog
-        self.counts: tuple[int, int] = (0, 0)
-
-    def latch_and_read_counts(self) -> tuple[int, int]:
-        """The driver's latch and read, remembered in :attr:`counts`."""
-        self.counts = counts = self._latch()
-        return counts
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.driver, name)
-
-
 def _command_record(
-    time_s: float, message: protocol.Command, result: Accepted | Refused
+    time_s: float, message: protocol.Command, result: Accepted | KickPulse | Refused
 ) -> CommandRecord:
     """A scripted command as the daemon's recorder keeps it (source: the brain)."""
     if isinstance(result, Refused):
@@ -286,13 +252,8 @@ def _recording(
 ) -> Recording:
     """The run's :class:`Recording` from its packed ticks ``a`` (see :data:`_TICK_ROW`)."""
     n = len(a)
-    time_col = _OUT + TICK_FIELDS.index("time_s")
-    # Laid out as a T record after its kind: time, inputs, StepOutput.
-    table = np.zeros((n, 1 + len(TICK_INPUT_FIELDS) + len(TICK_FIELDS)))
-    table[:, 0] = a[:, time_col]
-    table[:, 1:3] = a[:, _OUT - 2 : _OUT]  # counts; watchdog_tripped, outputs_held: False
-    table[:, 1 + len(TICK_INPUT_FIELDS) :] = a[:, _OUT:]
-    ticks = tick_columns(table, first=0)
+    # The packed tick record is laid out as a T record after its kind (NaN timing: no loop).
+    ticks = tick_columns(a[:, _REC:], first=0)
     note = f"racbot-sim lock-step run, seed {seed}, {duration_s:g} s"
     if override is not None:
         # What the motors got: the step's own words were overwritten on the card each tick.

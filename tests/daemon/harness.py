@@ -1,9 +1,11 @@
 """Test harness for the daemon: the real Daemon in this event loop, real sockets on 127.0.0.1.
 
-:func:`running_stack` starts the fake vision (photographing the daemon's simulated plant
-directly, no truth feed), a brain (the fake brain service, or the test's own
-:class:`ScriptedBrain` when a test needs byte-level control) and the :class:`Daemon` on the
-sim backend, and stops all of them at the end, whatever happened.
+:func:`running_stack` starts the simulated card (``racbot-sim card``, a process of its own
+behind a card file in a temporary directory), the fake vision (photographing the card's
+true pose from its information page, no truth feed), a brain (the fake brain service, or
+the test's own :class:`ScriptedBrain` when a test needs byte-level control) and the
+:class:`Daemon` (its soft side in this event loop, its control loop in a process it starts)
+on the sim backend, and stops all of them at the end, whatever happened.
 """
 
 from __future__ import annotations
@@ -18,13 +20,19 @@ from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
 from typing import Any
 
+import tomli_w
+
 import protocol
 from protocol import Observation, Session
 from racbotd.config_file import parse_config
+from racbotd.daemon.core import SoftCore
 from racbotd.daemon.notify import Notifier
 from racbotd.daemon.service import Daemon
 from racbotd.daemon.streams import StreamMessages
+from racbotd.fpga.simcard import CardInfo, SimCardFile
+from sim._procs import stop_process
 from sim.brain_service import BrainService
+from sim.card import spawn_card
 from sim.scenario import Scenario, ScenarioCommand
 from sim.vision_service import VisionService, VisionSettings
 
@@ -39,19 +47,18 @@ async def wait_until(predicate: Callable[[], bool], timeout_s: float = WAIT_S) -
             await asyncio.sleep(0.01)
 
 
-class PlantTruth:
-    """The vision's truth source: the daemon's simulated plant, read in-process."""
+class CardTruth:
+    """The vision's truth source: the simulated card's information page (the true pose)."""
 
     def __init__(self) -> None:
-        self.daemon: Daemon | None = None
+        self.card: SimCardFile | None = None
 
     def latest(self, _time_s: float) -> list[Observation] | None:
-        daemon = self.daemon
-        if daemon is None or daemon.backend is None or daemon.backend.robot is None:
+        if self.card is None:
             return None
-        x, y, h = daemon.backend.robot.plant.pose()
-        h = math.remainder(h, math.tau)
-        return [Observation(robot_id=0, x_m=x, y_m=y, heading_rad=h)]
+        info = self.card.info()
+        h = math.remainder(info.h_rad, math.tau)
+        return [Observation(robot_id=0, x_m=info.x_m, y_m=info.y_m, heading_rad=h)]
 
 
 class ScriptedBrain:
@@ -111,6 +118,22 @@ class ScriptedBrain:
                     await self.server.wait_closed()
 
 
+class CardPlant:
+    """The simulated plant seen through the card's information page: ``pose()`` and
+    ``state`` (x_m, y_m, h_rad, v_mps, w_radps) as the in-process plant offered them."""
+
+    def __init__(self, card: SimCardFile) -> None:
+        self._card = card
+
+    def pose(self) -> tuple[float, float, float]:
+        info = self._card.info()
+        return info.x_m, info.y_m, info.h_rad
+
+    @property
+    def state(self) -> CardInfo:
+        return self._card.info()
+
+
 @dataclass
 class Stack:
     """What :func:`running_stack` yields."""
@@ -120,16 +143,34 @@ class Stack:
     brain: BrainService | None
     scripted: ScriptedBrain | None
     control_path: str
+    card: SimCardFile
+    card_process: asyncio.subprocess.Process
+    directory: str
 
     @property
-    def plant(self) -> Any:
-        assert self.daemon.backend is not None and self.daemon.backend.robot is not None
-        return self.daemon.backend.robot.plant
-
-    @property
-    def core(self) -> Any:
-        assert self.daemon.core is not None
+    def core(self) -> SoftCore:
+        """The daemon's soft core (in this process)."""
         return self.daemon.core
+
+    def truth(self) -> CardInfo:
+        """The simulated card's information page now (true pose, bridges, watchdog)."""
+        return self.card.info()
+
+    def true_pose(self) -> tuple[float, float, float]:
+        """The simulated robot's true pose (x, y, heading) now."""
+        info = self.card.info()
+        return info.x_m, info.y_m, info.h_rad
+
+    @property
+    def plant(self) -> CardPlant:
+        """The simulated robot as the card process reports it (pose(), state)."""
+        return CardPlant(self.card)
+
+    @property
+    def loop_pid(self) -> int:
+        """The pid of the daemon's control-loop process."""
+        assert self.daemon.loop is not None and self.daemon.loop.pid is not None
+        return self.daemon.loop.pid
 
     def command(self, message: protocol.Message) -> None:
         """Send ``message`` from the fake brain now (at_s is ignored when injected)."""
@@ -150,8 +191,9 @@ async def running_stack(
     notifier: Notifier | None = None,
     vision_transport: str = "tcp",
 ) -> AsyncIterator[Stack]:
-    """Vision + brain + daemon (sim backend) on free loopback ports, all stopped at the end."""
-    truth = PlantTruth()
+    """Card + vision + brain + daemon (sim backend) on free loopback ports and a temporary
+    directory, all stopped at the end."""
+    truth = CardTruth()
     vision = VisionService(
         truth,
         vision_settings or VisionSettings(latency_s=0.03, position_std_m=0.002),
@@ -163,6 +205,7 @@ async def running_stack(
     tmp = tempfile.mkdtemp(prefix="racbotd-")
     daemon: Daemon | None = None
     task: asyncio.Task[int] | None = None
+    card_process: asyncio.subprocess.Process | None = None
     try:
         await vision.start()
         vision_address = vision.tcp_address if vision_transport == "tcp" else vision.udp_address
@@ -180,35 +223,46 @@ async def running_stack(
                 "reconnect_initial_s": 0.05,
                 "reconnect_max_s": 0.2,
             },
-            "sim": {"truth_url": ""},
+            "sim": {"truth_url": "", "card_path": f"{tmp}/card"},
             "recorder": {"directory": f"{tmp}/recordings"},
             # One command per test instead of a brain's steady stream: no deadman unless a
             # test asks for it.
             "safety": {"command_timeout_s": 30.0},
-            # A loaded 2-core CI machine stalls a process for tens of milliseconds now and
-            # then: with the card's default 20 ms watchdog that is a fault (tested in
-            # test_core.py), which would stop the robot in tests about something else.
+            # A loaded 2-core CI machine (or its host) stalls every process for tens of
+            # milliseconds now and then: with the card's default 20 ms watchdog that is a
+            # fault (tested on its own), which would stop the robot in tests about
+            # something else.
             "fpga": {"watchdog_timeout_us": 65000},
             "control": {"loop": {"max_tick_period_s": 0.065}},
         }
         for section, values in (overrides or {}).items():
             data.setdefault(section, {}).update(values)
         config = parse_config(data, "test")
+        config_path = f"{tmp}/racbotd.toml"
+        with open(config_path, "wb") as handle:
+            tomli_w.dump(data, handle)
+        card_process = await spawn_card(config_path, f"{tmp}/card", log_path=f"{tmp}/card.log")
+        card = SimCardFile(f"{tmp}/card")
+        truth.card = card
         daemon = Daemon(config, notifier=notifier or Notifier.from_env({}))
-        truth.daemon = daemon
         task = asyncio.create_task(daemon.run())
         async with asyncio.timeout(WAIT_S):
             while not daemon.ready.is_set():
                 if task.done():
                     task.result()  # raises what stopped the start
                 await asyncio.sleep(0.01)
-        yield Stack(daemon, vision, brain, scripted, f"{tmp}/ctl.sock")
+        yield Stack(daemon, vision, brain, scripted, f"{tmp}/ctl.sock", card, card_process, tmp)
     finally:
         if daemon is not None:
             daemon.request_stop()
-        if task is not None:
+        if task is not None and not task.done():
             async with asyncio.timeout(WAIT_S):
                 await task  # a daemon that failed to stop cleanly fails the test
+        if truth.card is not None:
+            truth.card.close()
+            truth.card = None
+        if card_process is not None:
+            await stop_process(card_process, 5.0)
         if brain is not None:
             await brain.stop()
         if scripted is not None:

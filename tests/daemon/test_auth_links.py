@@ -263,7 +263,7 @@ async def test_a_world_readable_key_file_stops_the_start_before_anything_runs(tm
     with pytest.raises(p.KeyFileError, match="other users can read"):
         async with asyncio.timeout(WAIT_S):
             await daemon.run()
-    assert daemon.backend is None and daemon.core is None
+    assert daemon.backend is None and daemon.loop is None  # nothing was started
     assert not (tmp_path / "ctl").exists()
 
 
@@ -300,7 +300,7 @@ async def test_a_world_writable_socket_directory_is_refused(tmp_path):
     with pytest.raises(InsecureControlSocket, match="world-writable"):
         async with asyncio.timeout(WAIT_S):
             await daemon.run()
-    assert not (directory / "ctl.sock").exists() and daemon.timer is None
+    assert not (directory / "ctl.sock").exists() and daemon.loop is None
 
 
 @pytest.mark.asyncio

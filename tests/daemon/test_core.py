@@ -1,11 +1,13 @@
-"""RobotCore (the daemon's sans-IO decisions) on the simulated robot, in simulated time.
+"""The daemon's two sans-IO cores (HardCore: the tick; SoftCore: commands, EKF, rules) on
+the simulated robot, in simulated time.
 
-No sockets and no wall clock: a lock-step loop at 1 kHz lets the simulated robot advance one
-period, hands the core a camera frame of the true pose every 16 ticks (about 60 Hz; the
-estimator's clock is ``fixed`` with offset 0, so capture time == local time) and ticks the
-core. Commands are handed to :meth:`RobotCore.command` between two ticks, as the link's
-receiving callback does. What is asserted is what the robot's user sees: the true motion of
-the plant and the PWM at the card's outputs (``pwm_output``: what the H-bridges see).
+No sockets and no wall clock: :class:`sim.lockstep.Lockstep` lets the simulated robot
+advance one period at 1 kHz, ticks the hard core, feeds the soft core the tick's record,
+and here every 16 ticks (about 60 Hz) a camera frame of the true pose (the estimator's
+clock is ``fixed`` with offset 0, so capture time == local time). Commands are handed to
+the soft core between two ticks, as the link's receiving callback does. What is asserted is
+what the robot's user sees: the true motion of the plant and the PWM at the card's outputs
+(``pwm_output``: what the H-bridges see).
 """
 
 from __future__ import annotations
@@ -21,12 +23,13 @@ from hypothesis import strategies as st
 
 import protocol
 from racbotd.config_file import parse_config
-from racbotd.control import StepOutput
-from racbotd.daemon.backend import open_backend
-from racbotd.daemon.core import NOT_LOCALISED, OPERATOR_HALT, RobotCore
+from racbotd.daemon.core import NOT_LOCALISED, OPERATOR_HALT, SoftCore
 from racbotd.fpga import hostmot4 as hm
 from racbotd.motion import Accepted, KickPulse, Refused
 from racbotd.motion.results import KICKER_RECHARGING
+from racbotd.realtime.core import TICK_CARD_DEAD, TICK_OK, TICK_RAISED
+from racbotd.realtime.records import TickRecord
+from sim.lockstep import Lockstep
 
 DT = 0.001
 VISION_EVERY = 16  # ticks between camera frames (~60 Hz)
@@ -44,35 +47,35 @@ def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
 
 
 class Rig:
-    """Config (default, sim backend) + backend + RobotCore, driven in lock-step at 1 kHz."""
+    """Config (default, sim backend) + both cores on the simulated card, lock-step at 1 kHz."""
 
     def __init__(self, **sections: dict[str, Any]) -> None:
         data = _merge({"estimator": {"clock": {"mode": "fixed", "offset_s": 0.0}}}, sections)
         self.config = parse_config(data)
-        self.backend = open_backend(self.config)
-        assert self.backend.robot is not None
-        self.robot = self.backend.robot
+        self.sim = Lockstep(self.config, seed=self.config.sim.seed, localised=False)
+        self.robot = self.sim.robot
         self.card = self.robot.card
-        self.core = RobotCore(self.config, self.backend.driver)
-        self.core.start(0.0)
-        self.k = 0
+        self.core = self.sim.soft
+        self.hard = self.sim.hard
         self.seq = 0
         self.vision_id = self.config.robot.id
         self.channels = (self.config.fpga.pwm_channel_left, self.config.fpga.pwm_channel_right)
 
     # --- time ----------------------------------------------------------------------------
     @property
-    def t(self) -> float:
-        return self.k * DT
+    def k(self) -> int:
+        return self.sim.tick_index
 
-    def tick(self, vision: bool = True) -> StepOutput | None:
-        """One period: the robot advances, maybe a camera frame, then the core's tick."""
-        self.k += 1
-        t = self.t
-        self.robot.advance(DT)
+    @property
+    def t(self) -> float:
+        return self.sim.time_s
+
+    def tick(self, vision: bool = True) -> TickRecord:
+        """One period: the robot advances, the hard tick, the soft side; maybe a frame."""
+        record = self.sim.tick()
         if vision and self.k % VISION_EVERY == 0:
-            self.core.vision_frame(self.frame(t), t)
-        return self.core.tick(t)
+            self.sim.vision_frame(self.frame(self.t))
+        return record
 
     def run(
         self,
@@ -94,11 +97,8 @@ class Rig:
                 assert isinstance(self.command(repeat), Accepted)
 
     def stall(self, duration_s: float) -> None:
-        """Simulated time passes but the core does not tick (a hung loop)."""
-        n = round(duration_s / DT)
-        for _ in range(n):
-            self.k += 1
-            self.robot.advance(DT)
+        """Simulated time passes but the control loop does not tick (a hung loop)."""
+        self.sim.stall(duration_s)
 
     def localise(self) -> None:
         self.run(0.1)
@@ -138,7 +138,7 @@ class Rig:
         return protocol.SetTrajectory(seq=self.next_seq(), stamp_s=self.t, waypoints=wps)
 
     def command(self, message: protocol.Command, source: str = "brain") -> Any:
-        return self.core.command(message, source, self.t)  # type: ignore[arg-type]
+        return self.sim.command(message, source)  # type: ignore[arg-type]
 
     # --- what the robot does ---------------------------------------------------------------
     def pwm(self) -> list[tuple[float, bool]]:
@@ -168,7 +168,7 @@ class Rig:
         assert self.speed > 0.2 and all(d > 0.0 for d in self.duties()), self.duties()
 
 
-def _status_frames(core: RobotCore) -> int:
+def _status_frames(core: SoftCore) -> int:
     s = core.estimator.status()
     return (
         s.frames_accepted
@@ -247,11 +247,9 @@ def test_camera_corrections_do_not_make_the_pwm_jump(time_constant_s):
     noise = iter([0.001, -0.001] * 1000)  # camera noise: +-1 mm along x, alternating
     words: list[int] = []
     for _ in range(1000):
-        rig.k += 1
-        rig.robot.advance(DT)
+        rig.tick(vision=False)
         if rig.k % VISION_EVERY == 0:
-            rig.core.vision_frame(rig.frame(rig.t, dx_m=next(noise)), rig.t)
-        rig.core.tick(rig.t)
+            rig.sim.vision_frame(rig.frame(rig.t, dx_m=next(noise)))
         if rig.k % 100 == 0:
             rig.command(rig.velocity())
         words.append(rig.core.last_output.pwm_word_left)
@@ -309,7 +307,7 @@ def test_an_exception_in_the_tick_enters_fault_holds_pwm_at_zero_until_a_new_com
     core = rig.core
     before = core.telemetry(1, rig.t, None)
     assert before is not None and before.mode == "velocity" and before.pwm != [0, 0]
-    real_step = core.step.step
+    real_step = rig.hard.step.step
     calls = {"n": 0}
 
     def failing_once(*args, **kwargs):
@@ -318,8 +316,8 @@ def test_an_exception_in_the_tick_enters_fault_holds_pwm_at_zero_until_a_new_com
             raise RuntimeError("injected step failure")
         return real_step(*args, **kwargs)
 
-    monkeypatch.setattr(core.step, "step", failing_once)
-    assert rig.tick() is None  # does not raise
+    monkeypatch.setattr(rig.hard.step, "step", failing_once)
+    assert rig.tick().inputs.status == TICK_RAISED  # does not raise
     assert core.mode == "fault"
     assert len(core.faults) == 1
     assert "RuntimeError" in core.faults[0] and "injected step failure" in core.faults[0]
@@ -327,12 +325,13 @@ def test_an_exception_in_the_tick_enters_fault_holds_pwm_at_zero_until_a_new_com
     assert rig.duties() == [0.0, 0.0]
 
     # The step works again, but the PWM is held at zero while the fault lasts.
-    outputs = []
+    records = []
     for _ in range(300):
-        outputs.append(rig.tick())
+        records.append(rig.tick())
         assert rig.duties() == [0.0, 0.0]
         assert core.mode == "fault"
-    assert calls["n"] == 301 and all(o is not None for o in outputs)
+    assert calls["n"] == 301 and all(r.inputs.status == TICK_OK for r in records)
+    assert all(r.inputs.outputs_held for r in records)
     assert rig.speed < 0.25  # no longer driven
     telemetry = core.telemetry(2, rig.t, None)
     assert telemetry is not None
@@ -343,6 +342,7 @@ def test_an_exception_in_the_tick_enters_fault_holds_pwm_at_zero_until_a_new_com
     assert isinstance(rig.command(rig.halt_msg()), Accepted)
     assert core.mode == "fault"
     assert isinstance(rig.command(rig.velocity()), Accepted)
+    rig.tick()  # the control loop takes the plan at its next tick, clearing the fault
     assert core.mode == "velocity" and core.faults == []
     rig.run(1.5, repeat=rig.velocity())
     assert rig.speed > 0.2 and all(d > 0.0 for d in rig.duties())
@@ -378,14 +378,15 @@ def test_a_tripped_watchdog_cuts_the_pwm_and_the_next_tick_enters_fault():
 def test_a_dead_card_enters_fault_and_is_not_touched_again():
     rig = Rig()
     rig.drive(0.5)
-    rig.backend.window.close()  # every access raises RegisterAccessError from now on
-    assert rig.tick() is None
+    rig.card.close()  # every access raises RegisterAccessError from now on
+    assert rig.tick().inputs.status == TICK_RAISED
     core = rig.core
     assert core.card_dead and core.mode == "fault"
     assert "RegisterAccessError" in core.faults[0]
     accesses = rig.card.access_count
     rig.run(0.1)  # does not raise
     assert rig.card.access_count == accesses
+    assert rig.sim.last.inputs.status == TICK_CARD_DEAD
     # Commands neither raise nor touch the card; the fault stays.
     assert isinstance(rig.command(rig.halt_msg()), Accepted)
     for msg in (rig.velocity(), rig.kick_msg(1.0)):
@@ -405,18 +406,22 @@ def test_a_card_access_failing_while_clearing_a_fault_keeps_the_fault_and_does_n
     rig.drive(0.5)
     core = rig.core
     rig.card.inject_fault("read", hm.REG_WDTIMER)  # the tick's watchdog check raises once
-    assert rig.tick() is None
+    assert rig.tick().inputs.status == TICK_RAISED
     assert core.mode == "fault" and not core.card_dead
+    assert "watchdog_tripped" in core.faults[0]  # the stage that raised
     rig.run(0.05)
     rig.card.inject_fault("write", hm.REG_GMODEREG)  # reconfiguring the card fails once
-    refused = rig.command(rig.velocity())  # does not raise
-    assert isinstance(refused, Refused) and refused.code == "fault_active"
-    assert "reconfiguring" in refused.reason
+    # The command is taken (the soft side cannot know); the control loop's attempt to
+    # clear the fault at its next tick fails: the fault stays, the plan becomes a halt.
+    assert isinstance(rig.command(rig.velocity()), Accepted)
+    rig.tick()  # does not raise
     assert core.mode == "fault" and "reconfiguring" in core.faults[0]
-    assert not core.card_dead
+    assert any("could not be cleared" in e for e in core.events)
+    assert not core.card_dead and rig.hard.plan.mode == "halted"
     rig.run(0.05)
     assert rig.duties() == [0.0, 0.0]
     assert isinstance(rig.command(rig.velocity()), Accepted)  # the card answers again
+    rig.tick()
     assert core.mode == "velocity"
     rig.run(1.0, repeat=rig.velocity())
     assert rig.speed > 0.2 and core.counters.faults == 1
@@ -487,7 +492,7 @@ def test_kick_pulses_the_kicker_output_for_the_width_mapped_from_power(power):
     kcfg = rig.config.kicker
     width = kcfg.min_pulse_s + power * (kcfg.max_pulse_s - kcfg.min_pulse_s)
     t_cmd = rig.t + 0.0004  # between two ticks
-    pulse = rig.core.command(rig.kick_msg(power), "brain", t_cmd)
+    pulse = rig.sim.command(rig.kick_msg(power), "brain", now_s=t_cmd)
     assert isinstance(pulse, KickPulse)
     assert pulse.end_s - pulse.start_s == pytest.approx(width)
     rig.run(0.03, vision=False)
@@ -529,7 +534,10 @@ def test_a_halt_during_a_kick_pulse_drops_the_kicker_output():
 # --- 10. vision ---------------------------------------------------------------------------------
 
 
-def test_only_the_newest_of_two_frames_before_a_tick_is_fused():
+def test_frames_are_fused_as_they_arrive_and_the_newest_correction_reaches_the_tick():
+    """Each camera frame is fused on the soft side when it arrives (its latency replayed);
+    a stale, far-off one is rejected by the gate; the control loop takes only the newest
+    correction at its next tick."""
     rig = Rig()
     rig.localise()
     core = rig.core
@@ -539,19 +547,23 @@ def test_only_the_newest_of_two_frames_before_a_tick_is_fused():
         _status_frames(core),
     )
     accepted = core.estimator.status().frames_accepted
-    rig.k += 1
+    rejected = core.estimator.status().frames_rejected_outlier
+    rig.tick(vision=False)
     t = rig.t
-    rig.robot.advance(DT)
-    core.vision_frame(rig.frame(t - 0.002, dx_m=0.8), t)  # stale and far off
-    core.vision_frame(rig.frame(t), t)  # the newest: the truth
-    core.tick(t)
+    sent = len(core.outbox)
+    rig.sim.vision_frame(rig.frame(t - 0.002, dx_m=0.8))  # stale and far off
+    rig.sim.vision_frame(rig.frame(t))  # the newest: the truth
     assert core.counters.vision_frames == frames + 2
     assert core.counters.vision_samples == samples + 2
     status = core.estimator.status()
-    assert _status_frames(core) == processed + 1  # one frame reached the EKF
+    assert _status_frames(core) == processed + 2  # both reached the EKF
     assert status.frames_accepted == accepted + 1
-    assert status.frames_rejected_outlier == 0 and status.relocations == 0
-    assert abs(core.estimator.pose.x_m - rig.x) < 0.01
+    assert status.frames_rejected_outlier == rejected + 1 and status.relocations == 0
+    corrections = [m for m in core.outbox[sent:] if m[0] == "correction"]
+    assert len(corrections) == 2
+    record = rig.tick(vision=False)
+    assert record.inputs.correction_id == corrections[-1][1]  # the newest one
+    assert abs(record.output.x_m - rig.x) < 0.01
 
 
 def test_a_frame_for_another_robot_id_does_not_localise():
@@ -600,7 +612,7 @@ def test_random_command_sequences_never_leave_pwm_on_in_fault_or_after_halt(acti
     rig = Rig()
     rig.localise()
     core = rig.core
-    real_step = core.step.step
+    real_step = rig.hard.step.step
     broken = {"armed": False}
 
     def step(*args, **kwargs):
@@ -609,7 +621,7 @@ def test_random_command_sequences_never_leave_pwm_on_in_fault_or_after_halt(acti
             raise RuntimeError("injected")
         return real_step(*args, **kwargs)
 
-    core.step.step = step  # instance attribute: the core calls self.step.step
+    rig.hard.step.step = step  # instance attribute: the core calls self.step.step
 
     def check_fault_pwm() -> None:
         if core.mode == "fault":
@@ -621,8 +633,8 @@ def test_random_command_sequences_never_leave_pwm_on_in_fault_or_after_halt(acti
         kind = action[0]
         if kind == "tick":
             for _ in range(action[1]):
-                out = rig.tick()
-                assert out is None or isinstance(out, StepOutput)
+                record = rig.tick()
+                assert record.inputs.status in (TICK_OK, TICK_RAISED)
                 check_fault_pwm()
         elif kind == "stall":
             rig.stall(action[1] * DT)

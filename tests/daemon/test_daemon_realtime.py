@@ -73,30 +73,22 @@ async def test_set_point_ends_within_2_cm() -> None:
         assert math.hypot(x - 0.4, y - 0.25) < 0.02
 
 
-async def test_halt_clears_pwm_within_5_ms_of_the_brain_sending_it(monkeypatch) -> None:
-    from racbotd.fpga import Hostmot4Driver
-
-    cleared_at: list[float] = []
-    original = Hostmot4Driver.clear_all_pwm
-
-    def recording_clear(driver: Hostmot4Driver) -> None:
-        original(driver)
-        cleared_at.append(time.monotonic())
-
+async def test_halt_clears_pwm_within_5_ms_of_the_brain_sending_it() -> None:
     async with running_stack(scripted_brain=True) as stack:
         brain = stack.scripted
         await asyncio.wait_for(brain.connected.wait(), WAIT_S)
         await wait_until(lambda: stack.core.localised)
-        monkeypatch.setattr(Hostmot4Driver, "clear_all_pwm", recording_clear)
         brain.send(velocity(0.0, 0.3).model_copy(update={"seq": brain.session.next_seq()}))
         await asyncio.sleep(1.0)
         assert stack.core.last_output.pwm_word_left != 0  # driving
         seq = brain.session.next_seq()
-        sent_at = brain.send(protocol.Halt(seq=seq, stamp_s=0.0))
+        sent_at = brain.send(protocol.Halt(seq=seq, stamp_s=time.monotonic()))
         await wait_until(lambda: bool(brain.replies_to(seq)))
         assert isinstance(brain.replies_to(seq)[0], protocol.Ack)
-        assert cleared_at, "Halt did not clear the PWM"
-        assert cleared_at[0] - sent_at < 0.005
+        # Measured on the card's side: the step of the simulated card that saw the PWM
+        # registers go to zero (it samples them every 0.5 ms).
+        await wait_until(lambda: stack.truth().last_pwm_zero_s > sent_at)
+        assert stack.truth().last_pwm_zero_s - sent_at < 0.005
         assert stack.core.mode == "halted"
         await asyncio.sleep(1.0)  # then the robot comes to rest under control
         vx, vy = await _true_speed(stack.plant, 0.3)

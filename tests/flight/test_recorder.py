@@ -1,168 +1,550 @@
-"""The flight recorder and its replay, on the core in lock-step (no sockets, simulated time).
+"""The flight recorder and its replay, on both cores in lock-step (no sockets, simulated time).
 
-What a user relies on: a recording holds every tick, command and camera frame; a replay of
-it reproduces every output exactly, and says where it does not (a changed input is
-found); files rotate under a size bound, each replays on its own; a stalled disk never
-blocks the tick (data is dropped and counted instead).
+What a user relies on: a recording holds every tick, control-loop event, message to the
+control loop, command and camera frame; a replay of it reproduces every one of them exactly
+(both cores rebuilt from the recorded configuration and snapshot, no pickle), and says where
+it does not (a changed input is found at its record); files rotate under a size bound, each
+replays on its own; the daemon's own order of records (tick record before the pass's
+events) replays as the lock-step one does; a stalled disk never blocks the tick (data is
+dropped and counted instead, and the hole is seen).
 """
 
 from __future__ import annotations
 
+import math
 import os
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import msgpack
+import numpy as np
 import pytest
 
-from racbotd.flight.format import FILE_SUFFIX, RecordingError, load_recording
-from racbotd.flight.recorder import FlightRecorder
+import protocol
+import racbotd.ctl
+from racbotd.config_file import parse_config
+from racbotd.control import VisionSample
+from racbotd.daemon.core import SoftCore
+from racbotd.estimation import OdometryVisionEKF
+from racbotd.flight.format import (
+    FILE_SUFFIX,
+    FORMAT_NAME,
+    TICK_FIELDS,
+    TICK_INPUT_FIELDS,
+    RecordingError,
+    iter_file,
+    load_recording,
+)
+from racbotd.flight.recorder import FlightRecorder, LockstepTap, record_lockstep, write_chunks
 from racbotd.flight.replay import replay_recording
 from racbotd.flight.writer import RecordingWriter
-from racbotd.motion import Accepted
-from tests.daemon.test_core import Rig
+from racbotd.motion import Accepted, KickPulse, PlanJob, Refused
+from racbotd.realtime.core import HardCore
+from racbotd.realtime.records import TickRecord, TickTiming
+from sim.lockstep import Lockstep
+
+DT = 0.001
+FRAME_EVERY = 16  # ticks between camera frames (~60 Hz)
 
 
-def _recorded_rig(max_file_bytes: int = 1 << 30, sink=None) -> Rig:
-    rig = Rig()
-    recorder = FlightRecorder(
-        rig.config.model_dump(mode="json"), rig.config.robot.id, max_file_bytes, sink=sink
+def _config(**sections: Any) -> Any:
+    return parse_config({"estimator": {"clock": {"mode": "fixed", "offset_s": 0.0}}, **sections})
+
+
+class _Run:
+    """A lock-step run recorded from its start, with camera frames of the true pose."""
+
+    def __init__(self, max_file_bytes: int = 1 << 40, sink: Any = None, seed: int = 3) -> None:
+        self.config = _config()
+        self.sim = Lockstep(self.config, seed=seed, localised=False)
+        self.tap: LockstepTap = record_lockstep(self.sim, max_file_bytes, sink)
+        self.seq = 0
+        self.frame_offset_m = 0.0  # added to the camera's x (a relocation)
+        self.frames = True
+
+    @property
+    def soft(self) -> SoftCore:
+        return self.sim.soft
+
+    @property
+    def t(self) -> float:
+        return self.sim.time_s
+
+    def frame(self) -> protocol.VisionFrame:
+        x, y, h = self.sim.robot.plant.pose()
+        obs = protocol.Observation(
+            robot_id=self.config.robot.id,
+            x_m=x + self.frame_offset_m,
+            y_m=y,
+            heading_rad=math.remainder(h, math.tau),
+        )
+        k = self.sim.tick_index
+        return protocol.VisionFrame(seq=k, frame=k, capture_time_s=self.t, observations=[obs])
+
+    def run(self, duration_s: float, repeat: Any = None, every_s: float = 0.1) -> None:
+        period = max(round(every_s / DT), 1)
+        for i in range(1, round(duration_s / DT) + 1):
+            self.sim.tick()
+            if self.frames and self.sim.tick_index % FRAME_EVERY == 0:
+                self.sim.vision_frame(self.frame())
+            if repeat is not None and i % period == 0:
+                self.command(repeat())
+
+    def command(self, message: protocol.Command, source: str = "brain") -> Any:
+        return self.sim.command(message, source)
+
+    def next_seq(self) -> int:
+        self.seq += 1
+        return self.seq
+
+    def velocity(self, speed: float = 0.3, angle: float = 0.0) -> protocol.SetVelocity:
+        return protocol.SetVelocity(
+            seq=self.next_seq(), stamp_s=self.t, angle_rad=angle, speed_mps=speed
+        )
+
+    def save(self, directory: Path) -> list[Path]:
+        return [Path(p) for p in self.tap.save(str(directory))]
+
+
+def _eventful(run: _Run) -> None:
+    """Every kind of input: a setVelocity stream, a long setTrajectory, a kick (and one
+    refused), a card fault cleared by a setPoint, camera frames with a relocation, fused
+    samples, a Halt from the control socket, a deadman stop."""
+    run.run(0.2)
+    assert run.soft.localised
+    run.run(0.5, repeat=run.velocity)
+    waypoints = [
+        protocol.Waypoint(x_m=0.3 + 0.04 * k, y_m=0.08 * math.sin(k / 3.0), vx_mps=0.0, vy_mps=0.0)
+        for k in range(24)
+    ]
+    answer = run.command(
+        protocol.SetTrajectory(seq=run.next_seq(), stamp_s=run.t, waypoints=waypoints)
     )
-    rig.core.recorder = recorder
-    recorder.begin_file(0.0, rig.core.snapshot())  # as RobotCore.start does
-    return rig
+    assert isinstance(answer, Accepted)
+    run.run(0.6)
+    assert isinstance(
+        run.command(protocol.Kick(seq=run.next_seq(), stamp_s=run.t, power=0.5)), KickPulse
+    )
+    run.run(0.03)
+    assert isinstance(
+        run.command(protocol.Kick(seq=run.next_seq(), stamp_s=run.t, power=0.5)), Refused
+    )
+    run.sim.robot.card.inject_fault("write", None, 1)  # the next register write raises
+    run.run(0.05)
+    assert run.soft.mode == "fault"
+    point = protocol.SetPoint(seq=run.next_seq(), stamp_s=run.t, x_m=0.6, y_m=0.3, heading_rad=1.0)
+    assert isinstance(run.command(point), Accepted)
+    run.run(0.3)
+    assert run.soft.mode == "point"
+    relocations = run.soft.estimator.relocations
+    run.frame_offset_m = 0.4  # the robot was "lifted": every frame 0.4 m off
+    run.run(0.3)
+    assert run.soft.estimator.relocations > relocations
+    for _ in range(3):  # camera poses fused directly (the scenario runner's way)
+        x, y, h = run.sim.robot.plant.pose()
+        run.sim.fuse(VisionSample(run.t, x + 0.4, y, h))
+        run.run(0.016)
+    assert isinstance(
+        run.command(protocol.Halt(seq=run.next_seq(), stamp_s=run.t), "control"), Accepted
+    )
+    run.run(0.1)
+    assert isinstance(run.command(run.velocity(0.2), "control"), Accepted)  # releases the halt
+    run.run(0.8)  # no repeat: the control loop's deadman stops it
+    assert run.soft.counters.deadman_stops == 1
 
 
-def _write(chunks: list[tuple[int, bytes]], directory: Path) -> list[Path]:
-    """The chunks as the writer would lay them out: one file per index."""
-    paths: dict[int, Path] = {}
-    for index, data in chunks:
-        path = paths.setdefault(index, directory / f"run-{index:04d}{FILE_SUFFIX}")
-        with path.open("ab") as handle:
-            handle.write(data)
-    return [paths[i] for i in sorted(paths)]
+@pytest.fixture(scope="module")
+def eventful_run() -> _Run:
+    run = _Run()
+    _eventful(run)
+    return run
 
 
-class _FailingOnce:
-    """The card driver, whose ``method`` raises OSError the first time it is called."""
-
-    def __init__(self, driver: object, method: str) -> None:
-        self._driver = driver
-        self._method = method
-
-    def __getattr__(self, name: str) -> object:
-        attr = getattr(self._driver, name)
-        if name != self._method:
-            return attr
-
-        def failing(*args: object) -> object:
-            if self._method:
-                self._method = ""
-                raise OSError(5, "injected bus error")
-            return attr(*args)
-
-        return failing
-
-
-def _eventful_run(rig: Rig) -> None:
-    """Every kind of input: velocity, trajectory, point, kick, halt, a card fault, vision."""
-    rig.drive(0.6)
-    assert isinstance(rig.command(rig.trajectory_msg((0.6, 0.2), (0.9, 0.3))), Accepted)
-    rig.run(0.5)
-    rig.command(rig.kick_msg(0.5))
-    rig.run(0.05)
-    rig.command(rig.kick_msg(0.5))  # refused: recharging
-    # The card's PWM write raises once: fault, then a command clears it.
-    rig.core.driver = _FailingOnce(rig.core.driver, "write_pwm")
-    rig.tick()
-    assert rig.core.mode == "fault"
-    rig.run(0.05)
-    assert isinstance(rig.command(rig.point_msg(0.5, 0.5, 1.0)), Accepted)
-    rig.run(0.6)
-    rig.command(rig.halt_msg())
-    rig.run(0.3)
-
-
-def test_a_recording_holds_every_tick_command_and_frame_and_replays_identically(tmp_path):
-    rig = _recorded_rig()
-    _eventful_run(rig)
-    rig.core.recorder.flush()
-    [path] = _write(rig.core.recorder.chunks, tmp_path)
+def test_every_input_is_recorded_and_the_run_replays_identically(eventful_run, tmp_path):
+    run = eventful_run
+    [path] = run.save(tmp_path)
+    counters = run.soft.counters
 
     recording = load_recording(str(path))
-    core = rig.core
-    # One tick record per tick that produced an output, one error record for the fault.
-    assert recording.tick_count + len(recording.errors) == core.counters.ticks
-    assert len(recording.errors) == 1 and "write_pwm" in recording.errors[0][1]
-    assert len(recording.commands) == core.counters.commands
-    assert [c.result for c in recording.commands].count("refused") == core.counters.refusals
-    assert len(recording.vision) == core.counters.vision_frames
-    ticks = recording.ticks
-    assert ticks["x_m"][-1] == core.last_output.x_m  # the last estimate, bit for bit
-    assert ticks["pwm_word_left"].max() > 0 and ticks["fault"].dtype == bool
-    assert recording.vision[-1].pose is not None  # this robot's observation
+    assert recording.tick_count == counters.ticks
+    assert set(recording.ticks) == {*TICK_INPUT_FIELDS, *TICK_FIELDS}
+    assert recording.ticks["x_m"][-1] == run.soft.last_output.x_m  # bit for bit
+    assert recording.ticks["counts_left"].dtype == np.int64
+    assert recording.ticks["fault"].dtype == bool and recording.ticks["status"].max() == 1
+    assert len(recording.commands) == counters.commands
+    assert [c.result for c in recording.commands].count("refused") == counters.refusals
+    assert len(recording.vision) == counters.vision_frames + 3  # and the 3 fused samples
+    names = [e[0] for e in recording.events]
+    for name in ("fault", "fault_cleared", "halt", "deadman"):
+        assert name in names, name
+    [(_, failures, reason)] = recording.errors
+    [(stage, text)] = failures.items()  # the card access that raised, and how
+    assert stage in ("latch_and_read_counts", "write_pwm") and text.startswith(
+        "RegisterAccessError: "
+    )
+    assert recording.faults == [(recording.errors[0][0], reason)]
+    assert len(recording.truth) > 50
 
     report = replay_recording(str(path))
     assert report.identical, report.summary()
-    assert report.ticks == core.counters.ticks and report.tick_errors == 1
-    assert report.commands == core.counters.commands
-    assert report.frames == core.counters.vision_frames
+    assert report.ticks == counters.ticks and report.tick_errors == 1
+    assert report.commands == counters.commands
+    assert report.frames == counters.vision_frames + 3
+    assert report.messages > counters.vision_frames  # a correction per fused frame, and more
 
 
-def test_a_dead_card_replays_its_fault_and_the_hands_off_ticks(tmp_path):
-    rig = _recorded_rig()
-    rig.drive(0.4)
-    rig.backend.window.close()  # every card access raises from now on
-    rig.run(0.2)
-    rig.command(rig.velocity())  # refused: fault_active
-    rig.core.recorder.flush()
-    assert rig.core.card_dead
-    [path] = _write(rig.core.recorder.chunks, tmp_path)
-    errors = load_recording(str(path)).errors
-    assert "latch_and_read_counts" in errors[0][1] and "clear_all_pwm" in errors[0][1]
-    report = replay_recording(str(path))
-    assert report.identical, report.summary()
+def test_rotated_files_each_replay_alone_and_as_one(tmp_path):
+    max_file = 150_000
+    run = _Run(max_file_bytes=max_file)
+    _eventful(run)
+    paths = run.save(tmp_path)
+    assert len(paths) >= 5
+    for path in paths:
+        objects = list(iter_file(str(path)))
+        header, snapshot = objects[0], objects[1]
+        assert header["format"] == FORMAT_NAME and snapshot[0] == "S"
+        opening = sum(  # header, snapshot, carried messages: the file's first chunk
+            len(msgpack.packb(obj, use_bin_type=True))
+            for obj in objects[: next(i for i, o in enumerate(objects) if i and o[0] == "N")]
+        )
+        # A file is its opening, then records up to the bound (and the tick that passed it).
+        assert os.path.getsize(path) < opening + max_file + 5_000
+        report = replay_recording(str(path))
+        assert report.identical, (path.name, report.summary())
+        assert report.ticks > 100
+    # The directory: file by file, each file's starting state checked against the replay's.
+    whole = replay_recording(str(tmp_path))
+    assert whole.identical, whole.summary()
+    assert whole.ticks == run.soft.counters.ticks and len(whole.files) == len(paths)
 
 
-def test_replay_finds_a_changed_input_and_names_the_first_output_it_changes(tmp_path):
-    rig = _recorded_rig()
-    rig.drive(0.5)
-    rig.core.recorder.flush()
-    [path] = _write(rig.core.recorder.chunks, tmp_path)
-    objects = list(msgpack.Unpacker(path.open("rb"), raw=False, strict_map_key=False))
+def test_a_tampered_counter_read_is_found_at_its_record(eventful_run, tmp_path):
+    [path] = eventful_run.save(tmp_path)
+    objects = list(iter_file(str(path)))
     ticks = [i for i, obj in enumerate(objects) if isinstance(obj, list) and obj[0] == "T"]
+    at = TICK_INPUT_FIELDS.index("counts_left") + 1
     victim = objects[ticks[len(ticks) // 2]]
-    victim[2] += 40  # the left counter read 40 counts higher than it was
-    tampered = tmp_path / f"tampered{FILE_SUFFIX}"
-    with tampered.open("wb") as handle:
-        for obj in objects:
-            handle.write(msgpack.packb(obj, use_bin_type=True))
+    victim[at] += 40  # the left counter read 40 counts higher than it was
+    tampered = _rewrite(tmp_path / f"tampered{FILE_SUFFIX}", objects)
 
     report = replay_recording(str(tampered))
     assert not report.identical
-    assert report.first is not None and report.first.record == ticks[len(ticks) // 2]
-    assert report.first.time_s == victim[1]
+    first = report.first
+    assert first is not None and first.record == ticks[len(ticks) // 2]
+    assert first.time_s == victim[TICK_INPUT_FIELDS.index("time_s") + 1]
+    assert first.what in (*TICK_INPUT_FIELDS, *TICK_FIELDS)  # the odometry, an output
     assert report.diverged_ticks >= 1 and "DIVERGED" in report.summary()
 
 
-def test_files_rotate_under_the_size_bound_and_each_replays_on_its_own(tmp_path):
-    max_file = 200_000  # ~0.5 s of ticks per file
-    rig = _recorded_rig(max_file_bytes=max_file)
-    rig.drive(1.5)
-    rig.core.recorder.flush()
-    paths = _write(rig.core.recorder.chunks, tmp_path)
-    assert len(paths) >= 3
+def test_a_tampered_message_answer_or_event_is_found(eventful_run, tmp_path):
+    [path] = eventful_run.save(tmp_path)
+    objects = list(iter_file(str(path)))
+    kinds = [obj[0] if isinstance(obj, list) else None for obj in objects]
+
+    def tampered(change: Any) -> Any:
+        copy = msgpack.unpackb(msgpack.packb(objects, use_bin_type=True), raw=False)
+        where = change(copy)
+        report = replay_recording(str(_rewrite(tmp_path / f"t{where}{FILE_SUFFIX}", copy)))
+        assert not report.identical and report.first is not None
+        assert report.first.record == where, report.first.describe()
+        return report.first.what
+
+    def correction(objs: list[Any]) -> int:
+        i = next(i for i, k in enumerate(kinds) if k == "M" and objs[i][2] == "correction")
+        objs[i][4] = math.nextafter(objs[i][4], math.inf)  # one ulp in x
+        return i
+
+    def answer(objs: list[Any]) -> int:
+        i = next(i for i, k in enumerate(kinds) if k == "C" and objs[i][4] == "refused")
+        objs[i][4], objs[i][5] = "ack", None
+        return i
+
+    def deadman(objs: list[Any]) -> int:
+        i = next(i for i, k in enumerate(kinds) if k == "H" and objs[i][1] == "deadman")
+        objs[i][4] += 1e-9  # the quiet time it reports
+        return i
+
+    assert tampered(correction) == "message:correction"
+    assert tampered(answer) == "answer"
+    assert tampered(deadman) == "event:deadman"
+
+
+def _rewrite(path: Path, objects: list[Any]) -> Path:
+    with path.open("wb") as handle:
+        for obj in objects:
+            handle.write(msgpack.packb(obj, use_bin_type=True))
+    return path
+
+
+def test_both_cores_state_round_trips_through_msgpack_bit_for_bit(eventful_run):
+    sim = eventful_run.sim
+    for core, fresh in ((sim.soft, SoftCore(sim.config)), (sim.hard, HardCore(sim.config, None))):
+        data = msgpack.packb(core.state(), use_bin_type=True)
+        fresh.restore(msgpack.unpackb(data, raw=False))
+        assert msgpack.packb(fresh.state(), use_bin_type=True) == data
+
+
+def test_a_restored_estimator_continues_bit_for_bit():
+    """The EKF restored from msgpack goes on exactly as the original: ticks, late frames
+    that split a record, an outlier, a relocation."""
+    config = _config()
+    a = OdometryVisionEKF(config.estimator, config.control.geometry)
+    a.reset(None, 0.0)
+    rng = np.random.default_rng(1)
+
+    def feed(ekf: OdometryVisionEKF, k0: int, k1: int, offset: float) -> list[Any]:
+        out = []
+        x = y = h = 0.0
+        for k in range(k0, k1):
+            t = k * DT
+            dl, dr = 0.0003 + 1e-5 * math.sin(k / 50), 0.00031
+            out.append(ekf.propagate(dl, dr, t))
+            if k % 16 == 0:
+                x, y, h = 0.0003 * k, 0.00001 * k, 0.001 * k
+                late = t - 0.0423  # mid-record: a split
+                out.append(ekf.correct(VisionSample(late, x + offset, y, h)))
+                out.append(ekf.status())
+        return out
+
+    feed(a, 1, 600, 0.0)
+    b = OdometryVisionEKF(config.estimator, config.control.geometry)
+    b.restore(msgpack.unpackb(msgpack.packb(a.snapshot(), use_bin_type=True), raw=False))
+    offset = float(rng.uniform(0.3, 0.5))  # relocation
+    assert feed(a, 600, 1200, offset) == feed(b, 600, 1200, offset)
+    assert a.relocations >= 1
+    assert msgpack.packb(a.snapshot()) == msgpack.packb(b.snapshot())
+
+
+def test_version_1_garbage_and_truncated_files(eventful_run, tmp_path, capsys):
+    [path] = eventful_run.save(tmp_path / "run")
+    objects = list(iter_file(str(path)))
+    old = dict(objects[0], format_version=1)
+    v1 = _rewrite(tmp_path / f"v1{FILE_SUFFIX}", [old, *objects[1:]])
+    with pytest.raises(RecordingError, match=r"format version 1,.*replay it with the racbotd"):
+        replay_recording(str(v1))
+    with pytest.raises(RecordingError, match="format version 1"):
+        load_recording(str(v1))
+    junk = tmp_path / f"junk{FILE_SUFFIX}"
+    junk.write_bytes(b"\x93\x01\x02")
+    for bad in (v1, junk):
+        assert racbotd.ctl.main(["replay", str(bad)]) == 2
+    assert "not a flight recording" in capsys.readouterr().err
+    # CLI: 0 identical, 1 diverged.
+    assert racbotd.ctl.main(["replay", str(path)]) == 0
+    assert "identical" in capsys.readouterr().out
+    at = TICK_INPUT_FIELDS.index("counts_right") + 1
+    for obj in objects[len(objects) // 2 :]:
+        if isinstance(obj, list) and obj[0] == "T":
+            obj[at] += 1  # the right counter one count off from half way on
+    changed = _rewrite(tmp_path / f"changed{FILE_SUFFIX}", objects)
+    assert racbotd.ctl.main(["replay", "--json", str(changed)]) == 1
+    assert '"identical": false' in capsys.readouterr().out
+    # The daemon killed mid-write: the last record is partial; the rest is read and replays.
+    data = path.read_bytes()
+    path.write_bytes(data[:-1000])
+    recording = load_recording(str(path))
+    assert 0 < recording.tick_count < eventful_run.soft.counters.ticks
+    assert replay_recording(str(path)).identical
+
+
+def test_a_dropped_chunk_ends_the_files_replay_without_a_divergence(tmp_path):
+    run = _Run(max_file_bytes=400_000)
+    run.run(0.3)
+    run.run(1.2, repeat=run.velocity)
+    run.tap.recorder.flush()
+    chunks = run.tap.recorder.chunks
+    first_file = [i for i, (index, _) in enumerate(chunks) if index == 0]
+    assert len(first_file) > 3
+    del chunks[first_file[2]]  # the writer dropped it
+    paths = write_chunks(chunks, str(tmp_path), "holes")
+    report = replay_recording(str(tmp_path))
+    assert report.identical, report.summary()
+    assert report.holes == 1 and "writer dropped data" in report.summary()
+    assert report.ticks < run.soft.counters.ticks
+    assert replay_recording(paths[1]).identical  # the next file starts afresh
+
+
+def test_tick_records_the_soft_side_never_got_pause_only_the_control_loops_replay(tmp_path):
+    run = _Run()
+    run.run(0.3)
+    run.command(run.velocity())
+    on_tick = run.soft.on_tick
+    run.soft.on_tick = lambda _record: None  # the channel was full: 20 records lost
+    run.run(0.02)
+    run.soft.on_tick = on_tick
+    run.soft.on_event(["dropped", run.t, 20])  # as the control loop reports them
+    run.run(0.3, repeat=run.velocity)
+    [path] = run.save(tmp_path)
+    report = replay_recording(str(path))
+    assert report.identical, report.summary()
+    assert report.paused > 250 and "dropped 20 tick record(s)" in report.summary()
+
+
+def test_the_longest_stalls_are_reported(tmp_path):
+    """A loop held up for 40 ms is the recording's longest tick interval, at the tick that
+    ended it: how a field-side stall is found afterwards."""
+    run = _Run()
+    run.run(0.3)
+    run.sim.stall(0.04)
+    ended = run.t + DT
+    run.run(0.1)
+    [path] = run.save(tmp_path)
+    report = replay_recording(str(path))
+    assert report.identical, report.summary()
+    at_s, gap_s = report.longest_gaps[0]
+    assert gap_s == pytest.approx(0.041) and at_s == pytest.approx(ended)
+    assert all(g == pytest.approx(0.001) for _, g in report.longest_gaps[1:])
+    assert "41.0 ms" in report.summary()
+
+
+# --- the daemon's order of records ------------------------------------------------------------
+class _LiveOrder:
+    """The two cores driven in the live daemon's order, recorded as its shell records them.
+
+    The control loop handles what the soft side sent (at a time before the pass's tick),
+    then ticks; its tick record reaches the soft side before that pass's events
+    (racbotd.realtime.process), so a Halt handled before a tick is reported after it, and a
+    snapshot taken before a tick opens the file after it. The soft side flushes its outbox
+    after every call and records as racbotd.daemon.service does.
+    """
+
+    def __init__(self) -> None:
+        self.config = _config()
+        self.sim = sim = Lockstep(self.config, seed=5, localised=False)
+        self.hard, self.soft = sim.hard, sim.soft
+        self.rec = FlightRecorder(self.config.model_dump(mode="json"), 0, 1 << 40)
+        self.channel: list[list[Any]] = []  # soft -> hard, not yet handled
+        self.silent = False  # the soft side sends nothing (a stalled soft side)
+        self.seq = 0
+        self.k = 0
+        self._flush()  # the start's correction, before the first file: carried over
+        self._events()  # started, then the snapshot: the first file
+
+    def _flush(self) -> None:
+        for message in self.soft.outbox:
+            self.rec.sent(message, True)
+            self.channel.append(message)
+        self.soft.outbox.clear()
+
+    def _events(self) -> None:
+        events = list(self.hard.events)
+        self.hard.events.clear()
+        for event in events:
+            self.rec.event(event)
+            if event[0] == "snapshot":
+                self.rec.begin_file(event[1], {"hard": event[2], "soft": self.soft.state()})
+            self.soft.on_event(event)
+            self._flush()
+
+    def tick(self, frame: bool = True) -> None:
+        self.k += 1
+        t = self.k * DT
+        self.sim.robot.advance(DT)
+        self.sim.tick_index = self.k
+        if not self.silent:
+            for message in self.channel:
+                self.hard.handle(message, t - 0.0003)
+            self.channel.clear()
+            self.hard.soft_alive(t - 0.0002)  # an "alive" (not recorded)
+        inputs, out = self.hard.tick(t)
+        record = TickRecord(TickTiming(t - 0.00001, 0, 42.0), inputs, out)
+        self.soft.on_tick(record)
+        self.rec.tick(record)
+        self._flush()
+        self._events()
+        if frame and self.k % FRAME_EVERY == 0:
+            x, y, h = self.sim.robot.plant.pose()
+            obs = protocol.Observation(robot_id=0, x_m=x, y_m=y, heading_rad=h)
+            vf = protocol.VisionFrame(
+                seq=self.k, frame=self.k, capture_time_s=t, observations=[obs]
+            )
+            self.rec.vision(t + 0.0001, self.soft.frame_record(vf))
+            self.soft.vision_frame(vf, t + 0.0001)
+            self._flush()
+
+    def run(self, duration_s: float) -> None:
+        for _ in range(round(duration_s / DT)):
+            self.tick()
+
+    def command(self, message: protocol.Command) -> Any:
+        now = self.k * DT + 0.0004
+        self.rec.execute(now, "brain", message, True)
+        result = self.soft.command(message, "brain", now)
+        self._flush()
+        if isinstance(result, PlanJob):
+            while not result.advance():
+                pass
+            result = self.soft.finish(result)
+        self.rec.command(now, "brain", message, result)
+        self._flush()
+        return result
+
+    def next_seq(self) -> int:
+        self.seq += 1
+        return self.seq
+
+
+def test_the_daemons_own_order_of_records_replays_identically(tmp_path):
+    live = _LiveOrder()
+    live.run(0.2)
+    point = protocol.SetPoint(seq=live.next_seq(), stamp_s=0.0, x_m=0.4, y_m=0.2)
+    assert isinstance(live.command(point), Accepted)
+    live.run(0.3)
+    live.silent = True  # the soft side goes quiet: the control loop stops the robot itself
+    live.run(0.3)
+    live.silent = False
+    assert live.soft.counters.soft_timeouts == 1
+    live.command(protocol.SetPoint(seq=live.next_seq(), stamp_s=0.0, x_m=0.2, y_m=0.3))
+    live.run(0.2)
+    live.sim.robot.card.inject_fault("write", None, 1)
+    live.run(0.05)
+    assert live.soft.mode == "fault"
+    live.command(protocol.SetPoint(seq=live.next_seq(), stamp_s=0.0, x_m=0.5, y_m=0.3))
+    live.run(0.2)  # the tick that takes the plan reconfigures the card: fault_cleared
+    assert live.soft.mode == "point"
+    live.command(protocol.Halt(seq=live.next_seq(), stamp_s=0.0))  # handled before a tick
+    live.run(0.1)
+    live.channel.append(["snapshot"])  # a new file, its snapshot taken before a tick
+    live.run(0.3)
+    live.rec.flush()
+    paths = write_chunks(live.rec.chunks, str(tmp_path), "live")
+    assert len(paths) == 2
+    kinds = [obj[0] for obj in iter_file(paths[1]) if isinstance(obj, list)]
+    assert kinds[:2] == ["S", "P"] and "R" in kinds[:5]  # the tick after the snapshot
+    events = [e[0] for e in load_recording(str(tmp_path)).events]
+    for name in ("soft_timeout", "fault", "fault_cleared", "halt"):
+        assert name in events, name
     for path in paths:
-        # A file is its snapshot, then records up to the bound: one tick of slack.
-        snapshot = len(rig.core.snapshot())
-        assert os.path.getsize(path) < snapshot * 1.5 + max_file + 1000
-        report = replay_recording(str(path))
+        report = replay_recording(path)
         assert report.identical, (path, report.summary())
-        assert report.ticks > 100
-    # The files of the run, in order, replay as one.
-    whole = replay_recording([str(p) for p in paths])
-    assert whole.identical and whole.ticks == rig.core.counters.ticks
+    whole = replay_recording(str(tmp_path))
+    assert whole.identical, whole.summary()
+    assert whole.ticks == live.soft.counters.ticks
+
+
+# --- the recorder and the writer --------------------------------------------------------------
+def test_the_recorder_numbers_chunks_and_carries_the_newest_payloads():
+    recorder = FlightRecorder({}, 0, 1 << 30, chunk_bytes=200)
+    recorder.sent(["correction", 1, 0.0, 0.0, 0.0, 1.0, 1.0], True)  # before any file
+    recorder.begin_file(0.0, {"hard": {}, "soft": {}})
+    recorder.sent(["plan", 2, ["idle"]], True)
+    recorder.sent(["correction", 3, 0.1, 0.0, 0.0, 1.0, 1.0], False)
+    for k in range(20):
+        recorder.event(["encoder_glitch", k * DT, k])
+    recorder.begin_file(0.1, {"hard": {}, "soft": {}})
+    recorder.flush()
+    files: dict[int, list[Any]] = {}
+    for index, data in recorder.chunks:
+        unpacker = msgpack.Unpacker(raw=False)
+        unpacker.feed(data)
+        files.setdefault(index, []).extend(unpacker)
+    first, second = files[0], files[1]
+    assert [r[0] for r in first[1:3]] == ["S", "P"] and first[2][1:3] == ["correction", 1]
+    numbers = [r[1] for r in first if isinstance(r, list) and r[0] == "N"]
+    assert numbers == list(range(1, len(numbers) + 1)) and len(numbers) > 3
+    assert [r[:3] for r in second[2:4]] == [["P", "correction", 3], ["P", "plan", 2]]
 
 
 def test_writer_keeps_the_directory_under_its_budget_deleting_the_oldest(tmp_path):
@@ -179,15 +561,15 @@ def test_writer_keeps_the_directory_under_its_budget_deleting_the_oldest(tmp_pat
         max_pending_bytes=256 << 20,
     )
     try:
-        rig = _recorded_rig(max_file_bytes=100_000, sink=writer.submit)
-        rig.drive(2.0)
-        rig.core.recorder.flush()
+        run = _Run(max_file_bytes=100_000, sink=writer.submit)
+        run.run(2.0, repeat=run.velocity)
+        run.tap.recorder.flush()
     finally:
         writer.close()
     files = sorted(tmp_path.glob(f"*{FILE_SUFFIX}"))
     assert not old.exists() and writer.stats.files_deleted >= 1
-    # The budget holds, give or take one snapshot (~110 kB) per kept file.
-    assert sum(f.stat().st_size for f in files) <= 350_000 + 110_000 * 1.5 * len(files)
+    # The budget holds, give or take one snapshot (~20 kB) per kept file.
+    assert sum(f.stat().st_size for f in files) <= 350_000 + 30_000 * len(files)
     assert writer.stats.write_errors == 0 and writer.stats.chunks_dropped == 0
     # What is left is the newest part of the run, and its files replay.
     newest = max(files, key=lambda f: f.name)
@@ -213,20 +595,21 @@ def test_a_stalled_disk_never_blocks_submit_data_is_dropped_counted_and_a_new_fi
         max_pending_bytes=300_000,
     )
     try:
-        rig = _recorded_rig(sink=writer.submit)
+        run = _Run(sink=writer.submit)
         slowest = 0.0
         for _ in range(3000):
             start = time.perf_counter()
-            rig.tick()
+            run.sim.tick()
             slowest = max(slowest, time.perf_counter() - start)
         # Ticks kept running (a blocked submit would hang here for 10 s).
         assert slowest < 1.0
         assert writer.stats.chunks_dropped > 0 and writer.stats.bytes_dropped > 0
         assert writer.take_dropped() and not writer.take_dropped()
-        rig.core.recorder.request_rotation()
-        index = rig.core.recorder.file_index
-        rig.tick()
-        assert rig.core.recorder.file_index == index + 1  # a new file, with a snapshot
+        recorder = run.tap.recorder
+        recorder.request_rotation()
+        index = recorder.file_index
+        run.sim.tick()
+        assert recorder.file_index == index + 1  # a new file, with a snapshot
     finally:
         stall.set()
         writer.close()
@@ -245,19 +628,6 @@ def test_unreadable_files_are_clear_errors(tmp_path):
         load_recording(str(empty))
 
 
-def test_a_file_cut_mid_record_loads_up_to_the_cut(tmp_path):
-    """The daemon killed mid-write: the last record is partial; the rest is read."""
-    rig = _recorded_rig()
-    rig.drive(0.3)
-    rig.core.recorder.flush()
-    [path] = _write(rig.core.recorder.chunks, tmp_path)
-    data = path.read_bytes()
-    path.write_bytes(data[:-1000])  # the last few records, the last one partly
-    recording = load_recording(str(path))
-    assert 0 < recording.tick_count < rig.core.counters.ticks
-    assert replay_recording(str(path)).identical
-
-
 def test_the_default_directory_follows_systemd_then_xdg_then_home():
     from racbotd.flight.writer import default_directory
 
@@ -268,20 +638,3 @@ def test_the_default_directory_follows_systemd_then_xdg_then_home():
         "/x/state/racbotd/recordings"
     )
     assert default_directory({"HOME": "/h"}) == "/h/.local/state/racbotd/recordings"
-
-
-def test_replay_reports_the_loops_longest_stalls(tmp_path):
-    """A loop stalled for 40 ms (the process was not scheduled) is the recording's longest
-    tick interval, at the tick that ended it: how a field-side stall is found afterwards."""
-    rig = _recorded_rig()
-    rig.drive(0.3)
-    rig.stall(0.04)
-    ended = rig.t + 0.001
-    rig.run(0.1)
-    rig.core.recorder.flush()
-    [path] = _write(rig.core.recorder.chunks, tmp_path)
-    report = replay_recording(str(path))
-    at_s, gap_s = report.longest_gaps[0]
-    assert gap_s == pytest.approx(0.041) and at_s == pytest.approx(ended)
-    assert all(g == pytest.approx(0.001) for _, g in report.longest_gaps[1:])
-    assert "41.0 ms" in report.summary()

@@ -1,7 +1,8 @@
-"""Closed-loop harness of the motion tests: MotionPlanner + LockstepSim (full motor plant).
+"""Closed-loop harness of the motion tests: the daemon's cores in Lockstep (full motor plant).
 
-Commands are handed to the planner at their scripted times with the step's own pose estimate
-and measured twist, as the daemon will do from its receiving callback.
+Commands are handed to the soft core at their scripted times, after the tick of that time,
+as the daemon does from its receiving callback: the planner compiles them with the EKF's
+pose and the tick's measured twist, and the control loop takes the plan at its next tick.
 """
 
 from __future__ import annotations
@@ -10,11 +11,11 @@ import math
 from dataclasses import dataclass, field
 
 from racbotd.config import RacbotdConfig
-from racbotd.control import Pose, Reference, StepOutput, VisionSample
+from racbotd.control import Pose, VisionSample
 from racbotd.control.interfaces import ORIGIN
-from racbotd.estimation import OdometryVisionEKF
-from racbotd.motion import Accepted, MotionPlanner, Refused
-from sim.lockstep import LockstepResult, LockstepSim
+from racbotd.motion import Accepted, KickPulse, MotionPlanner, Refused
+from racbotd.realtime.records import TickRecord
+from sim.lockstep import Lockstep, LockstepResult
 from sim.plant import PlantState
 from sim.vision_model import VisionModel
 
@@ -25,31 +26,8 @@ class Run:
 
     result: LockstepResult
     planner: MotionPlanner
-    answers: list[tuple[float, Accepted | Refused]] = field(default_factory=list)
+    answers: list[tuple[float, Accepted | KickPulse | Refused]] = field(default_factory=list)
     times: dict[float, tuple[float, ...]] = field(default_factory=dict)  # waypoint times
-
-
-class _Scripted:
-    def __init__(self, planner: MotionPlanner, script: list[tuple[float, object]], start: Pose):
-        self.planner = planner
-        self.pending = sorted(script, key=lambda c: c[0])
-        self.last: StepOutput | None = None
-        self.start = start
-        self.run = Run(None, planner)  # type: ignore[arg-type]
-
-    def sample(self, time_s: float) -> Reference:
-        while self.pending and self.pending[0][0] <= time_s + 1e-9:
-            _, msg = self.pending.pop(0)
-            o = self.last
-            pose = Pose(o.x_m, o.y_m, o.h_rad) if o is not None else self.start
-            vel = (o.v_mps, o.w_radps) if o is not None and math.isfinite(o.v_mps) else (0, 0)
-            answer = self.planner.command(msg, pose, time_s, vel)
-            self.run.answers.append((time_s, answer))
-            self.run.times[time_s] = self.planner.waypoint_times_s
-        return self.planner.sample(time_s)
-
-    def on_tick(self, tick: int, out: StepOutput, truth: PlantState) -> None:
-        self.last = out
 
 
 def run_commands(
@@ -60,34 +38,30 @@ def run_commands(
     seed: int = 1,
 ) -> Run:
     """Run ``script`` ((time, message) pairs) for ``duration_s`` on the lock-step simulator;
-    ``ekf``: the EKF with a noisy, 80 ms late 60 Hz camera instead of dead reckoning."""
-    cfg = RacbotdConfig()
-    planner = MotionPlanner(cfg.motion, cfg.control.kinematic, cfg.control.geometry)
-    scripted = _Scripted(planner, script, start)
-    estimator = observe = None
-    if ekf:
-        estimator = OdometryVisionEKF(cfg.estimator, cfg.control.geometry)
-        camera = VisionModel(seed, latency_s=0.08)
+    ``ekf``: a noisy, 80 ms late 60 Hz camera for the EKF (else odometry only)."""
+    pending = sorted(script, key=lambda c: c[0])
+    answers: list[tuple[float, Accepted | KickPulse | Refused]] = []
+    times: dict[float, tuple[float, ...]] = {}
+    camera = VisionModel(seed, latency_s=0.08) if ekf else None
 
-        def observe(time_s, truth, _step):
-            camera.capture(time_s, truth.x_m, truth.y_m, truth.h_rad)
-            frames = camera.arrived(time_s)
-            if not frames:
-                return None
-            f = max(frames, key=lambda fr: fr.capture_time_s)
-            return VisionSample(f.capture_time_s, f.x_m, f.y_m, f.h_rad)
+    def on_tick(_k: int, record: TickRecord, truth: PlantState) -> None:
+        now = record.inputs.time_s
+        if camera is not None:
+            camera.capture(now, truth.x_m, truth.y_m, truth.h_rad)
+            frames = camera.arrived(now)
+            if frames:
+                f = max(frames, key=lambda fr: fr.capture_time_s)
+                sim.fuse(VisionSample(f.capture_time_s, f.x_m, f.y_m, f.h_rad))
+        while pending and pending[0][0] <= now + 1e-9:
+            _, msg = pending.pop(0)
+            answers.append((now, sim.command(msg)))  # type: ignore[arg-type]
+            times[now] = sim.soft.planner.waypoint_times_s
 
-    sim = LockstepSim(
-        scripted,
-        control=cfg.control,
-        start=start,
-        seed=seed,
-        estimator=estimator,
-        observe=observe,
-        on_tick=scripted.on_tick,
-    )
-    scripted.run.result = sim.run(duration_s)
-    return scripted.run
+    # One command per motion, not a brain's stream: no deadman (tested in tests/daemon).
+    config = RacbotdConfig.model_validate({"safety": {"command_timeout_s": 60.0}})
+    sim = Lockstep(config, start=start, seed=seed, on_tick=on_tick)
+    result = sim.run(duration_s)
+    return Run(result, sim.soft.planner, answers, times)
 
 
 def heading_settle_time_s(

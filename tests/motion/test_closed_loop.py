@@ -38,7 +38,8 @@ def test_set_velocity_0_3_along_x():
     )
     assert abs(mean - 0.3) < 0.05 and all(abs(s - 0.3) < 0.05 for s in speeds)
     assert all(abs(q[3]) < 0.05 for q in truth[1500:]) and lateral < 0.01
-    assert all(o.mode == Mode.TRACK for o in run.result.outputs)
+    # From the tick that took the plan (the one after the command's) on.
+    assert all(o.mode == Mode.TRACK for o in run.result.outputs[1:])
 
 
 def test_sequence_of_set_velocity_commands_is_followed():

@@ -172,12 +172,13 @@ async def ready_brain(stack: Stack) -> ScriptedBrain:
 
 
 def pwm_outputs(stack: Stack) -> list[tuple[float, bool]]:
-    """(duty, bridge enabled) of both motor channels at the simulated card's outputs."""
-    daemon = stack.daemon
-    assert daemon.backend is not None and daemon.backend.robot is not None
-    card = daemon.backend.robot.card
-    fpga = daemon.config.fpga
-    return [card.pwm_output(ch) for ch in (fpga.pwm_channel_left, fpga.pwm_channel_right)]
+    """(duty, bridge enabled) of both motor channels at the simulated card's outputs (its
+    information page: what the bridges saw at its last step)."""
+    info = stack.truth()
+    return [
+        (info.duty_left, bool(info.bridges_enabled & 1)),
+        (info.duty_right, bool(info.bridges_enabled & 2)),
+    ]
 
 
 def pwm_cut(stack: Stack) -> bool:
@@ -186,7 +187,7 @@ def pwm_cut(stack: Stack) -> bool:
 
 
 def at_rest(stack: Stack) -> bool:
-    state = stack.daemon.backend.robot.state  # type: ignore[union-attr]
+    state = stack.truth()
     return abs(state.v_mps) < REST_SPEED_MPS and abs(state.w_radps) < REST_TURN_RADPS
 
 
@@ -197,7 +198,7 @@ async def assert_comes_to_rest(stack: Stack, within_s: float = REST_WITHIN_S) ->
         await asyncio.sleep(0.2)
     except TimeoutError:
         pass
-    state = stack.daemon.backend.robot.state  # type: ignore[union-attr]
+    state = stack.truth()
     assert at_rest(stack), f"not at rest {within_s:g} s after the Halt: {state}"
 
 
@@ -328,11 +329,10 @@ class LoopPhase:
 
 
 async def loop_phase(stack: Stack, duration_s: float) -> LoopPhase:
-    """Watch the daemon's loop for ``duration_s``: its own statistics, this phase only, and
-    a witness process's longest gap over the same time (``machine_stall_ms``)."""
-    timer = stack.daemon.timer
-    assert timer is not None
-    stats = timer.stats
+    """Watch the daemon's control loop for ``duration_s``: its statistics (kept by the soft
+    side from the tick records), this phase only, and a witness process's longest gap over
+    the same time (``machine_stall_ms``)."""
+    stats = stack.daemon.stats
     witness = await asyncio.create_subprocess_exec(
         sys.executable, "-c", WITNESS_CODE, f"{duration_s:g}", stdout=asyncio.subprocess.PIPE
     )

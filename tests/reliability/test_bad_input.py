@@ -250,7 +250,7 @@ async def test_a_million_waypoints_in_the_largest_configurable_frame_cost_nothin
         client = await ControlClient.connect(stack.control_path)
         try:
             await asyncio.sleep(0.3)
-            overruns = stack.daemon.timer.stats.overruns  # type: ignore[union-attr]
+            overruns = stack.daemon.stats.overruns
             seq = client.session.next_seq()
             t0 = time.monotonic()
             client._writer.write(frame(compact_trajectory(10**6, seq, b"\x80")))

@@ -10,7 +10,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
-import logging
 import math
 import time
 
@@ -19,9 +18,8 @@ import pytest
 import protocol
 from protocol import Session
 from racbotd.control_client import ControlClient
-from racbotd.daemon.notify import Notifier
 from racbotd.daemon.streams import StreamMessages
-from racbotd.fpga import hostmot4 as hm
+from racbotd.fpga.simcard import CardOp
 from tests.daemon.harness import WAIT_S, running_stack, wait_until
 from tests.reliability._helpers import (
     STREAM_SPEED_MPS,
@@ -30,10 +28,7 @@ from tests.reliability._helpers import (
     RawPeer,
     assert_comes_to_rest,
     assert_no_fault,
-    at_rest,
     brain_channel,
-    pwm_cut,
-    pwm_outputs,
     ready_brain,
 )
 
@@ -223,20 +218,23 @@ async def test_an_impossible_encoder_jump_is_rejected_and_counted(caplog) -> Non
         brain = await ready_brain(stack)
         commander = Commander(brain_channel(brain)).start()
         await asyncio.sleep(1.0)
-        card = stack.daemon.backend.robot.card  # type: ignore[union-attr]
         fpga = stack.daemon.config.fpga
         events = []
-        card.glitch_counter(fpga.counter_channel_left, 2**20)  # noise: the counter jumped
-        await wait_until(lambda: stack.core.step.encoders.glitches >= 1)
+
+        def glitch(channel: int, counts: int) -> None:  # noise on the card's encoder lines
+            stack.card.post_request(CardOp.GLITCH_COUNTER, channel, counts)
+
+        glitch(fpga.counter_channel_left, 2**20)  # the counter jumped
+        await wait_until(lambda: stack.core.encoder_glitches >= 1)
         events.append(estimate_error_m(stack))
         await asyncio.sleep(0.3)
-        card.glitch_counter(fpga.counter_channel_right, -(2**20))  # a bad read ...
-        await wait_until(lambda: stack.core.step.encoders.glitches >= 2)
-        card.glitch_counter(fpga.counter_channel_right, 2**20)  # ... and the next read right
-        await wait_until(lambda: stack.core.step.encoders.glitches >= 3)
+        glitch(fpga.counter_channel_right, -(2**20))  # a bad read ...
+        await wait_until(lambda: stack.core.encoder_glitches >= 2)
+        glitch(fpga.counter_channel_right, 2**20)  # ... and the next read right
+        await wait_until(lambda: stack.core.encoder_glitches >= 3)
         await asyncio.sleep(0.5)
         events.append(estimate_error_m(stack))
-        speed = abs(stack.daemon.backend.robot.state.v_mps)  # type: ignore[union-attr]
+        speed = abs(stack.truth().v_mps)
         counters = stack.daemon.status(0, 0).counters
         await commander.finish()
         assert counters["encoder_glitches"] == 3
@@ -245,103 +243,3 @@ async def test_an_impossible_encoder_jump_is_rejected_and_counted(caplog) -> Non
         assert stack.core.mode == "halted"
         assert_no_fault(stack, caplog)
         await assert_comes_to_rest(stack)
-
-
-# --- the FPGA ---------------------------------------------------------------------------------
-
-
-class RecordingNotifier(Notifier):
-    """A notifier that records WATCHDOG=1 instead of sending it (every 50 ms when healthy)."""
-
-    def __init__(self) -> None:
-        super().__init__(None)
-        self.watchdog_interval_s = 0.05
-        self.watchdogs: list[float] = []
-
-    def watchdog(self) -> bool:
-        self.watchdogs.append(time.monotonic())
-        return True
-
-
-async def test_the_register_window_raising_on_read_faults_with_pwm_cleared(caplog) -> None:
-    """Every read of the card raises, while the robot drives: fault at once, PWM cleared
-    (writes still work), commands answered (fault_active), no log flood, no WATCHDOG=1 for
-    systemd; once the card answers again a command clears the fault and drives."""
-    caplog.set_level(logging.INFO, logger="racbotd")
-    notifier = RecordingNotifier()
-    async with running_stack(scripted_brain=True, notifier=notifier) as stack:
-        brain = await ready_brain(stack)
-        commander = Commander(brain_channel(brain)).start()
-        await asyncio.sleep(1.0)
-        assert not pwm_cut(stack) and notifier.watchdogs
-        card = stack.daemon.backend.robot.card  # type: ignore[union-attr]
-        t_fault = time.monotonic()
-        card.inject_fault("read", None, count=0)  # until cleared
-        await wait_until(lambda: stack.core.mode == "fault")
-        assert pwm_cut(stack), pwm_outputs(stack)  # PWMVALs cleared at once
-        await asyncio.sleep(1.0)
-        assert pwm_cut(stack)
-        assert not [t for t in notifier.watchdogs if t > t_fault + 0.2]  # systemd restarts it
-        fault_lines = [r for r in caplog.records if "FAULT" in r.getMessage()]
-        assert 1 <= len(fault_lines) <= 4, len(fault_lines)  # not one per tick
-        card.clear_faults()
-        await commander.finish()  # Halt: Ack; the rest Ack or fault_active, all in order
-        answers = [commander.channel.answer_to(s, commander.start_index) for s in commander.sent]
-        refused = [a for a in answers if isinstance(a, protocol.Error)]
-        assert refused and {a.code for a in refused} == {"fault_active"}
-        assert stack.core.mode == "fault"
-        # The card answers again: a motion command clears the fault, the robot drives.
-        again = Commander(brain_channel(brain)).start()
-        await wait_until(lambda: stack.core.mode == "velocity")
-        await asyncio.sleep(0.8)
-        assert not pwm_cut(stack)
-        await again.finish()
-        assert stack.core.faults == []
-        await assert_comes_to_rest(stack)
-        assert notifier.watchdogs[-1] > t_fault + 1.0  # healthy again
-
-
-async def test_the_register_window_raising_on_write_leaves_the_card_to_its_watchdog() -> None:
-    """Every write raises: PWM cannot be cleared, so the daemon stops touching the card and
-    the card's own watchdog cuts the bridges within its timeout; every command is still
-    answered (Halt Ack, the rest fault_active); the robot coasts to rest."""
-    async with running_stack(scripted_brain=True) as stack:
-        brain = await ready_brain(stack)
-        commander = Commander(brain_channel(brain)).start()
-        await asyncio.sleep(1.0)
-        card = stack.daemon.backend.robot.card  # type: ignore[union-attr]
-        timeout_s = stack.daemon.config.fpga.watchdog_timeout_us * 1e-6
-        card.inject_fault("write", None, count=0)
-        t0 = time.monotonic()
-        await wait_until(lambda: stack.core.card_dead)
-        await wait_until(lambda: card.watchdog_tripped, timeout_s + 1.0)
-        assert time.monotonic() - t0 < timeout_s + 1.0
-        assert all(not enabled for _, enabled in pwm_outputs(stack))  # bridges disabled
-        accesses = card.access_count
-        await asyncio.sleep(0.3)
-        await commander.finish()
-        assert card.access_count == accesses  # hands off the card
-        answers = [commander.channel.answer_to(s, commander.start_index) for s in commander.sent]
-        assert {a.code for a in answers if isinstance(a, protocol.Error)} == {"fault_active"}
-        assert "clearing the PWM failed" in stack.core.faults[0]
-        assert card.peek("gmode") & hm.GMODE_PWM_ENABLE == 0
-        await wait_until(lambda: at_rest(stack), 8.0)  # coasting: no drive, no brake
-        assert pwm_cut(stack)
-
-
-async def test_a_register_fault_while_halting_still_stops_the_robot() -> None:
-    """A Halt whose PWM clear hits a failing write: the fault path takes over (watchdog)."""
-    async with running_stack(scripted_brain=True) as stack:
-        brain = await ready_brain(stack)
-        commander = Commander(brain_channel(brain)).start()
-        await asyncio.sleep(0.8)
-        await commander.stop()
-        card = stack.daemon.backend.robot.card  # type: ignore[union-attr]
-        card.inject_fault("write", hm.REG_GCONTREG, count=1)  # the Halt's clear-all fails
-        seq = brain.session.next_seq()
-        brain.send(protocol.Halt(seq=seq, stamp_s=0.0))
-        await wait_until(lambda: bool(brain.replies_to(seq)), WAIT_S)
-        assert isinstance(brain.replies_to(seq)[0], protocol.Ack)
-        await wait_until(lambda: pwm_cut(stack), 1.0)
-        assert stack.core.mode == "fault"
-        await wait_until(lambda: at_rest(stack), 8.0)

@@ -1,23 +1,20 @@
-"""The daemon frozen (SIGSTOP) or killed (SIGKILL) while the robot drives (issue 10).
+"""The daemon's processes frozen (SIGSTOP) or killed (SIGKILL) while the robot drives.
 
-``racbotd --config TMP.toml`` runs as a real process on the sim backend; this test is its
-brain (:class:`ScriptedBrain`) and its camera (the fake vision photographing the daemon's
-ground-truth feed), and records that feed to see what the true robot did.
+Real processes: the simulated card (``racbot-sim card``, its own clock), ``racbotd --config
+TMP.toml`` (which starts its control loop as a second process), and in this test process
+the brain (:class:`ScriptedBrain`), the camera (the fake vision photographing the card's
+ground-truth feed) and a recorder of that feed. What is checked is what the true robot and
+the card did, measured on the card's side (its information page):
 
-The simulated card lives inside the daemon's process and advances only when the daemon
-syncs it (DAEMON.md, the sim backend). So a frozen daemon freezes the plant too; on SIGCONT
-the plant integrates the whole stopped interval at once, with the card's watchdog counting
-down in it: the bridges are cut ``fpga.watchdog_timeout_us`` after the last reload and the
-robot coasts for the rest of the interval. What is observable afterwards, and checked: the
-daemon finds the card's watchdog tripped (mode ``fault`` in Telemetry and Status), the true
-speed right after the stop is well below the speed before it (a robot still driven would
-have kept it), and the robot stops and recovers on the brain's next commands.
-
-SIGKILL takes the plant with the daemon: no watchdog can be observed here. What is checked
-is what the process model allows: the control socket is left stale, the brain and the
-truth feed see their connections end, and a restarted daemon takes the socket over and
-starts with PWM zero and a robot at rest. RELIABILITY.md says what a test against an
-external card would need.
+- the whole daemon frozen: the card's own watchdog cuts the bridges
+  ``fpga.watchdog_timeout_us`` after the last reload (+ 5 ms), the robot coasts; resumed,
+  the daemon finds the trip (fault) and the brain's next command drives again;
+- the control loop killed: the soft side clears the PWM through its own mapping of the card
+  at once (long before the watchdog would) and racbotd exits non-zero;
+- the soft side killed: the control loop clears the PWM and exits; the control socket is
+  left stale; a restarted daemon takes it over and starts safe;
+- the soft side frozen: the control loop ticks on (the watchdog never trips) and stops the
+  robot itself after ``safety.soft_timeout_s``; resumed, the daemon says why.
 """
 
 from __future__ import annotations
@@ -25,6 +22,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import os
+import re
 import shutil
 import signal
 import socket
@@ -42,7 +40,9 @@ import protocol
 from protocol import Session
 from racbotd.control_client import ControlClient
 from racbotd.daemon.streams import StreamMessages, close_writer
-from sim._procs import free_port
+from racbotd.fpga.simcard import SimCardFile
+from sim._procs import free_port, stop_process
+from sim.card import spawn_card
 from sim.truth import TruthSubscriber
 from sim.vision_service import VisionService, VisionSettings
 from tests.daemon.harness import ScriptedBrain, wait_until
@@ -56,16 +56,18 @@ pytestmark = [
 START_TIMEOUT_S = 30.0
 """Start -> brain connected and localised (imports included; a loaded 2-core machine)."""
 STOP_TIMEOUT_S = 10.0
-WATCHDOG_US = 65000
-"""fpga.watchdog_timeout_us here: the harness's bound (a loaded machine stalls a process for
-tens of milliseconds now and then; the production default is 20 ms)."""
+WATCHDOG_US = 20000
+"""fpga.watchdog_timeout_us: the production default. The control loop runs at SCHED_FIFO
+in a process of its own; the harness's 65 ms margin for tests about something else is not
+needed here, where the watchdog is the subject."""
+CUT_MARGIN_S = 0.005
+"""The card cuts within its timeout + this after the last reload it saw (it samples its
+registers every 0.5 ms)."""
 FROZEN_S = 0.8
-"""How long the daemon is stopped (below backend.MAX_SYNC_STEP_S = 1 s, so the plant
-integrates all of it)."""
 
 
 class TruthLog:
-    """Every frame of the daemon's ground-truth feed: (capture time, x, y)."""
+    """Every frame of the card's ground-truth feed: (capture time, x, y)."""
 
     def __init__(self, port: int) -> None:
         self.port = port
@@ -108,11 +110,12 @@ class TruthLog:
 
 @dataclass
 class Rig:
-    """The test's brain, camera and truth recorder, and the daemon's config file."""
+    """The card, the test's brain, camera and truth recorder, and the daemon's config."""
 
     tmp: Path
     config: Path
     control: Path
+    card: SimCardFile
     brain: ScriptedBrain
     truth: TruthLog
     processes: list[asyncio.subprocess.Process]
@@ -135,6 +138,14 @@ class Rig:
     def stderr(self, name: str = "racbotd") -> str:
         return (self.tmp / f"{name}.stderr").read_text(errors="replace")
 
+    async def loop_pid(self, name: str = "racbotd") -> int:
+        """The pid of the daemon's control-loop process (from its start-up log line)."""
+        pattern = re.compile(r"control loop process started \(pid (\d+)\)")
+        await wait_until(lambda: pattern.search(self.stderr(name)) is not None, START_TIMEOUT_S)
+        match = pattern.search(self.stderr(name))
+        assert match is not None
+        return int(match.group(1))
+
     def telemetry_since(self, index: int) -> list[protocol.Telemetry]:
         return [m for m in self.brain.received[index:] if isinstance(m, protocol.Telemetry)]
 
@@ -143,10 +154,20 @@ class Rig:
             lambda: any(t.localised for t in self.telemetry_since(since)), START_TIMEOUT_S
         )
 
+    async def status(self) -> protocol.Status:
+        client = await ControlClient.connect(str(self.control))
+        try:
+            seq = client.send(protocol.StatusRequest(seq=0))
+            status = await client.reply(seq, 5.0)
+            assert isinstance(status, protocol.Status)
+            return status
+        finally:
+            await client.close()
+
 
 @contextlib.asynccontextmanager
 async def rig() -> AsyncIterator[Rig]:
-    """Brain, camera and truth recorder on free loopback ports; every process stopped."""
+    """Card, brain, camera and truth recorder on free loopback ports; every process stopped."""
     tmp = Path(tempfile.mkdtemp(prefix="rbr-", dir="/tmp"))  # short: sun_path < 108 bytes
     brain = ScriptedBrain()
     truth_port = free_port()
@@ -156,11 +177,11 @@ async def rig() -> AsyncIterator[Rig]:
     )
     truth = TruthLog(truth_port)
     processes: list[asyncio.subprocess.Process] = []
+    card_process: asyncio.subprocess.Process | None = None
+    card: SimCardFile | None = None
     try:
         brain_port = await brain.start()
         await vision.start()
-        await subscriber.start()
-        truth.start()
         assert vision.tcp_address is not None
         control = tmp / "control.sock"
         config = tmp / "racbotd.toml"
@@ -174,15 +195,23 @@ async def rig() -> AsyncIterator[Rig]:
                         "reconnect_initial_s": 0.05,
                         "reconnect_max_s": 0.2,
                     },
-                    "sim": {"truth_url": f"tcp://127.0.0.1:{truth_port}"},
+                    "sim": {
+                        "truth_url": f"tcp://127.0.0.1:{truth_port}",
+                        "card_path": str(tmp / "card"),
+                    },
                     "safety": {"command_timeout_s": 30.0},
                     "telemetry": {"rate_hz": 50.0},
                     "fpga": {"watchdog_timeout_us": WATCHDOG_US},
-                    "control": {"loop": {"max_tick_period_s": WATCHDOG_US * 1e-6}},
                 }
             )
         )
-        yield Rig(tmp, config, control, brain, truth, processes)
+        card_process = await spawn_card(
+            str(config), str(tmp / "card"), log_path=str(tmp / "card.log")
+        )
+        card = SimCardFile(str(tmp / "card"))
+        await subscriber.start()
+        truth.start()
+        yield Rig(tmp, config, control, card, brain, truth, processes)
     finally:
         for process in processes:
             if process.returncode is None:
@@ -196,7 +225,17 @@ async def rig() -> AsyncIterator[Rig]:
         await subscriber.stop()
         await vision.stop()
         await brain.stop()
+        if card is not None:
+            card.close()
+        if card_process is not None:
+            await stop_process(card_process, STOP_TIMEOUT_S)
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _resume(*pids: int) -> None:
+    for pid in pids:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGCONT)
 
 
 async def drive(r: Rig, duration_s: float) -> Commander:
@@ -212,24 +251,37 @@ async def drive(r: Rig, duration_s: float) -> Commander:
             == len(commander.sent)
         )
     )
+    assert all(
+        isinstance(commander.channel.answer_to(s, commander.start_index), protocol.Ack)
+        for s in commander.sent
+    )
     return commander
 
 
-def lockstep_speed_after_freeze(frozen_s: float, window: tuple[float, float]) -> float:
+async def driving(r: Rig) -> asyncio.subprocess.Process:
+    """racbotd started, localised, the robot driving along +x at STREAM_SPEED_MPS."""
+    process = await r.start_daemon()
+    await asyncio.wait_for(r.brain.connected.wait(), START_TIMEOUT_S)
+    await r.localised()
+    await drive(r, 2.0)
+    await asyncio.sleep(0.2)
+    now = time.monotonic()
+    assert r.truth.speed(now - 0.3, now) == pytest.approx(STREAM_SPEED_MPS, abs=0.05)
+    return process
+
+
+def lockstep_speed_after_freeze(window: tuple[float, float]) -> float:
     """The same robot in lock-step simulation (tests/daemon/test_core.py's Rig, the daemon's
-    configuration): driven at STREAM_SPEED_MPS, then no tick for ``frozen_s`` (the card's
-    watchdog cuts the bridges at its timeout), then coasting on; its mean speed over
-    ``window`` after the freeze [m/s]."""
+    configuration): driven at STREAM_SPEED_MPS, then no tick (the card's watchdog cuts the
+    bridges at its timeout), coasting on; its mean speed over ``window`` after the last
+    tick [m/s]."""
     from tests.daemon.test_core import DT, Rig
 
-    rig = Rig(
-        fpga={"watchdog_timeout_us": WATCHDOG_US},
-        control={"loop": {"max_tick_period_s": WATCHDOG_US * 1e-6}},
-    )
+    rig = Rig(fpga={"watchdog_timeout_us": WATCHDOG_US})
     rig.localise()
     rig.command(rig.velocity(STREAM_SPEED_MPS))
     rig.run(2.0, repeat=rig.velocity(STREAM_SPEED_MPS))
-    rig.stall(frozen_s + window[0])
+    rig.stall(window[0])
     x0 = rig.x
     rig.stall(window[1] - window[0])
     assert rig.card.watchdog_tripped
@@ -245,51 +297,41 @@ async def stop_cleanly(r: Rig, process: asyncio.subprocess.Process, name: str) -
 
 async def test_a_frozen_daemon_is_stopped_by_the_cards_watchdog_then_recovers() -> None:
     async with rig() as r:
-        process = await r.start_daemon()
-        await asyncio.wait_for(r.brain.connected.wait(), START_TIMEOUT_S)
-        await r.localised()
-        commander = await drive(r, 2.0)
-        assert all(
-            isinstance(commander.channel.answer_to(s, commander.start_index), protocol.Ack)
-            for s in commander.sent
-        )
-        await asyncio.sleep(0.2)
+        process = await driving(r)
+        loop_pid = await r.loop_pid()
+        trips = r.card.info().watchdog_trips
         now = time.monotonic()
         before = r.truth.speed(now - 0.3, now)
-        assert before == pytest.approx(STREAM_SPEED_MPS, abs=0.05)
-
-        process.send_signal(signal.SIGSTOP)
+        os.kill(process.pid, signal.SIGSTOP)
+        os.kill(loop_pid, signal.SIGSTOP)
         stopped_s = time.monotonic()
-        await asyncio.sleep(0.1)  # what was in flight has arrived
-        index = len(r.brain.received)
-        await asyncio.sleep(FROZEN_S - 0.1)
-        assert len(r.brain.received) == index  # frozen: not even Telemetry
-        process.send_signal(signal.SIGCONT)
-        resumed_s = time.monotonic()
-
-        # The daemon finds the card's watchdog tripped over the frozen interval.
+        try:
+            await asyncio.sleep(0.1)  # what was in flight has arrived
+            index = len(r.brain.received)
+            await asyncio.sleep(FROZEN_S - 0.1)
+            assert len(r.brain.received) == index  # frozen: not even Telemetry
+            info = r.card.info()
+        finally:
+            _resume(loop_pid, process.pid)
+        # The card's own watchdog cut the bridges, measured on its side.
+        assert info.watchdog_trips == trips + 1 and info.bridges_enabled == 0
+        cut_after_s = info.last_cut_s - info.last_reload_s
+        print(f"\ncard: cut {cut_after_s * 1e3:.2f} ms after the last reload it saw")
+        assert WATCHDOG_US * 1e-6 - 0.001 <= cut_after_s <= WATCHDOG_US * 1e-6 + CUT_MARGIN_S
+        # The robot coasted from the cut on, as the same robot in lock-step simulation does
+        # when its loop stops (a robot still driven would have kept its speed).
+        window = (0.4, 0.75)
+        after = r.truth.speed(stopped_s + window[0], stopped_s + window[1])
+        expected = lockstep_speed_after_freeze(window)
+        print(f"true speed {before:.3f} -> {after:.3f} m/s (lock-step: {expected:.3f})")
+        assert after < before - 0.04, (before, after)
+        assert after == pytest.approx(expected, abs=0.02)
+        # The daemon finds the card's watchdog tripped.
         await wait_until(lambda: any(t.mode == "fault" for t in r.telemetry_since(index)), 5.0)
         faulted = next(t for t in r.telemetry_since(index) if t.mode == "fault")
         assert "watchdog" in faulted.faults[0] and faulted.pwm == [0, 0]
-        # The plant coasted from the trip on: a robot still driven would keep its speed.
-        await wait_until(lambda: r.truth.samples[-1][0] > resumed_s + 0.3, 5.0)
-        after = r.truth.speed(resumed_s + 0.05, resumed_s + 0.3)
-        expected = lockstep_speed_after_freeze(resumed_s - stopped_s, (0.05, 0.3))
-        print(
-            f"\nfrozen {resumed_s - stopped_s:.2f} s: true speed {before:.3f} -> {after:.3f} "
-            f"m/s (lock-step with the watchdog cut at its timeout: {expected:.3f})"
-        )
-        assert after < before - 0.04, (before, after)
-        assert after == pytest.approx(expected, abs=0.02)  # cut at the timeout, then coasting
-        client = await ControlClient.connect(str(r.control))
-        try:
-            seq = client.send(protocol.StatusRequest(seq=0))
-            status = await client.reply(seq, 5.0)
-            assert isinstance(status, protocol.Status)
-            assert status.counters["faults"] == 1 and status.mode == "fault"
-        finally:
-            await client.close()
-
+        status = await r.status()
+        assert status.counters["faults"] == 1 and status.mode == "fault"
         # The brain's next command clears the fault; its Halt stops the robot.
         again = Commander(brain_channel(r.brain), rate_hz=20.0, status_every=10**9).start()
         await asyncio.sleep(0.8)
@@ -300,22 +342,40 @@ async def test_a_frozen_daemon_is_stopped_by_the_cards_watchdog_then_recovers() 
         await stop_cleanly(r, process, "racbotd")
 
 
+async def test_a_killed_control_loop_clears_the_pwm_and_racbotd_exits_non_zero() -> None:
+    async with rig() as r:
+        process = await driving(r)
+        loop_pid = await r.loop_pid()
+        killed_s = time.monotonic()
+        os.kill(loop_pid, signal.SIGKILL)
+        async with asyncio.timeout(STOP_TIMEOUT_S):
+            code = await process.wait()
+        assert code == 1, r.stderr()[-3000:]
+        assert "the control loop died" in r.stderr()
+        info = r.card.info()
+        # Cleared from the soft side, long before the card's watchdog would have.
+        assert killed_s < info.last_pwm_zero_s < killed_s + WATCHDOG_US * 1e-6, (
+            info.last_pwm_zero_s - killed_s
+        )
+        assert info.bridges_enabled == 0 and (info.duty_left, info.duty_right) == (0.0, 0.0)
+
+
 async def test_a_killed_daemon_leaves_a_stale_socket_and_a_restart_starts_safe() -> None:
     async with rig() as r:
-        process = await r.start_daemon()
-        await asyncio.wait_for(r.brain.connected.wait(), START_TIMEOUT_S)
-        await r.localised()
-        commander = await drive(r, 1.5)
-        assert all(
-            isinstance(commander.channel.answer_to(s, commander.start_index), protocol.Ack)
-            for s in commander.sent
-        )
+        process = await driving(r)
+        loop_pid = await r.loop_pid()
         first_writer = r.brain.writer
-        feeds = r.truth.connections
-
-        process.kill()  # SIGKILL: no cleanup at all
+        killed_s = time.monotonic()
+        process.kill()  # SIGKILL of the soft side: no cleanup at all there
         async with asyncio.timeout(STOP_TIMEOUT_S):
             assert await process.wait() == -signal.SIGKILL
+        # The control loop saw its channel end: PWM cleared, outputs disabled, it exits.
+        await wait_until(lambda: not os.path.exists(f"/proc/{loop_pid}"), STOP_TIMEOUT_S)
+        info = r.card.info()
+        assert killed_s < info.last_pwm_zero_s < killed_s + WATCHDOG_US * 1e-6, (
+            info.last_pwm_zero_s - killed_s
+        )
+        assert info.bridges_enabled == 0
         # The control socket file is left behind with nobody listening.
         assert r.control.exists()
         probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
@@ -330,18 +390,36 @@ async def test_a_killed_daemon_leaves_a_stale_socket_and_a_restart_starts_safe()
         first = r.telemetry_since(index)[0]
         assert first.mode == "idle" and first.pwm == [0, 0], first
         assert abs(first.v_mps) < 0.01
-        await wait_until(lambda: r.truth.connections > feeds, START_TIMEOUT_S)
-        client = await ControlClient.connect(str(r.control))
-        try:
-            seq = client.send(protocol.StatusRequest(seq=0))
-            status = await client.reply(seq, 5.0)
-            assert isinstance(status, protocol.Status)
-            assert status.counters["faults"] == 0 and status.counters["commands"] == 0
-        finally:
-            await client.close()
+        status = await r.status()
+        assert status.counters["faults"] == 0 and status.counters["commands"] == 0
         # And it drives for the brain again.
         await r.localised(index)
         commander = Commander(brain_channel(r.brain), rate_hz=20.0, status_every=10**9).start()
         await asyncio.sleep(0.5)
         await commander.finish()
         await stop_cleanly(r, restarted, "restarted")
+
+
+async def test_a_stalled_soft_side_leaves_the_loop_ticking_and_it_stops_the_robot() -> None:
+    async with rig() as r:
+        process = await driving(r)
+        # A long setVelocity deadman (30 s): only the soft-side timeout can stop it now.
+        before = r.card.info()
+        os.kill(process.pid, signal.SIGSTOP)
+        try:
+            stopped_s = time.monotonic()
+            await asyncio.sleep(1.5)
+            during = r.card.info()
+            speed = r.truth.speed(stopped_s + 1.0, time.monotonic())
+        finally:
+            _resume(process.pid)
+        # The control loop kept reloading the card's watchdog: no trip.
+        assert during.watchdog_trips == before.watchdog_trips
+        assert during.last_reload_s > stopped_s + 1.4
+        # And it stopped the robot itself, under control.
+        assert speed < 0.02, speed
+        await wait_until(lambda: r.telemetry_since(0)[-1].mode == "halted", 5.0)
+        status = await r.status()
+        assert status.counters["soft_timeouts"] == 1 and status.counters["faults"] == 0
+        assert "heard nothing from this side" in r.stderr()
+        await stop_cleanly(r, process, "racbotd")

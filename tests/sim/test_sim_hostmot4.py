@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import pytest
 
+from racbotd.config import FpgaConfig
 from racbotd.control import counter_delta
-from racbotd.fpga import FpgaConfig, Hostmot4Driver, RegisterAccessError, RegisterWindow
+from racbotd.fpga import Hostmot4Driver, RegisterAccessError, RegisterWindow
 from racbotd.fpga import hostmot4 as hm
 from sim.hostmot4_model import SimulatedHostmot4
 from sim.robot import RobotWiring, SimulatedRobot

@@ -1,4 +1,4 @@
-"""Lock-step runs of the real driver and ControlStep on the full plant."""
+"""Lock-step runs of the daemon's two cores and the real driver on the full plant."""
 
 from __future__ import annotations
 
@@ -6,9 +6,10 @@ import itertools
 import math
 import statistics
 
+import protocol
 from racbotd.control import FixedPointTarget, Mode, Pose, straight_line
 from racbotd.control.references import circular_arc
-from sim.lockstep import LockstepSim, measure_sim_speed_x
+from sim.lockstep import Lockstep, measure_sim_speed_x
 
 
 def _canonical(result):
@@ -18,17 +19,18 @@ def _canonical(result):
 
 def test_same_seed_gives_identical_runs_and_the_seed_matters():
     ref = circular_arc(Pose(0.0, 0.0, 0.0), 0.3, 0.5)
-    a = LockstepSim(ref, seed=7).run(1.0)
-    b = LockstepSim(ref, seed=7).run(1.0)
+    a = Lockstep(reference=ref, seed=7).run(1.0)
+    b = Lockstep(reference=ref, seed=7).run(1.0)
     assert _canonical(a) == _canonical(b)
-    c = LockstepSim(ref, seed=8)
+    c = Lockstep(reference=ref, seed=8)
     assert (
-        c.driver.latch_and_read_counts() != LockstepSim(ref, seed=7).driver.latch_and_read_counts()
+        c.driver.latch_and_read_counts()
+        != Lockstep(reference=ref, seed=7).driver.latch_and_read_counts()
     )
 
 
 def test_straight_line_at_0_3_mps_on_the_motor_plant():
-    sim = LockstepSim(straight_line(Pose(0.0, 0.0, 0.0), 0.3), seed=1)
+    sim = Lockstep(reference=straight_line(Pose(0.0, 0.0, 0.0), 0.3), seed=1)
     result = sim.run(4.0)
     assert all(o.mode == Mode.TRACK for o in result.outputs)
     truth = result.truth
@@ -42,7 +44,7 @@ def test_straight_line_at_0_3_mps_on_the_motor_plant():
 
 
 def test_fixed_point_target_reached_within_2_cm():
-    sim = LockstepSim(FixedPointTarget(0.8, -0.4, math.pi / 2), start=Pose(0.0, 0.0, 0.3))
+    sim = Lockstep(reference=FixedPointTarget(0.8, -0.4, math.pi / 2), start=Pose(0.0, 0.0, 0.3))
     result = sim.run(8.0)
     final = result.final_truth
     assert math.hypot(final.x_m - 0.8, final.y_m + 0.4) < 0.02
@@ -50,15 +52,31 @@ def test_fixed_point_target_reached_within_2_cm():
     assert result.outputs[-1].mode == Mode.ARRIVED
 
 
-def test_hooks_are_called_every_tick_and_speed_is_measured():
-    seen, observed = [], []
-    sim = LockstepSim(
-        FixedPointTarget(0.1, 0.0),
-        on_tick=lambda k, out, truth: seen.append((k, truth.time_s)),
-        observe=lambda t, truth, step: observed.append(t),
+def test_the_hook_is_called_every_tick_and_speed_is_measured():
+    seen = []
+    sim = Lockstep(
+        reference=FixedPointTarget(0.1, 0.0),
+        on_tick=lambda k, record, truth: seen.append((k, record.inputs.time_s, truth.time_s)),
     )
     sim.run(0.05)
     sim.run(0.05)
-    assert [k for k, _ in seen] == list(range(1, 101))
-    assert all(abs(t - k * 0.001) < 1e-9 for k, t in seen) and len(observed) == 100
+    assert [k for k, _, _ in seen] == list(range(1, 101))
+    assert all(abs(t - k * 0.001) < 1e-9 and abs(tt - t) < 1e-9 for k, t, tt in seen)
     assert measure_sim_speed_x(0.05) > 0.0
+
+
+def test_a_command_takes_effect_at_the_next_tick_and_a_halt_at_once():
+    """The live daemon's order: a plan is offered and taken at the start of the next tick;
+    a Halt clears the PWM on the card in the call that sends it."""
+    sim = Lockstep(start=Pose(0.0, 0.0, 0.0))
+    sim.run(0.01)
+    before = sim.hard.plan_id
+    sim.command(protocol.SetVelocity(seq=1, stamp_s=0.0, angle_rad=0.0, speed_mps=0.3))
+    assert sim.hard.plan_id == before and sim.hard.plan.mode == "idle"
+    record = sim.tick()
+    assert record.inputs.plan_id > before and sim.hard.plan.mode == "velocity"
+    sim.run(0.5)
+    assert sim.robot.card.peek("pwmval", 0) != 0
+    sim.command(protocol.Halt(seq=2, stamp_s=0.0))
+    assert sim.robot.card.peek("pwmval", 0) == 0  # before any tick
+    assert sim.hard.plan.mode == "halted" and sim.soft.mode == "halted"

@@ -1,0 +1,227 @@
+"""The control loop's process as the daemon (soft side) sees it: spawn, channel, supervise.
+
+:class:`ControlLoop` creates the ``SOCK_SEQPACKET`` socket pair, starts
+``python -m racbotd.realtime --fd N`` with one end, sends it ``init`` (the validated
+configuration as plain values, and where the card's window is) and then moves records:
+tick records and events in (read by the event loop, :func:`loop.add_reader`), messages out
+(never blocking: the control loop always reads; if it does not, a message is dropped and
+counted, and a Halt that cannot be delivered is done by the caller on its own mapping of
+the card). ``alive`` heartbeats go out while records come in, at most every
+:data:`ALIVE_PERIOD_S`: a soft side that stops running stops sending them, and the control
+loop stops the robot after ``safety.soft_timeout_s``.
+
+If the process exits while the daemon is not stopping, ``on_exit`` is called with its exit
+status (the daemon clears the PWM and exits non-zero, so systemd restarts the service).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import os
+import socket
+import sys
+import time
+from collections.abc import Callable
+from typing import Any
+
+from racbotd.realtime.params import plain_config
+from racbotd.realtime.records import (
+    MAX_RECORD_BYTES,
+    RecordError,
+    TickRecord,
+    decode,
+    encode_message,
+)
+
+__all__ = ["ALIVE_PERIOD_S", "ControlLoop", "ControlLoopError"]
+
+log = logging.getLogger("racbotd.loop")
+
+ALIVE_PERIOD_S = 0.01
+"""Heartbeats to the control loop at most this often [s] (its timeout is
+``safety.soft_timeout_s``)."""
+SOCKET_BUFFER_BYTES = 4 * 1024 * 1024
+"""Asked for each direction of the channel (the kernel caps it at net.core.*mem_max): the
+soft side may fall behind by this many tick records' bytes before records are dropped."""
+STOP_TIMEOUT_S = 3.0
+RECORDS_PER_CALLBACK = 32
+"""Records handled per readiness callback (~0.5 ms of work at most): after a stall of this
+side a backlog of tick records is worked off between other callbacks (a Halt arriving on a
+link meanwhile is read at the next turn, not behind the whole backlog)."""
+
+
+class ControlLoopError(RuntimeError):
+    """The control loop's process could not be started (the message says why)."""
+
+
+class ControlLoop:
+    """One control-loop process and its channel.
+
+    Args:
+        config: the validated configuration (sent to the process as plain values).
+        window: (path, offset, size) of the card's register window.
+        on_tick: called with each :class:`~racbotd.realtime.records.TickRecord`.
+        on_event: called with each event (``[name, time_s, ...]``).
+        on_exit: called with the exit status if the process ends while not stopping.
+        clock: the daemon's clock (CLOCK_MONOTONIC, as the control loop's).
+    """
+
+    def __init__(
+        self,
+        config: Any,
+        window: tuple[str, int, int],
+        on_tick: Callable[[TickRecord], None],
+        on_event: Callable[[list[Any]], None],
+        on_exit: Callable[[int], None],
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self._config = config
+        self._window = window
+        self._on_tick = on_tick
+        self._on_event = on_event
+        self._on_exit = on_exit
+        self._clock = clock
+        self.process: asyncio.subprocess.Process | None = None
+        self._sock: socket.socket | None = None
+        self._waiter: asyncio.Task[None] | None = None
+        self._stopping = False
+        self._last_sent_s = -1.0
+        self.records_in = 0
+        self.sends_dropped = 0
+        self.bad_records = 0
+        self.exit_status: int | None = None
+
+    @property
+    def pid(self) -> int | None:
+        """The process's pid (None before start)."""
+        return None if self.process is None else self.process.pid
+
+    @property
+    def running(self) -> bool:
+        """The process runs and its channel is open."""
+        return self._sock is not None and self.exit_status is None
+
+    async def start(self) -> None:
+        """Start the process and send ``init``; records flow once it has configured the card.
+
+        Raises:
+            ControlLoopError: the process could not be started.
+        """
+        ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        for sock in (ours, theirs):
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SOCKET_BUFFER_BYTES)
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, SOCKET_BUFFER_BYTES)
+        try:
+            self.process = await asyncio.create_subprocess_exec(
+                sys.executable,
+                "-m",
+                "racbotd.realtime",
+                "--fd",
+                str(theirs.fileno()),
+                pass_fds=(theirs.fileno(),),
+                stdin=asyncio.subprocess.DEVNULL,
+                env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            )
+        except OSError as exc:
+            ours.close()
+            raise ControlLoopError(f"cannot start the control loop's process: {exc}") from exc
+        finally:
+            theirs.close()
+        ours.setblocking(False)
+        self._sock = ours
+        path, offset, size = self._window
+        init = encode_message("init", plain_config(self._config), path, offset, size)
+        if len(init) > MAX_RECORD_BYTES:
+            raise ControlLoopError(f"the configuration is too large to send ({len(init)} bytes)")
+        ours.send(init)
+        asyncio.get_running_loop().add_reader(ours.fileno(), self._readable)
+        self._waiter = asyncio.create_task(self._wait(), name="control-loop-exit")
+        log.info("control loop process started (pid %d)", self.process.pid)
+
+    def send(self, record: list[Any]) -> bool:
+        """Send one message (``[name, *fields]``) without blocking; False if it was dropped
+        (the channel is full or closed)."""
+        sock = self._sock
+        if sock is None:
+            self.sends_dropped += 1
+            return False
+        try:
+            sock.send(encode_message(*record), socket.MSG_DONTWAIT)
+        except (BlockingIOError, OSError):
+            self.sends_dropped += 1
+            return False
+        self._last_sent_s = self._clock()
+        return True
+
+    def _readable(self) -> None:
+        sock = self._sock
+        if sock is None:
+            return
+        on_tick, on_event = self._on_tick, self._on_event
+        for _ in range(RECORDS_PER_CALLBACK):  # the rest at the next turn of the event loop
+            try:
+                data = sock.recv(MAX_RECORD_BYTES)
+            except BlockingIOError:
+                break
+            except OSError:
+                data = b""
+            if not data:
+                self._close_channel()
+                return
+            try:
+                record = decode(data)
+            except RecordError as exc:
+                self.bad_records += 1
+                log.error("control loop sent a bad record: %s", exc)
+                continue
+            self.records_in += 1
+            if isinstance(record, TickRecord):
+                on_tick(record)
+            else:
+                on_event(record)
+        now = self._clock()
+        if now - self._last_sent_s >= ALIVE_PERIOD_S:
+            self.send(["alive"])
+
+    def _close_channel(self) -> None:
+        sock = self._sock
+        if sock is None:
+            return
+        with contextlib.suppress(Exception):
+            asyncio.get_running_loop().remove_reader(sock.fileno())
+        sock.close()
+        self._sock = None
+
+    async def _wait(self) -> None:
+        assert self.process is not None
+        code = await self.process.wait()
+        self.exit_status = code
+        self._readable()  # the last records (its "stopped" event)
+        self._close_channel()
+        if not self._stopping:
+            self._on_exit(code)
+
+    async def stop(self) -> int | None:
+        """Ask the process to stop (PWM cleared, outputs disabled) and wait for it; killed
+        after :data:`STOP_TIMEOUT_S`. Returns its exit status."""
+        self._stopping = True
+        process = self.process
+        if process is None:
+            return None
+        if process.returncode is None:
+            self.send(["stop"])
+            try:
+                async with asyncio.timeout(STOP_TIMEOUT_S):
+                    await process.wait()
+            except TimeoutError:
+                log.error("control loop did not stop within %.0f s: killed", STOP_TIMEOUT_S)
+                process.kill()
+                await process.wait()
+        if self._waiter is not None:
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._waiter
+        self._close_channel()
+        return process.returncode
