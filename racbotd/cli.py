@@ -7,6 +7,7 @@ import asyncio
 import logging
 import os
 import signal
+import subprocess
 import sys
 
 from racbotd import __version__
@@ -28,6 +29,8 @@ def _check_config(args: argparse.Namespace) -> int:
     return 0
 
 
+STOP_TIMEOUT_S = 5.0
+"""A control loop left over by a start that failed is killed after this [s]."""
 SINGLE_THREAD_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 """Set to 1 before numpy loads (numpy reads them once, at import)."""
 
@@ -51,16 +54,29 @@ def run_daemon(config: RacbotdConfig, source: str) -> int:
     # compete with the control loop: one thread, unless the operator says otherwise.
     for name in SINGLE_THREAD_ENV:
         os.environ.setdefault(name, "1")
+    from racbotd.daemon.backend import window_of
+    from racbotd.daemon.hard import ControlLoop, ControlLoopError
+
+    log = logging.getLogger("racbotd")
+    log.info("racbotd %s starting on %s", __version__, source)
+    # The control loop's process first: its start-up (interpreter, imports, card) overlaps
+    # this side's heavy imports (numpy, filterpy). It waits for its card; if the start
+    # fails further on, the daemon's shutdown stops it.
+    control_loop = ControlLoop(config, window_of(config))
+    try:
+        control_loop.spawn()
+    except ControlLoopError as exc:
+        log.error("cannot start: %s", exc)
+        return 1
     from racbotd.daemon.service import Daemon
     from racbotd.eventloop import loop_factory
     from racbotd.fpga import FpgaOpenError
 
-    log = logging.getLogger("racbotd")
     factory, loop_name = loop_factory()
-    log.info("racbotd %s starting on %s (%s loop)", __version__, source, loop_name)
+    log.info("soft side on the %s event loop", loop_name)
 
     async def main() -> int:
-        daemon = Daemon(config)
+        daemon = Daemon(config, control_loop=control_loop)
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sig, daemon.request_stop)
@@ -73,6 +89,15 @@ def run_daemon(config: RacbotdConfig, source: str) -> int:
         log.error("cannot open the FPGA: %s", exc)
     except OSError as exc:
         log.error("cannot start: %s", exc)
+    finally:
+        process = control_loop.process
+        if process is not None and process.poll() is None:  # a start that failed early
+            process.terminate()
+            try:
+                process.wait(STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
     return 1
 
 

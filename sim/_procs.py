@@ -11,7 +11,6 @@ import socket
 from pathlib import Path
 
 __all__ = [
-    "TIMER_FLOOR_CODE",
     "child_env",
     "free_port",
     "rss_mb",
@@ -21,26 +20,6 @@ __all__ = [
 
 SYSTEMD_VARS = ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID", "JOURNAL_STREAM", "LISTEN_FDS")
 """Not passed to children: a child must not talk to the systemd that started its parent."""
-
-TIMER_FLOOR_CODE = """
-import json, sys
-import numpy as np
-from racbotd.config import SchedulerConfig
-from racbotd.daemon.service import _hold_cpu_dma_latency
-from racbotd.daemon.timer import _bare_floor
-rate_hz, duration_s = float(sys.argv[1]), float(sys.argv[2])
-# The same system conditions as the daemon it is compared with: the daemon holds this PM QoS
-# request (scheduler.cpu_dma_latency_us) while it runs, so the floor does too.
-qos = _hold_cpu_dma_latency(SchedulerConfig().cpu_dma_latency_us)
-jitter_us, overruns = _bare_floor(round(1e9 / rate_hz), duration_s)
-p50, p99 = np.percentile(jitter_us, (50.0, 99.0))
-print(json.dumps({"p50": float(p50), "p99": float(p99), "max": float(jitter_us.max()),
-                  "overruns": int(overruns)}))
-"""
-"""``python -c TIMER_FLOOR_CODE RATE_HZ DURATION_S``: a bare blocking timerfd loop, nothing
-else in the process (the floor of the daemon's timer), under the daemon's PM QoS request (so
-both are measured in the same system state); prints one JSON line {p50, p99, max [us],
-overruns}."""
 
 
 def free_port(host: str = "127.0.0.1") -> int:

@@ -1,19 +1,24 @@
 """Benchmarks of the project, each figure measured next to its floor in the same run.
 
-:func:`run_bench` is ``racbot-sim bench``: the offline figures here (decoder, control step,
-EKF, lock-step speed) and the live ones of :mod:`sim.bench_live` (a real daemon on loopback:
-loop jitter, Halt latency, ingest, memory, start-up), with each target of issue 9 checked
-in ``targets``. Benchmarks are not tests: nothing here asserts a speed (BENCHMARKS.md holds
-the figures).
+:func:`run_bench` is ``racbot-sim bench``: the in-process figures here (the decoder; the
+daemon's own tick, :meth:`HardCore.tick`, and its soft side's per-record and per-frame work
+on the in-process card model through :class:`sim.lockstep.Lockstep`; the EKF; lock-step
+speed) and the live ones of :mod:`sim.bench_live` (the simulated card, vision, a real
+two-process racbotd and the brain on loopback: loop jitter and missed ticks against a bare
+timerfd floor at the same SCHED_FIFO priority, alone and beside a CPU hog; the control
+loop's tick, Halt latency, ingest, memory, CPU, start-up), with each target of the issue
+checked in ``targets``. Benchmarks are not tests: nothing here asserts a speed
+(BENCHMARKS.md holds the figures).
 """
 
 from __future__ import annotations
 
-import math
 import platform
 import statistics
 import time
 from collections.abc import Callable
+from pathlib import Path
+from typing import Any
 
 import msgpack
 
@@ -66,111 +71,85 @@ def decode_rate(frames_per_batch: int = 20_000, batches: int = 7) -> dict[str, f
     }
 
 
-def full_step_us(ticks: int = 20_000, latency_s: float = 0.08) -> dict[str, dict[str, float]]:
-    """The daemon's whole per-tick work on the simulated register window [us].
-
-    Per tick, timed: latch and read the counters through the HOSTMOT-4 driver, the control
-    step with the EKF (odometry predict, planner reference, Kanayama, MRAC, motor block),
-    write the PWM words, reload the watchdog; the plant's physics between ticks is not
-    timed. ``step_us``: ticks without a camera frame; ``step_vision_us``: ticks that also fuse
-    a frame ``latency_s`` late (60 Hz: the replay of the odometry since its capture). The
-    robot follows a setVelocity along a slowly turning direction, localised by the frames.
-    """
-    from racbotd.config import RacbotdConfig
-    from racbotd.control import VisionSample
-    from racbotd.estimation import OdometryVisionEKF
-    from racbotd.motion import MotionPlanner
-    from sim.lockstep import LockstepSim
-
-    config = RacbotdConfig()
-    estimator = OdometryVisionEKF(config.estimator, config.control.geometry)
-    planner = MotionPlanner(config.motion, config.control.kinematic, config.control.geometry)
-    sim = LockstepSim(planner, control=config.control, estimator=estimator, seed=1)
-    robot, driver, step = sim.robot, sim.driver, sim.step
-    history: list[tuple[float, float, float, float]] = []
-    plain: list[int] = []
-    vision: list[int] = []
-    frame_period, next_frame = 1.0 / 60.0, 0.1
+def _timed(samples: list[int], fn: Callable[..., Any]) -> Callable[..., Any]:
+    """``fn`` wrapped to append its wall time [ns] to ``samples`` at each call."""
     perf = time.perf_counter_ns
-    dt = sim.dt_s
+
+    def timed(*args: Any) -> Any:
+        t0 = perf()
+        result = fn(*args)
+        samples.append(perf() - t0)
+        return result
+
+    return timed
+
+
+def daemon_tick_us(ticks: int = 20_000, latency_s: float = 0.08) -> dict[str, dict[str, float]]:
+    """The daemon's own per-tick code on the in-process card model [us] (``sim.lockstep``).
+
+    A :class:`~sim.lockstep.Lockstep` run (both cores, the HOSTMOT-4 driver over the
+    register model, the plant) follows a setVelocity along a slowly turning direction,
+    localised by a 60 Hz camera whose frames are fused ``latency_s`` late. Timed, each call
+    on its own (the plant's physics between ticks is not), after the first second:
+
+    - ``step_us``: :meth:`HardCore.tick` (the control loop's tick: take the offers, latch
+      and read the counters, the control step, PWM, watchdog) on ticks that take no new
+      correction; ``step_vision_us``: the same on the ticks that take a fresh one (the tick
+      after a frame was fused);
+    - ``soft_tick_us``: :meth:`SoftCore.on_tick` (the soft side's work per tick record: the
+      EKF's propagation on the tick's travels);
+    - ``soft_frame_us``: :meth:`SoftCore.fuse` of a late frame (the EKF's rewind, update and
+      replay of the odometry since the capture; the correction sent);
+    - ``recorder_tick_us``: the flight recorder packing one tick record (the soft side pays
+      it per record).
+    """
+    from racbotd.control import VisionSample
+    from racbotd.flight.recorder import FlightRecorder
+    from sim.lockstep import Lockstep
+
+    sim = Lockstep(seed=1)
+    hard, soft = sim.hard, sim.soft
+    plain: list[int] = []
+    fresh: list[int] = []
+    soft_ticks: list[int] = []
+    frames: list[int] = []
+    records: list[int] = []
+    tick_samples: list[int] = []
+    hard.tick = _timed(tick_samples, hard.tick)  # type: ignore[method-assign]
+    soft.on_tick = _timed(soft_ticks, soft.on_tick)  # type: ignore[method-assign]
+    soft.fuse = _timed(frames, soft.fuse)  # type: ignore[method-assign]
+    recorder = FlightRecorder({}, 0, 1 << 40, sink=lambda _chunk: None)
+    recorder.begin_file(0.0, {"hard": None, "soft": None})
+    history: list[tuple[float, float, float, float]] = []
+    frame_period, next_frame = 1.0 / 60.0, 0.1
+    warm = 1000  # ticks: localisation, the first ramp
+    perf = time.perf_counter_ns
+    correction_id = hard.correction_id
     for k in range(1, ticks + 1):
-        t = k * dt
-        robot.advance(dt)
-        history.append((t, *robot.plant.pose()))
-        sample = None
+        t = k * sim.dt_s
+        if k % 500 == 1:
+            sim.command(protocol.SetVelocity(seq=k, stamp_s=t, angle_rad=1e-4 * k, speed_mps=0.3))
+        record = sim.tick()
+        t0 = perf()
+        recorder.tick(record)
+        records.append(perf() - t0)
+        took_correction = hard.correction_id != correction_id
+        correction_id = hard.correction_id
+        if k > warm:
+            (fresh if took_correction else plain).append(tick_samples[-1])
+        history.append((t, *sim.robot.plant.pose()))
         if t >= next_frame + latency_s:
             capture = next(h for h in reversed(history) if h[0] <= next_frame)
-            sample = VisionSample(capture[0], capture[1], capture[2], capture[3])
+            sim.fuse(VisionSample(capture[0], capture[1], capture[2], capture[3]))
             next_frame += frame_period
             del history[: max(0, len(history) - 400)]
-        if k % 500 == 1:
-            pose = estimator.pose
-            planner.command(
-                protocol.SetVelocity(seq=k, stamp_s=t, angle_rad=1e-4 * k, speed_mps=0.3),
-                pose,
-                t,
-            )
-        t0 = perf()
-        c_l, c_r = driver.latch_and_read_counts()
-        out = step.step(c_l, c_r, t, planner.sample(t), vision=sample)
-        driver.write_pwm(out.pwm_word_left, out.pwm_word_right)
-        driver.reload_watchdog()
-        elapsed = perf() - t0
-        if k > 1000:  # after localisation and the first ramp
-            (vision if sample is not None else plain).append(elapsed)
-    return {"step_us": _percentiles_us(plain), "step_vision_us": _percentiles_us(vision)}
-
-
-def recorder_us(ticks: int = 20_000, snapshots: int = 30) -> dict[str, dict[str, float]]:
-    """What the flight recorder adds to the daemon's tick [us] and costs per new file [us].
-
-    A core on the simulated robot drives for 2 s (so the EKF history and the adaptation are
-    warm); then ``recorder_tick_us``: one tick record packed (what every tick pays), and
-    ``snapshot_us``: the core's snapshot that opens each new file (once per file, ~90 s).
-    """
-    from racbotd.config import RacbotdConfig
-    from racbotd.daemon.backend import open_backend
-    from racbotd.daemon.core import RobotCore
-    from racbotd.flight.recorder import FlightRecorder
-
-    config = RacbotdConfig()
-    backend = open_backend(config)
-    assert backend.robot is not None
-    core = RobotCore(config, backend.driver)
-    core.start(0.0)
-    robot, dt = backend.robot, 0.001
-    for k in range(1, 2001):
-        t = k * dt
-        robot.advance(dt)
-        if k % 16 == 0:
-            x, y, h = robot.plant.pose()
-            obs = protocol.Observation(
-                robot_id=0, x_m=x, y_m=y, heading_rad=math.remainder(h, math.tau)
-            )
-            core.vision_frame(
-                protocol.VisionFrame(seq=k, frame=k, capture_time_s=t, observations=[obs]), t
-            )
-        if k % 100 == 0:
-            core.command(
-                protocol.SetVelocity(seq=k, stamp_s=t, angle_rad=0.0, speed_mps=0.3), "brain", t
-            )
-        core.tick(t)
-    out = core.last_output
-    assert out is not None
-    recorder = FlightRecorder(config.model_dump(mode="json"), 0, 1 << 40, sink=lambda _c: None)
-    recorder.begin_file(2.0, b"")
-    perf = time.perf_counter_ns
-    records: list[int] = []
-    for k in range(ticks):
-        t0 = perf()
-        recorder.tick(2.0 + k * dt, 1000 + k, 2000 + k, False, False, out)
-        records.append(perf() - t0)
-    snaps: list[int] = []
-    for _ in range(snapshots):
-        t0 = perf()
-        core.snapshot()
-        snaps.append(perf() - t0)
-    return {"recorder_tick_us": _percentiles_us(records), "snapshot_us": _percentiles_us(snaps)}
+    return {
+        "step_us": _percentiles_us(plain),
+        "step_vision_us": _percentiles_us(fresh),
+        "soft_tick_us": _percentiles_us(soft_ticks[warm:]),
+        "soft_frame_us": _percentiles_us(frames[10:]),
+        "recorder_tick_us": _percentiles_us(records[warm:]),
+    }
 
 
 def _percentiles_us(samples_ns: list[int]) -> dict[str, float]:
@@ -186,8 +165,7 @@ def _percentiles_us(samples_ns: list[int]) -> dict[str, float]:
 def run_bench(
     quick: bool = False, progress: Callable[[str], None] | None = None
 ) -> dict[str, object]:
-    """Every figure of ``racbot-sim bench`` in one run (``quick``: shorter, under 90 s)."""
-    from racbotd.control._timing import measure_step_us
+    """Every figure of ``racbot-sim bench`` in one run (``quick``: shorter, ~100 s)."""
     from racbotd.estimation._timing import measure_estimator_us
     from sim.bench_live import measure_live
     from sim.lockstep import measure_sim_speed_x
@@ -195,22 +173,16 @@ def run_bench(
     say = progress or (lambda _text: None)
 
     def percentiles(figures: dict[str, float]) -> dict[str, float]:
-        return {"p50": figures["median_us"], "p99": figures["p99_us"]}
+        return {"p50": figures["median_us"], "p99": figures["p99_us"], "max": figures["max_us"]}
 
-    say("offline: decoder, control step, EKF, lock-step simulation ...")
+    started = time.monotonic()
+    say("in-process: decoder, the daemon's tick (lock-step), EKF, lock-step speed ...")
     frames, batches = (5_000, 5) if quick else (20_000, 9)
     ekf = measure_estimator_us(1_000 if quick else 5_000)
     results: dict[str, object] = {
-        "machine": {
-            "python": platform.python_version(),
-            "cpu": platform.machine(),
-            "processor": _cpu_model(),
-            "cores": _cores(),
-        },
+        "machine": _machine(),
         **decode_rate(frames_per_batch=frames, batches=batches),
-        **full_step_us(10_000 if quick else 60_000),
-        **recorder_us(10_000 if quick else 50_000),
-        "step_no_ekf_us": percentiles(measure_step_us(20_000 if quick else 100_000)),
+        **daemon_tick_us(10_000 if quick else 60_000),
         "ekf_floor_us": percentiles(ekf["filterpy_floor"]),
         "ekf_predict_us": percentiles(ekf["predict"]),
         "ekf_update_us": percentiles(ekf["update"]),
@@ -218,44 +190,122 @@ def run_bench(
         "sim_speed_x": measure_sim_speed_x(3.0 if quick else 10.0),
         **tick_after_sleep_us(1000 if quick else 3000),
     }
-    say("live: racbotd, vision and brain on loopback (jitter, Halt, ingest, memory) ...")
-    results.update(measure_live(quick=quick))
+    results["in_process_s"] = round(time.monotonic() - started, 1)
+    results.update(measure_live(quick=quick, progress=say))
+    results["bench_s"] = round(time.monotonic() - started, 1)
     results["targets"] = check_targets(results)
     return results
 
 
+def _machine() -> dict[str, object]:
+    """What the figures were measured on (the kernel's preemption model matters: with
+    ``none``, a SCHED_FIFO task waits for a busy kernel path to end)."""
+    return {
+        "python": platform.python_version(),
+        "cpu": platform.machine(),
+        "processor": _cpu_model(),
+        "cores": _cores(),
+        "kernel": platform.release(),
+        "preempt": _preempt_model(),
+        "sched_rt_runtime_us": _read_int("/proc/sys/kernel/sched_rt_runtime_us"),
+    }
+
+
+def _preempt_model() -> str:
+    """The kernel's preemption model: /sys/kernel/debug/sched/preempt (the one in force,
+    in parentheses) or the boot log's ``Dynamic Preempt:`` line; "unknown" otherwise."""
+    import re
+    import subprocess
+
+    try:
+        text = Path("/sys/kernel/debug/sched/preempt").read_text()
+        found = re.search(r"\((\w+)\)", text)
+        if found:
+            return found.group(1)
+    except OSError:
+        pass
+    try:
+        log = subprocess.run(["dmesg"], capture_output=True, text=True, timeout=5).stdout
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    found = re.search(r"Dynamic Preempt: (\w+)", log)
+    return found.group(1) if found else "unknown"
+
+
+def _read_int(path: str) -> int | None:
+    try:
+        return int(Path(path).read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+HARD_TICK_P99_LIMIT_US = 250.0
+"""The control loop's tick p99 limit (the soak's rule too)."""
+
+
 def check_targets(r: dict[str, object]) -> dict[str, dict[str, object]]:
-    """Issue 9's targets: each with the measured value, its limit and whether it is met."""
+    """The issue's targets: each with the measured value, its limit and whether it is met."""
 
     def p99(key: str) -> float:
         value = r[key]
         assert isinstance(value, dict)
         return float(value["p99"])
 
+    def number(key: str) -> float:
+        value = r[key]
+        assert isinstance(value, int | float)
+        return float(value)
+
     def target(value: float, limit: float, rule: str, higher_is_better: bool = False) -> dict:
         met = value >= limit if higher_is_better else value <= limit
         return {"value": round(value, 3), "limit": round(limit, 3), "rule": rule, "met": met}
 
     return {
-        "step_p99": target(
-            p99("step_us"), 2.0 * p99("ekf_floor_us") + 20.0, "<= 2 x ekf floor p99 + 20 us"
-        ),
         "jitter_p99": target(
-            p99("jitter_us"), 1.5 * p99("timer_floor_us"), "<= 1.5 x timer floor p99, 1 kHz"
+            p99("jitter_us"),
+            1.5 * p99("timer_floor_us"),
+            "<= 1.5 x timer floor p99, 1 kHz, vision 60 Hz, brain 100 Hz, Telemetry 50 Hz",
         ),
-        "overruns_500": target(float(r["overruns_500"]), 0.0, "zero overruns at 500 Hz"),
+        "load_overruns": target(
+            number("load_overruns"),
+            1.5 * number("load_floor_overruns"),
+            "missed ticks beside one CPU-bound process <= 1.5 x the floor's in that phase",
+        ),
+        "hard_tick_p99": target(
+            p99("hard_tick_us"), HARD_TICK_P99_LIMIT_US, "control loop's tick p99 <= 250 us"
+        ),
         "halt_p99": target(p99("halt_ms"), 2.0 * p99("loopback_ms"), "<= 2 x loopback p99"),
-        "sim_speed_x": target(float(r["sim_speed_x"]), 20.0, ">= 20", higher_is_better=True),
-        "rss_mb": target(float(r["rss_mb"]), 120.0, "<= 120 MiB"),
-        "startup_s": target(float(r["startup_s"]), 2.0, "<= 2 s to READY=1"),
+        "hard_rss_mb": target(number("hard_rss_mb"), 40.0, "control loop RSS <= 40 MiB"),
+        "pss_total_mb": target(
+            number("pss_total_mb"), 121.0, "PSS of soft + control loop <= 121 MiB"
+        ),
+        "hard_cpu_percent": target(
+            number("hard_cpu_percent"), 8.0, "control loop <= 8 % of a core, 1 kHz, no peers"
+        ),
+        "startup_s": target(number("startup_s"), 1.5, "<= 1.5 s to READY=1, card running"),
+        "sim_speed_x": target(number("sim_speed_x"), 20.0, ">= 20", higher_is_better=True),
     }
+
+
+_NOT_IN_TABLE = frozenset(
+    {
+        "targets",
+        "ingest_steps",
+        "floor_runs",
+        "phase_health",
+        "daemon_log_events",
+        "machine",
+        "live_parts_s",
+        "startup_parts_s",
+    }
+)
 
 
 def format_bench(r: dict[str, object]) -> str:
     """The human-readable table of a bench run (the JSON is the machine one)."""
     lines = []
     for key, value in r.items():
-        if key == "targets" or key == "ingest_steps":
+        if key in _NOT_IN_TABLE:
             continue
         if isinstance(value, dict) and "p50" in value:
             shown = "  ".join(f"{k} {v:,.1f}" for k, v in value.items())
@@ -269,7 +319,7 @@ def format_bench(r: dict[str, object]) -> str:
         lines.append("targets:")
         for name, t in targets.items():
             mark = "met" if t["met"] else "MISSED"
-            lines.append(f"  {name:14s} {t['value']:>12} vs {t['limit']:<10} {t['rule']}: {mark}")
+            lines.append(f"  {name:16s} {t['value']:>12} vs {t['limit']:<10} {t['rule']}: {mark}")
     return "\n".join(lines)
 
 
@@ -293,30 +343,41 @@ def _cores() -> int:
 FIGURE_NOTES: dict[str, str] = {
     "decode_msgs_per_s": "protocol decode + validate, SetVelocity frames [msg/s]",
     "unpack_floor_msgs_per_s": "floor: msgpack's bare unpack of the same payloads [msg/s]",
-    "step_us": "daemon tick without a frame: latch/read, step with EKF, PWM, reload [us]",
-    "step_vision_us": "the same tick fusing an 80 ms late camera frame [us]",
-    "recorder_tick_us": "flight recorder: one tick record packed, added to every tick [us]",
-    "snapshot_us": "flight recorder: the core's snapshot opening each file (~90 s) [us]",
-    "step_no_ekf_us": "control step alone, dead reckoning [us]",
+    "step_us": "HardCore.tick on the in-process card model (lock-step), no new correction [us]",
+    "step_vision_us": "the same tick taking a fresh correction (after a camera frame) [us]",
+    "soft_tick_us": "SoftCore.on_tick: the soft side per tick record (EKF propagation) [us]",
+    "soft_frame_us": "SoftCore.fuse of an 80 ms late frame (EKF rewind/update/replay) [us]",
+    "recorder_tick_us": "flight recorder: one tick record packed (soft side, per record) [us]",
     "ekf_floor_us": "floor: bare filterpy predict + update [us]",
-    "tick_after_sleep_us": "the same tick (plus plant sync) right after a 0.8 ms sleep [us]",
-    "tick_after_sleep_pm_qos_us": "the same with /dev/cpu_dma_latency held at 0 [us]",
     "ekf_late_frame_us": "EKF correct() of an 80 ms late frame (rewind, update, replay) [us]",
-    "sim_speed_x": "lock-step simulated s per wall s, full step at 1 kHz [x]",
-    "jitter_us": "live daemon, 1 kHz tick start - deadline, with vision/brain/telemetry [us]",
-    "timer_floor_us": "floor: bare timerfd loop doing nothing else, 1 kHz [us]",
-    "overruns": "missed ticks of the live daemon at 1 kHz [ticks]",
-    "tick_us": "live daemon at 1 kHz: wake to end of the tick callback (Status counters) [us]",
-    "timer_floor_overruns": "floor: missed ticks of the bare timerfd loop, 1 kHz [ticks]",
-    "jitter_500_us": "live daemon at 500 Hz [us]",
-    "timer_floor_500_us": "floor: bare timerfd loop at 500 Hz [us]",
-    "timer_floor_500_overruns": "floor: its missed ticks at 500 Hz [ticks]",
-    "overruns_500": "missed ticks at 500 Hz [ticks]",
-    "halt_ms": "brain sends Halt over TCP -> PWM registers zero [ms]",
+    "tick_after_sleep_us": "HardCore.tick right after a 0.8 ms sleep (and a plant step) [us]",
+    "tick_after_sleep_pm_qos_us": "the same with /dev/cpu_dma_latency held at 0 [us]",
+    "sim_speed_x": "lock-step simulated s per wall s, both cores at 1 kHz [x]",
+    "jitter_us": "live control loop at 1 kHz: wake - deadline, vision/brain/Telemetry on [us]",
+    "timer_floor_us": "floor: bare timerfd loop, same SCHED_FIFO/mlock/PM QoS, card+vision [us]",
+    "overruns": "missed ticks of the live control loop in that phase [ticks]",
+    "timer_floor_overruns": "floor: missed ticks of the bare loop, same duration [ticks]",
+    "hard_tick_us": "live control loop's own tick: wake -> record packed (Status) [us]",
+    "load_jitter_us": "the live loop beside one CPU-bound process [us]",
+    "load_floor_us": "floor: the bare loop beside one CPU-bound process [us]",
+    "load_overruns": "missed ticks of the live loop beside the CPU hog [ticks]",
+    "load_floor_overruns": "floor: missed ticks of the bare loop beside the CPU hog [ticks]",
+    "command_delay_ms": "brain stamp -> the soft side executing the command, loaded phase [ms]",
+    "load_command_delay_ms": "the same beside the CPU hog [ms]",
+    "halt_ms": "brain sends Halt (stamp_s) -> control loop clears the PWM, every Halt [ms]",
+    "halt_soft_ms": "part of it: stamp -> the soft side executing the Halt (recording) [ms]",
+    "halt_loop_ms": "part of it: soft side -> the control loop's clear (recording) [ms]",
+    "halt_card_ms": "stamp -> the card step seeing PWM 0 (0.5 ms sampling; some missed) [ms]",
     "loopback_ms": "floor: one-way TCP latency on loopback, same client [ms]",
     "ingest_msgs_per_s": "commands/s taken in while jitter p99 <= 1.5 x floor [msg/s]",
-    "rss_mb": "daemon RSS at the end of the 1 kHz phase [MiB]",
-    "startup_s": "process start -> READY=1 [s]",
+    "rss_mb": "soft process VmRSS at the end of the loaded phase [MiB]",
+    "hard_rss_mb": "control loop VmRSS (mlockall: every mapped page resident) [MiB]",
+    "pss_total_mb": "PSS of soft + control loop (smaps_rollup) [MiB]",
+    "hard_cpu_percent": "control loop CPU, 1 kHz, no peers (/proc/PID/stat) [% of a core]",
+    "hard_cpu_loaded_percent": "control loop CPU in the loaded phase [% of a core]",
+    "soft_cpu_percent": "soft process CPU, no peers [% of a core]",
+    "card_cpu_percent": "simulated card process CPU at 2 kHz [% of a core]",
+    "startup_s": "Popen -> READY=1, card running, median of the run's starts [s]",
 }
 """What each figure of the Markdown table is (BENCHMARKS.md)."""
 
@@ -331,8 +392,12 @@ def format_markdown(r: dict[str, object], command: str) -> str:
         f"Written by `{command}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; "
         "rerun it to refresh this file. Machine: "
         f"{machine.get('processor')}, {machine.get('cores')} cores, Python "
-        f"{machine.get('python')} (a shared, noisy 2-core VM: figures move between runs; "
-        "each is measured next to its floor in the same run).",
+        f"{machine.get('python')}, Linux {machine.get('kernel')} (preemption model "
+        f"`{machine.get('preempt')}`, RT runtime {machine.get('sched_rt_runtime_us')} us/s): a "
+        "shared, noisy 2-core VM, so figures move between runs; each live one is measured next "
+        "to its floor in the same run, under the same load and scheduling policy.",
+        "",
+        ARCHITECTURE,
         "",
         "| figure | p50 | p99 | max / value | what |",
         "| --- | --- | --- | --- | --- |",
@@ -354,6 +419,22 @@ def format_markdown(r: dict[str, object], command: str) -> str:
             lines.append(
                 f"| {name}: {t['rule']} | {_fmt(t['value'])} | {_fmt(t['limit'])} | {met} |"
             )
+    health = r.get("phase_health")
+    if isinstance(health, dict):
+        lines += [
+            "",
+            "CPU of each process in the live phases [% of a core], and what the machine did:",
+            "",
+            "| phase | hard | soft | card | vision | bench | hog | steal [ms] | faults |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        ]
+        for phase, h in health.items():
+            cpu = h.get("cpu_percent", {})
+            cells = [cpu.get(k, "") for k in ("hard", "soft", "card", "vision", "bench", "hog")]
+            lines.append(
+                f"| {phase} | {' | '.join(str(c) for c in cells)} | {h.get('steal_ms')} | "
+                f"{h.get('faults')} |"
+            )
     steps = r.get("ingest_steps")
     if isinstance(steps, list) and steps:
         lines += ["", "Ingest steps (brain command rate against a 1 kHz daemon):", ""]
@@ -362,9 +443,11 @@ def format_markdown(r: dict[str, object], command: str) -> str:
             "| --- | --- | --- | --- |",
         ]
         for step in steps:
+            jitter = step.get("jitter_p99_us")
             lines.append(
                 f"| {step.get('rate')} | {step.get('acked_per_s', 0):,.0f} | "
-                f"{step.get('jitter_p99_us', 0):,.0f} | {step.get('overruns')} |"
+                f"{'-' if jitter is None else format(jitter, ',.0f')} | "
+                f"{'-' if step.get('overruns') is None else step.get('overruns')} |"
             )
     lines += ["", ANALYSIS]
     return "\n".join(lines) + "\n"
@@ -380,84 +463,95 @@ def _fmt(value: float) -> str:
     return f"{v:.3g}"
 
 
+ARCHITECTURE = """What runs: racbotd is two processes, the soft side (asyncio: links, planner, EKF,
+Telemetry, recorder) and its control loop (`python -m racbotd.realtime`: one epoll on a
+timerfd and the channel, SCHED_FIFO 50, mlockall, PM QoS; the tick is `HardCore.tick`). The
+simulated card (`racbot-sim card`, SCHED_FIFO 50, 2 kHz) is a third process here; on the
+robot it is the FPGA. The in-process figures run the daemon's own code (`HardCore.tick`,
+`SoftCore`) on the in-process card model through `sim.lockstep.Lockstep`; the live figures
+come from a real card, vision, racbotd and this process as the brain on loopback
+(`sim/bench_live.py` describes each phase), the floors from `sim/floor.py`: a bare timerfd
+loop under the control loop's own scheduling code, measured before and after the daemon's
+phases (the worse of the two is the floor). Dropped with the split: the in-process plant
+`sync` figure and the snapshot taken inside a tick (the card is a process of its own; the
+hard side's snapshot is an event between ticks), the 500 Hz phase, the control step without
+EKF (the tick has no EKF any more: `step_us` is it)."""
+
+
 ANALYSIS = """## What holds the missed targets back
 
-Measured with the commands in DAEMON.md ("The control loop"); the figures there come from
-the same machine.
+Read with the JSON of the same run (`racbot-sim bench --json`): `phase_health` (CPU of each
+process, hypervisor steal, faults per phase), `floor_runs`, `startup_parts_s`,
+`halt_samples` / `halt_soft_ms` / `halt_loop_ms`, `command_delay_ms`, `daemon_log_events`.
+Figures in brackets: `racbot-sim bench --quick` of 2026-12-17 on this VM.
 
-- **This machine is the first limit.** The bare timerfd loop, doing nothing at all, misses
-  0.3 % to 6 % of its ticks depending on the minute (noisy neighbours on a shared 2-vCPU
-  VM: compare `timer_floor_overruns` between runs), so zero overruns at 500 Hz is out of
-  reach here whatever the daemon does. The floor runs under the same PM QoS request as the
-  daemon (below), which halves its p99: the jitter target is measured against that lower floor.
-- **The daemon's tick costs 3-5x more live than hot.** `step_us` (the work in a tight loop)
-  is ~20-30 us p50; right after a sleep, as in the live loop, the same tick takes ~100-120 us
-  p50 (`tick_after_sleep_us`; caches and branch predictors are cold), and the live daemon's
-  tick callback (`tick_us`, its own Status counters) has a p99 near or above 1 ms, so a long
-  tick makes the next one late. The long ticks are the ones that fuse a camera frame (60 a
-  second; `step_vision_us`: the EKF's replay of the odometry since the capture, filterpy and
-  scipy call overhead on 3x3 matrices) and those that build and send Telemetry (a validated
-  pydantic model, encoding, a write per client). Deferring them to ticks with enough slack
-  was tried and measured no better (their own cost exceeds the slack), so it was not kept.
-- **Fixed along the way:** a PM QoS request on `/dev/cpu_dma_latency` while the daemon runs
-  (code right after a sleep ran 3-5x slower than hot: compare `tick_after_sleep_us` with
-  `tick_after_sleep_pm_qos_us` and `step_us`); a full garbage collection over the start-up
-  objects took
-  60-75 ms (3x the card's watchdog: the soak saw watchdog trips) and is now avoided with
-  `gc.freeze()`; the frame fusion runs after the PWM write; telemetry, the ground-truth feed
-  and the status line run in the slack right after a tick, one per tick, instead of at random
-  moments that collide with a deadline; loop statistics (a sort of the window) are cached
-  for 0.5 s.
-- **The step's p99** sits near its limit and flips with the machine's noise: over the session's
-  four full runs, `step_us` p99 was 76-136 us against limits of 99-153 us (the bare filterpy
-  floor's own p99 moved between 40 and 66 us); the p50 is steady at 21-30 us.
-- **Halt** waits for the tick (or the fusion) in progress: the event loop is single-threaded,
-  so the p50 is loopback plus ~0.2 ms and the p99 is loopback plus the longest tick. With 30
-  samples the p99 is nearly the maximum.
-- **RSS** sits at the 120 MiB line: ~45 MiB of it is scipy.stats, imported by filterpy's EKF
-  module (`from filterpy.stats import logpdf`), 42 MiB shared libraries; the `hostmot4`
-  backend (no simulated plant, no truth feed) measured 118 MiB.
-- **Done for the replay:** the EKF's prediction interval went from 10 to 20 ms
-  (ESTIMATION.md): half the predicts per late frame, `step_vision_us` p99 from ~600 to ~400 us.
-- **Next levers** (not done): SCHED_FIFO and a CPU of its own for the daemon on the robot
-  (`systemd/racbotd.service`, commented); the replay's covariance algebra without filterpy's
-  per-call overhead; telemetry encoded without building a validated model per message (the
-  values are the daemon's own); a reader thread that clears the PWM on Halt without waiting
-  for the loop.
+- **This machine.** It is a shared VM whose speed moves: the same code measures 3-4x slower
+  than when this file was last written (msgpack's bare unpack 0.48 M vs 1.59 M msg/s; the
+  control step alone, `racbotd.control._timing`, 37-47 us p50 on the last commit before
+  the split and 37 us on this tree, vs 10.5 us then; the pre-split lock-step runner 10-12x
+  beside this one's 9.1-9.4x, vs its 30.5x then). Its kernel runs with preemption model `none`
+  (a SCHED_FIFO task waits for a busy kernel path of another task to end), the hypervisor
+  steals CPU time (`steal_ms`), other people's processes run on it, and the simulated card
+  is a process here (~30 % of a core at 2 kHz, SCHED_FIFO like the control loop). The bare
+  floor at the control loop's priority misses 0 to 80 ticks in 8 s depending on the minute.
+- **`hard_cpu_percent`** [14.9 % vs 8 %]: the tick is `HardCore.tick` in CPython, 88 us p50
+  live (`hard_tick_us`), 61 us in process (`step_us`), about 60 % of it `ControlStep.step`
+  (the paper's blocks) and the rest the driver's register accesses, plus the epoll, the
+  channel and the timer wake-up. On this machine 8 % needs the whole period's work under
+  ~80 us; lever: a leaner step (fewer calls, no NamedTuple per tick) or a compiled one.
+- **`startup_s`** [2.47 s vs 1.5 s]: `startup_parts_s`: the soft process's imports (0.8 s),
+  then the control loop's own start (1.65 s: a second interpreter importing the control
+  code, then mlockall of every mapped page), then the first tick (10 ms). Levers: start the
+  control loop first, in parallel with the soft side's imports; keep its imports minimal.
+- **`halt_p99`** [2.94 ms vs 2 x 1.01 ms]: per Halt (`halt_samples`), the time is the soft
+  side's (stamp -> the soft side executing it: p99 2.5 ms; the control loop's part: p50
+  0.12 ms): the soft process runs on the normal scheduler and waits its turn on a busy
+  machine. Levers: the soft side at a low SCHED_FIFO priority (or a higher CFS weight), or
+  Halts read by a thread of the control loop.
+- **`load_overruns`** [9 vs 1.5 x 0]: beside one CPU-bound process the control loop missed
+  9 ticks in 8 s where the bare floor missed none; with a floor of 0 the limit is 0, and
+  the floor's own count moves between 0 and 30 from one run to the next, so this target
+  flips with the minute. The daemon's phase has more processes runnable (soft, vision,
+  brain, hog) than the floor's.
+- **The soft side under load.** It handles every tick record (`soft_tick_us`,
+  `recorder_tick_us`), vision, commands (~70 us each in process for a setVelocity) and
+  Telemetry; short of CPU it falls behind: the channel's records come first and brain
+  commands wait (`load_command_delay_ms`; seconds when other people's tests also ran),
+  replies are dropped when its brain send queue fills (log `send queue full`), and the
+  control loop's soft-side timeout stops the robot (log `heard nothing from this side`).
+  The same limits `ingest_msgs_per_s`.
+- **`sim_speed_x`** [8.2 vs 20]: mostly the machine (above: the pre-split runner makes
+  10-12x on it now); the split costs ~20 % (both cores, plans and corrections as records).
+  The lock-step run is the hard tick (~60 % of it), the plant (~25 %), the soft side (~10 %).
 """
 
 
 def tick_after_sleep_us(ticks: int = 2000, sleep_s: float = 0.0008) -> dict[str, object]:
-    """The daemon's tick (plant sync + RobotCore.tick on the simulated card) right after a
-    ``sleep_s`` sleep, as in the live loop: without, then with, a PM QoS request on
-    /dev/cpu_dma_latency (``scheduler.cpu_dma_latency_us = 0``). The second is absent when
-    the device cannot be written (not root)."""
-    from racbotd.config_file import parse_config
-    from racbotd.daemon.backend import open_backend
-    from racbotd.daemon.core import RobotCore
-    from racbotd.daemon.service import _hold_cpu_dma_latency
-
-    def run() -> dict[str, float]:
-        config = parse_config({"sim": {"truth_url": ""}, "safety": {"require_localised": False}})
-        backend = open_backend(config)
-        core = RobotCore(config, backend.driver)
-        backend.sync(0.0)
-        core.start(0.0)
-        samples: list[int] = []
-        t = 0.0
-        for _ in range(ticks):
-            time.sleep(sleep_s)
-            t += 0.001
-            start = time.perf_counter_ns()
-            backend.sync(t)
-            core.tick(t)
-            samples.append(time.perf_counter_ns() - start)
-        return _percentiles_us(samples)
-
+    """:meth:`HardCore.tick` (through :class:`~sim.lockstep.Lockstep`, timed alone) right
+    after a ``sleep_s`` sleep, as in the control loop: without, then with, a PM QoS request
+    on /dev/cpu_dma_latency (``scheduler.cpu_dma_latency_us = 0``, as the control loop
+    holds). The second is absent when the device cannot be written (not root)."""
     import os
 
+    from racbotd.realtime.process import hold_cpu_dma_latency
+    from sim.lockstep import Lockstep
+
+    def run() -> dict[str, float]:
+        sim = Lockstep(seed=2)
+        samples: list[int] = []
+        sim.hard.tick = _timed(samples, sim.hard.tick)  # type: ignore[method-assign]
+        sim.command(protocol.SetVelocity(seq=1, stamp_s=0.0, angle_rad=0.0, speed_mps=0.3))
+        for k in range(ticks):
+            time.sleep(sleep_s)
+            if k % 400 == 399:  # within the deadman
+                sim.command(
+                    protocol.SetVelocity(seq=k, stamp_s=sim.time_s, angle_rad=0.0, speed_mps=0.3)
+                )
+            sim.tick()
+        return _percentiles_us(samples[100:])
+
     out: dict[str, object] = {"tick_after_sleep_us": run()}
-    fd = _hold_cpu_dma_latency(0)
+    fd, _line = hold_cpu_dma_latency(0)
     if fd is not None:
         try:
             out["tick_after_sleep_pm_qos_us"] = run()

@@ -87,9 +87,11 @@ STOP_TIMEOUT_S = 10.0
 """Bound on a process's exit after SIGTERM; then it is killed."""
 REPLY_TIMEOUT_S = 5.0
 """Bound on one reply (Ack, Status, the loopback receiver's stamp)."""
-STATUS_RETRY_S = 2.0
-STATUS_ATTEMPTS = 3
-"""A StatusRequest unanswered for STATUS_RETRY_S is sent again, STATUS_ATTEMPTS in all."""
+STATUS_TIMEOUT_S = 20.0
+"""Bound on a Status reply: a soft side short of CPU answers the brain seconds late (its
+control loop's tick records come first), and a Status is not worth sending twice."""
+STATUS_ATTEMPTS = 5
+"""A StatusRequest refused ``rate_limited`` is asked again 0.1 s later, this often at most."""
 HALT_SEEN_TIMEOUT_S = 1.0
 CARD_WATCH_S = 0.05
 """After a Halt's send, how long the card's ``last_pwm_zero_s`` is watched for its clear."""
@@ -440,20 +442,13 @@ class _Brain:
             self._replies.pop(seq, None)
 
     async def status(self) -> protocol.Status:
-        """Ask the daemon for a Status and return it. A request left unanswered for
-        STATUS_RETRY_S is asked again (up to STATUS_ATTEMPTS times; counted in
-        ``status_retries``): a daemon whose brain send queue overflowed dropped the reply."""
-        for attempt in range(STATUS_ATTEMPTS):
+        """Ask the daemon for a Status and return it (a ``rate_limited`` refusal is asked
+        again, counted in ``status_retries``; the reply may take up to STATUS_TIMEOUT_S)."""
+        for _attempt in range(STATUS_ATTEMPTS):
             seq = self.session.next_seq()
             future = self.expect(seq)
             self.write(protocol.encode_frame(protocol.StatusRequest(seq=seq)))
-            try:
-                message = await self.reply(future, seq, "StatusRequest", STATUS_RETRY_S)
-            except RuntimeError:
-                if attempt + 1 == STATUS_ATTEMPTS:
-                    raise
-                self.status_retries += 1
-                continue
+            message = await self.reply(future, seq, "StatusRequest", STATUS_TIMEOUT_S)
             if isinstance(message, protocol.Error) and message.code == "rate_limited":
                 self.status_retries += 1
                 await asyncio.sleep(0.1)  # links.max_status_per_s
@@ -461,7 +456,7 @@ class _Brain:
             if not isinstance(message, protocol.Status):
                 raise RuntimeError(f"racbotd answered a StatusRequest with {message.type}")
             return message
-        raise AssertionError("unreachable")
+        raise RuntimeError(f"racbotd refused {STATUS_ATTEMPTS} StatusRequests: rate_limited")
 
     def velocity_frame(self, now: float, t0: float, seq: int | None = None) -> bytes:
         """One SetVelocity frame (next seq unless given), its direction turning with time."""
@@ -806,6 +801,7 @@ async def _loaded_phase(run: _Run, live: _Daemon, hog: bool) -> dict[str, Any]:
             await asyncio.sleep(0.01)
         await asyncio.wait({stream}, timeout=plan.warmup_s)
         start = await brain.status()
+        window_start = time.monotonic()
         meters = {
             name: procstat.CpuMeter(pid).start() for name, pid in run.pids(live, hog_proc).items()
         }
@@ -815,6 +811,7 @@ async def _loaded_phase(run: _Run, live: _Daemon, hog: bool) -> dict[str, Any]:
         if stream.done():
             stream.result()  # raises why the stream ended early
         cpu = {name: round(meter.percent(), 1) for name, meter in meters.items()}
+        window = (window_start, time.monotonic())
         steal_ms = round((procstat.steal_s() - steal0) * 1000.0)
         end = await brain.status()
         card1 = run.card_info()
@@ -839,6 +836,7 @@ async def _loaded_phase(run: _Run, live: _Daemon, hog: bool) -> dict[str, Any]:
         },
         "hard_cpu_percent": cpu["hard"],
         "cpu_percent": cpu,
+        "window": window,
         "steal_ms": steal_ms,
         "uptime_s": end.uptime_s - start.uptime_s,
         "ticks_processed": (c1.get("ticks", 0) + c1.get("ticks_missed", 0))
@@ -897,6 +895,7 @@ async def _halts_and_loopback(run: _Run, live: _Daemon, count: int) -> dict[str,
     proc = await run.procs.spawn("loopback", ["-c", _RECEIVER_CODE], pipe=True)
     out: dict[str, list[float]] = {"halt": [], "card": [], "loopback": [], "stamps": []}
     missing = {"halt": 0, "card": 0}
+    samples: list[dict[str, Any]] = []
     try:
         port = int(await run.procs.read_line(proc, "its port"))
         receiver = _Receiver(*await asyncio.open_connection(HOST, port))
@@ -919,8 +918,9 @@ async def _halts_and_loopback(run: _Run, live: _Daemon, count: int) -> dict[str,
                     if zero_s >= stamp:
                         break
                     await asyncio.sleep(0.0002)
-                if zero_s >= stamp:
-                    out["card"].append((zero_s - stamp) * 1000.0)
+                card_ms = (zero_s - stamp) * 1000.0 if zero_s >= stamp else None
+                if card_ms is not None:
+                    out["card"].append(card_ms)
                 else:
                     missing["card"] += 1
                 reply = await brain.reply(future, seq, "Halt")
@@ -934,11 +934,14 @@ async def _halts_and_loopback(run: _Run, live: _Daemon, count: int) -> dict[str,
                     if latency_us is not None and latency_us != last_us:
                         break
                     await asyncio.sleep(0.02)  # within links.max_status_per_s
+                halt_ms = None
                 if latency_us is None or latency_us == last_us:
                     missing["halt"] += 1
                 else:
                     last_us = latency_us
-                    out["halt"].append(latency_us / 1000.0)
+                    halt_ms = latency_us / 1000.0
+                    out["halt"].append(halt_ms)
+                samples.append({"stamp": stamp, "ms": halt_ms, "card_ms": card_ms})
 
             async def halt_receiver() -> None:
                 seq = receiver.session.next_seq()
@@ -971,6 +974,7 @@ async def _halts_and_loopback(run: _Run, live: _Daemon, count: int) -> dict[str,
             "racbotd reported no halt_latency_us_last for the bench's Halts "
             "(is its clock this host's CLOCK_MONOTONIC?)"
         )
+    out["samples"] = samples  # type: ignore[assignment]
     out["missing_halt"] = [float(missing["halt"])]
     out["missing_card"] = [float(missing["card"])]
     return out
@@ -979,11 +983,13 @@ async def _halts_and_loopback(run: _Run, live: _Daemon, count: int) -> dict[str,
 async def _ingest(live: _Daemon, plan: _Plan, floor_p99_us: float) -> tuple[int, list[_Step]]:
     """Step the SetVelocity rate up against one 1 kHz daemon; the last rate that held.
 
-    A step holds when every command of it was Acked (within DRAIN_S after the step), none
+    A step holds when every command of it was Acked within DRAIN_S after the step, none
     refused, and the daemon's jitter p99 over the step (its window is one step long) stayed
     within INGEST_JITTER_FACTOR x the floor p99. The figure is the highest rate of the
     leading run of steps that held (every lower rate held too); stepping stops after a step
-    whose Acks did not all arrive (the daemon fell behind: a higher rate is not taken either).
+    whose Acks did not all arrive in time (the daemon fell behind: its backlog would delay
+    every later reply, the Status too, so neither a higher rate nor its Status is taken).
+    ``acked_per_s``: Acks of the step / (its last Ack - its start).
     """
     brain = live.brain
     async with asyncio.timeout(plan.warmup_s + START_TIMEOUT_S):
@@ -1004,42 +1010,55 @@ async def _ingest(live: _Daemon, plan: _Plan, floor_p99_us: float) -> tuple[int,
                 f"{live.name}: the {rate}/s step could not be sent within "
                 f"{plan.step_s + START_TIMEOUT_S:g} s (racbotd stopped reading?)"
             ) from None
-        status = await brain.status()  # answered after the step's last command was read
-        answered_s = time.monotonic() - started
-        acked_by_status = brain.acks - acks0
         deadline = time.monotonic() + DRAIN_S
+        last_ack_s = time.monotonic()
         while brain.acks + brain.errors - acks0 - errors0 < sent and time.monotonic() < deadline:
+            seen = brain.acks
             await asyncio.sleep(0.01)
+            if brain.acks != seen:
+                last_ack_s = time.monotonic()
         acked, errors = brain.acks - acks0, brain.errors - errors0
-        loop, loop0 = _loop(status), _loop(previous)
         all_acked = acked == sent and errors == 0
-        held = all_acked and loop.jitter_p99_us <= limit_us
-        steps.append(
-            {
-                "rate": rate,
-                "acked_per_s": acked_by_status / answered_s,
-                "jitter_p99_us": loop.jitter_p99_us,
-                "overruns": loop.overruns - loop0.overruns,
-                "held": held,
-            }
+        step: _Step = {
+            "rate": rate,
+            "sent": sent,
+            "acked": acked,
+            "acked_per_s": acked / max(last_ack_s - started, 1e-3),
+            "jitter_p99_us": None,
+            "overruns": None,
+            "held": False,
+        }
+        steps.append(step)
+        if not all_acked:
+            break
+        status = await brain.status()
+        loop, loop0 = _loop(status), _loop(previous)
+        held = loop.jitter_p99_us <= limit_us
+        step.update(
+            jitter_p99_us=loop.jitter_p99_us, overruns=loop.overruns - loop0.overruns, held=held
         )
         leading = leading and held
         if leading:
             held_rate = rate
-        previous = await brain.status()
-        if not all_acked:
-            break
+        previous = status
     return held_rate, steps
 
 
-def _halt_path(directory: Path, stamps: set[float]) -> dict[str, list[float]]:
-    """Where each of the bench's Halts spent its time, from the main daemon's flight
-    recording: ``soft`` = stamp -> the soft side executing it (its ``X`` record: the TCP
-    read, the decode, the queue of callbacks before it), ``loop`` = that -> the control loop
-    clearing the PWM (the ``H`` halt event of the id the ``M`` record sent) [ms]."""
+def _recording_figures(
+    directory: Path, stamps: set[float], windows: dict[str, tuple[float, float]]
+) -> dict[str, list[float]]:
+    """Figures of detail from the main daemon's flight recording [ms].
+
+    For each of the bench's Halts: ``halt_soft`` = stamp -> the soft side executing it (its
+    ``X`` record: TCP, decode, the callbacks queued before it), ``halt_loop`` = that -> the
+    control loop clearing the PWM (the ``H`` halt event of the id the ``M`` record sent).
+    For each named window (monotonic start, end): ``NAME`` = stamp -> execution of every
+    brain command stamped in it (how late the soft side takes the brain's commands).
+    """
     from racbotd.flight.format import RecordingError, iter_records, recording_files
 
-    out: dict[str, list[float]] = {"soft": [], "loop": []}
+    out: dict[str, list[float]] = {"halt_soft": [], "halt_loop": [], "halt_stamps": []}
+    out.update({name: [] for name in windows})
     try:
         files = recording_files(str(directory))
         executed: float | None = None
@@ -1047,18 +1066,23 @@ def _halt_path(directory: Path, stamps: set[float]) -> dict[str, list[float]]:
         pending: dict[int, tuple[float, float]] = {}  # halt id -> (stamp, executed)
         for _path, _pos, _header, rec in iter_records(files):
             kind = rec[0]
-            if kind == "X" and isinstance(rec[3], dict) and rec[3].get("type") == "Halt":
+            if kind == "X" and rec[2] == "brain" and isinstance(rec[3], dict):
                 stamp = float(rec[3].get("stamp_s", math.nan))
-                executed = float(rec[1]) if stamp in stamps else None
+                for name, (start, end) in windows.items():
+                    if start <= stamp < end:
+                        out[name].append((float(rec[1]) - stamp) * 1000.0)
+                is_halt = rec[3].get("type") == "Halt" and stamp in stamps
+                executed = float(rec[1]) if is_halt else None
             elif kind == "M" and rec[2] == "halt" and executed is not None:
                 pending[int(rec[3])] = (stamp, executed)
                 executed = None
             elif kind == "H" and rec[1] == "halt" and int(rec[3]) in pending:
                 stamp_s, executed_s = pending.pop(int(rec[3]))
-                out["soft"].append((executed_s - stamp_s) * 1000.0)
-                out["loop"].append((float(rec[2]) - executed_s) * 1000.0)
+                out["halt_soft"].append((executed_s - stamp_s) * 1000.0)
+                out["halt_loop"].append((float(rec[2]) - executed_s) * 1000.0)
+                out["halt_stamps"].append(stamp_s)
     except (RecordingError, OSError, IndexError, TypeError, ValueError):
-        pass  # a figure of detail: absent when the recording cannot be read
+        pass  # figures of detail: absent when the recording cannot be read
     return out
 
 
@@ -1081,32 +1105,49 @@ async def _measure(plan: _Plan, say: Any) -> dict[str, object]:
     run = _Run(tmp, plan)
     floors: dict[str, dict[str, Any]] = {}
     load_floors: dict[str, dict[str, Any]] = {}
+    marks: list[tuple[str, float]] = []
+
+    def part(name: str, text: str) -> None:
+        marks.append((name, time.monotonic()))
+        say(text)
+
     try:
         say("live: the simulated card and the vision ...")
         await run.start_sim()
-        say(f"live: idle daemon, CPU over {plan.cpu_s:g} s ...")
+        part("idle_cpu", f"live: idle daemon, CPU over {plan.cpu_s:g} s ...")
         idle = await _idle_cpu(run)
-        say(f"live: timer floors before ({plan.phase_s:g} s alone, {plan.phase_s:g} s + hog) ...")
+        part(
+            "floors_before",
+            f"live: timer floors before ({plan.phase_s:g} s alone, {plan.phase_s:g} s + hog) ...",
+        )
         floors["before"] = await run.floor("before", hog=False)
         load_floors["before"] = await run.floor("load-before", hog=True)
-        say("live: racbotd with vision, brain and Telemetry: loaded phase, load phase, Halts ...")
+        part(
+            "main_daemon",
+            "live: racbotd with vision, brain and Telemetry: loaded phase, load phase, Halts ...",
+        )
         async with run.daemon("main", _window_ticks(plan.phase_s), peers=True) as live:
             loaded = await _loaded_phase(run, live, hog=False)
             memory = _memory(live)
             loaded_hog = await _loaded_phase(run, live, hog=True)
             halts = await _halts_and_loopback(run, live, plan.halts)
-        halt_path = _halt_path(tmp / "recordings-main", set(halts["stamps"]))
-        say("live: timer floors after ...")
+        detail = _recording_figures(
+            tmp / "recordings-main",
+            set(halts["stamps"]),
+            {"loaded": loaded["window"], "load": loaded_hog["window"]},
+        )
+        part("floors_after", "live: timer floors after ...")
         floors["after"] = await run.floor("after", hog=False)
         load_floors["after"] = await run.floor("load-after", hog=True)
         floor = _worse(floors)
-        say("live: ingest steps ...")
+        part("ingest", "live: ingest steps ...")
         async with run.daemon("ingest", _window_ticks(plan.step_s), peers=True) as live:
             ingest, steps = await _ingest(live, plan, float(floor["p99"]))
-        say(f"live: {plan.extra_starts} more starts (start-up time) ...")
+        part("extra_starts", f"live: {plan.extra_starts} more starts (start-up time) ...")
         for k in range(plan.extra_starts):
             async with run.daemon(f"start{k}", 100, peers=False):
                 pass
+        marks.append(("end", time.monotonic()))
         card = run.card_info()
         log_events = _log_events(run)
     finally:
@@ -1154,8 +1195,11 @@ async def _measure(plan: _Plan, say: Any) -> dict[str, object]:
         },
         "halt_ms": _pcts(halts["halt"]),
         "halt_card_ms": _pcts(halts["card"]) if halts["card"] else None,
-        "halt_soft_ms": _pcts(halt_path["soft"]) if halt_path["soft"] else None,
-        "halt_loop_ms": _pcts(halt_path["loop"]) if halt_path["loop"] else None,
+        "halt_soft_ms": _pcts(detail["halt_soft"]) if detail["halt_soft"] else None,
+        "halt_loop_ms": _pcts(detail["halt_loop"]) if detail["halt_loop"] else None,
+        "command_delay_ms": _pcts(detail["loaded"]) if detail["loaded"] else None,
+        "load_command_delay_ms": _pcts(detail["load"]) if detail["load"] else None,
+        "halt_samples": _halt_samples(halts["samples"], detail),  # type: ignore[arg-type]
         "halts": len(halts["halt"]),
         "halts_missing": int(halts["missing_halt"][0]),
         "halts_card_missing": int(halts["missing_card"][0]),
@@ -1174,7 +1218,38 @@ async def _measure(plan: _Plan, say: Any) -> dict[str, object]:
         },
         "daemon_exit_codes": dict(run.exit_codes),
         "daemon_log_events": log_events,
+        "live_parts_s": {
+            name: round(marks[k + 1][1] - t, 1) for k, (name, t) in enumerate(marks[:-1])
+        },
     }
+
+
+def _halt_samples(
+    samples: list[dict[str, Any]], detail: dict[str, list[float]]
+) -> list[dict[str, float | None]]:
+    """Every Halt: its latency, the soft and loop parts (recording), the card's figure."""
+    parts = {
+        stamp: (soft, loop)
+        for stamp, soft, loop in zip(
+            detail["halt_stamps"], detail["halt_soft"], detail["halt_loop"], strict=True
+        )
+    }
+
+    def r(value: float | None) -> float | None:
+        return None if value is None else round(value, 3)
+
+    out = []
+    for sample in samples:
+        soft, loop = parts.get(sample["stamp"], (None, None))
+        out.append(
+            {
+                "ms": r(sample["ms"]),
+                "soft_ms": r(soft),
+                "loop_ms": r(loop),
+                "card_ms": r(sample["card_ms"]),
+            }
+        )
+    return out
 
 
 _HEALTH = (

@@ -840,9 +840,9 @@ async def _serve(config: RacbotdConfig, path: str) -> int:
         timer.start()
         await stop.wait()
     finally:
+        # The signal handlers stay until the file is gone: a second SIGTERM (a supervisor's,
+        # after the terminal's SIGINT) must not kill the card half-way through its cleanup.
         timer.stop()
-        for signum in (signal.SIGINT, signal.SIGTERM):
-            loop.remove_signal_handler(signum)
         if truth is not None:
             await truth.stop()
         if shared is not None:
@@ -852,6 +852,8 @@ async def _serve(config: RacbotdConfig, path: str) -> int:
         with contextlib.suppress(FileNotFoundError):
             if os.stat(path).st_ino == inode:  # never remove a file another card made
                 os.unlink(path)
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(signum)
     return 1 if failure else 0
 
 

@@ -7,8 +7,10 @@ import asyncio
 import json
 import logging
 import math
+import os
 import signal
 import sys
+import time
 from collections.abc import Awaitable, Callable
 from typing import TYPE_CHECKING, NoReturn
 
@@ -199,8 +201,12 @@ def _lockstep_demo(args: argparse.Namespace) -> int:
 
 
 def _robot(args: argparse.Namespace) -> int:
+    import subprocess
+
     from racbotd.cli import run_daemon, setup_logging
     from racbotd.config_file import ConfigError, load_config
+    from racbotd.fpga.simcard import SimCardError, SimCardFile
+    from racbotd.paths import sim_card_path
 
     setup_logging(args.log_level)
     try:
@@ -212,7 +218,34 @@ def _robot(args: argparse.Namespace) -> int:
         config = config.model_copy(
             update={"fpga": config.fpga.model_copy(update={"backend": "sim"})}
         )
-    return run_daemon(config, f"{args.config or 'the embedded default'} (sim backend forced)")
+    path = sim_card_path(config)
+    command = [sys.executable, "-m", "sim.cli", "card", "--path", path]
+    if args.config:
+        command += ["--config", args.config]
+    card = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+    try:
+        try:
+            deadline = time.monotonic() + 15.0
+            while not os.path.exists(path) and card.poll() is None:
+                if time.monotonic() > deadline:
+                    raise SimCardError(f"no card file at {path} after 15 s")
+                time.sleep(0.01)
+            if card.poll() is not None:
+                raise SimCardError(f"the simulated card exited ({card.returncode})")
+            with SimCardFile(path) as info:
+                info.wait_running(15.0)
+        except SimCardError as exc:
+            print(f"racbot-sim robot: error: {exc}", file=sys.stderr)
+            return 1
+        return run_daemon(config, f"{args.config or 'the embedded default'} (sim backend forced)")
+    finally:
+        if card.poll() is None:
+            card.terminate()
+            try:
+                card.wait(10.0)
+            except subprocess.TimeoutExpired:
+                card.kill()
+                card.wait()
 
 
 def _positive_seconds(text: str) -> float:
@@ -812,10 +845,11 @@ def build_parser() -> argparse.ArgumentParser:
     demo.set_defaults(handler=_demo)
     robot = commands.add_parser(
         "robot",
-        help="the simulated robot: racbotd on the sim backend",
-        description="Run racbotd with fpga.backend forced to 'sim': the simulated robot and "
-        "its HOSTMOT-4 card live in the daemon's process (DESIGN.md) and publish the ground "
-        "truth for `racbot-sim vision --truth`. Stop with Ctrl-C.",
+        help="the simulated robot: the simulated card and racbotd on it",
+        description="Start the simulated card (`racbot-sim card`: the plant and its "
+        "HOSTMOT-4 card in a process of their own, publishing the ground truth for "
+        "`racbot-sim vision --truth`), then run racbotd on it with fpga.backend forced to "
+        "'sim'. Stop with Ctrl-C (the daemon stops, then the card).",
     )
     robot.add_argument("--config", metavar="PATH", default=None, help="racbotd TOML file")
     robot.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))

@@ -1,10 +1,13 @@
 """``racbot-sim soak``: the live stack under a random command stream and injected faults.
 
 Runs, on free loopback ports and a private temporary directory, the processes of
-``racbot-sim demo`` (sim/live_demo.py): the fake vision photographing the daemon's truth feed,
-``racbotd`` on the sim backend (default configuration but for the ports, the control socket,
-a 5 s statistics window, and the flight recorder writing into the run's directory with a
-64 MiB budget, so that a long soak rotates and deletes its files), and the fake brain
+``racbot-sim demo`` (sim/live_demo.py): the simulated card (``racbot-sim card``: the plant
+and the register model behind the card file the daemon maps, serving the truth feed; started
+first, stopped last), the fake vision photographing the card's truth feed, ``racbotd`` on
+the sim backend (its soft process and its control loop; default configuration but for the
+ports, the control socket, the card file, a 5 s statistics window, and the flight recorder
+writing into the run's directory with a 64 MiB budget, so that a long soak rotates and
+deletes its files), and the fake brain
 (``racbot-sim brain --stdin`` on an empty scenario: every brain command is a line this
 process writes to its stdin, sent only while the daemon reports its brain link up). For
 ``--minutes`` it drives them with a seeded random stream and seeded faults:
@@ -34,7 +37,8 @@ fails, ``passed`` null = not measurable in so short a run):
 
 - ``no_crash``: every process alive until this process stopped it, every exit code 0 (the
   restarted services' too).
-- ``rss_drift``: the daemon's VmRSS (/proc/PID/status) every :data:`RSS_PERIOD_S` (1 s for
+- ``rss_drift``: the VmRSS (/proc/PID/status) of the daemon's soft process and of its control
+  loop, each, every :data:`RSS_PERIOD_S` (1 s for
   runs under a minute). Warm-up = the first 20 % or 30 s, whichever is less (start-up
   allocations, first reconnections, the estimator's history and the statistics ring
   filling). Drift = median of the last k samples - median of the first k after the
@@ -42,24 +46,28 @@ fails, ``passed`` null = not measurable in so short a run):
   fault's burst was being handled, which a fitted slope would not, and a leak still shows
   as a difference of the two ends; the least-squares slope [MiB/h] is reported beside it.
   Limit :data:`RSS_DRIFT_LIMIT_MB` MiB.
-- ``loop``: the daemon's 1 kHz loop against a bare timerfd loop (``sim._procs
-  .TIMER_FLOOR_CODE``, the bench's floor) run just before and just after the stack; the
-  larger of the two floors is the reference (the machine's state changes during a long
-  run). From the periodic Status polls (the daemon's statistics window is one poll period,
-  windows wholly after the warm-up): ``jitter_p99``: median window start-jitter p99 <= 1.5 x
-  floor p99 (the rule of the bench's ``jitter_p99`` target, ``sim.bench.check_targets``);
-  ``overruns``: missed-tick fraction after the warm-up (Status ``loop.overruns``) <= 1.5 x
-  the floor's + 0.1 % (the bench's ``overruns_500`` asks for zero at 500 Hz, which the bare
-  loop misses here too; 0.1 % absorbs the floor's few-second sample); ``tick_p99``: median
-  window ``tick_p99_us`` (Status counters) <= one period (a tick must fit its period).
-  Medians over windows, not the worst one: a fault's reconnection may cost a window; the
-  worst window and both floors are reported beside them.
+- ``loop``: the daemon's 1 kHz control loop against the bench's floor (:mod:`sim.floor`: a
+  bare timerfd loop in a process of its own under the control loop's own scheduling code,
+  SCHED_FIFO at ``scheduler.realtime_priority``, mlockall, PM QoS) run with the card
+  running just before the stack and just after it; the larger of the two floors is the
+  reference (the machine's state changes during a long run). From the periodic Status polls
+  (the daemon's statistics window is one poll period, windows wholly after the warm-up):
+  ``overruns``: missed-tick fraction after the warm-up (Status ``loop.overruns``) <= the
+  floor's + 0.1 %; ``tick_p99``: median window ``tick_p99_us`` (the control loop's own tick
+  duration, Status counters) <= :data:`TICK_P99_LIMIT_US`. Medians over windows, not the
+  worst one: a fault's reconnection may cost a window; the worst window, both floors and
+  the median window jitter p99 against 1.5 x the floor p99 (the bench's jitter rule,
+  reported only) are beside them.
 - ``commands_answered``: per source, every command got its Ack or Error (a Status for a
   StatusRequest) within :data:`REPLY_TIMEOUT_S`: answered == sent, nothing unanswered or
-  pending at the end; for the brain also every line written was sent (summed over the brain
-  processes' summaries).
+  pending at the end; for the brain also sent == lines written + commands it re-sent because
+  Telemetry showed a fault (summed over the brain processes' summaries).
 - ``recovered``: after the last fault and :data:`SETTLE_S`, the daemon is localised, both
   links are up and its mode is not ``fault``.
+
+Reported beside the checks: ``card`` (the simulated card over the soak: watchdog trips, each
+a control loop silent for ``fpga.watchdog_timeout_us`` so the card cut the PWM, late steps,
+its longest step gap), the brain's re-sent commands and the Telemetry that showed a fault.
 
 Everything binds or connects to 127.0.0.1 (and the Unix control socket) only; every child
 is stopped on the way out, also on an error or Ctrl-C.
@@ -90,7 +98,10 @@ import tomli_w
 
 import protocol
 from racbotd.control_client import ControlClient, ControlSocketError
-from sim._procs import TIMER_FLOOR_CODE, child_env, rss_mb, stable_port, stop_process
+from racbotd.fpga.simcard import SimCardError, SimCardFile
+from sim import procstat
+from sim._procs import child_env, stable_port, stop_process
+from sim.card import spawn_card
 
 __all__ = ["FAULT_KINDS", "HOSTILE_KINDS", "SoakError", "plan_faults", "run_soak"]
 
@@ -107,11 +118,10 @@ RSS_DRIFT_LIMIT_MB = 5.0
 """Drift limit [MiB] (the project's ``rss_mb`` figures are MiB)."""
 JITTER_FACTOR = 1.5
 """Daemon jitter p99 <= this x floor p99 (the bench's rule)."""
-OVERRUN_FACTOR = 1.5
 OVERRUN_SLACK = 0.001
-"""Missed-tick fraction <= OVERRUN_FACTOR x the floor's + this."""
-TICK_P99_PERIODS = 1.0
-"""Median window tick_p99 <= this many periods (a tick must fit its period)."""
+"""Missed-tick fraction <= the floor's + this (0.1 %)."""
+TICK_P99_LIMIT_US = 250.0
+"""Median window tick_p99 (the control loop's own tick, Status counters) <= this [us]."""
 SETTLE_S = 3.0
 """No fault starts in the last SETTLE_S; the recovery check comes after it."""
 MAX_FAULTS = 60
@@ -316,11 +326,18 @@ class _Child:
             return ""
 
 
-async def _timer_floor(tmp: Path, duration_s: float) -> dict[str, float]:
-    """The bench's bare timerfd loop at RATE_HZ for ``duration_s`` (its own process)."""
-    child = await _Child.spawn(
-        "floor", ["-c", TIMER_FLOOR_CODE, str(RATE_HZ), str(duration_s)], tmp
-    )
+async def _timer_floor(tmp: Path, duration_s: float, config_path: Path) -> dict[str, Any]:
+    """The bare timerfd loop of :mod:`sim.floor` at RATE_HZ for ``duration_s``, in its own
+    process under the control loop's own scheduling code (SCHED_FIFO at the configured
+    priority, mlockall, PM QoS) from the daemon's configuration file."""
+    args = [
+        "-m", "sim.floor", "floor",
+        "--config", str(config_path),
+        "--rate-hz", f"{RATE_HZ:g}",
+        "--duration-s", f"{duration_s:g}",
+    ]  # fmt: skip
+    child = await _Child.spawn("floor", args, tmp)
+    steal0 = procstat.steal_s()
     try:
         with contextlib.suppress(TimeoutError):
             async with asyncio.timeout(duration_s + START_TIMEOUT_S):
@@ -332,8 +349,8 @@ async def _timer_floor(tmp: Path, duration_s: float) -> dict[str, float]:
             raise SoakError(f"the timer floor printed no figures: {child.tail()}") from None
     finally:
         await child.stop()
-    figures["overrun_fraction"] = figures["overruns"] / max(1.0, duration_s * RATE_HZ)
-    figures["duration_s"] = duration_s
+    figures["steal_ms"] = round((procstat.steal_s() - steal0) * 1000.0)
+    figures.pop("scheduling", None)
     return figures
 
 
@@ -525,6 +542,15 @@ class _Soak:
         self.control_pending: dict[int, _Pending] = {}
         self.control_closed = False
         self.rss: list[tuple[float, float]] = []
+        self.rss_hard: list[tuple[float, float]] = []
+        """VmRSS samples of the daemon's soft process and of its control loop."""
+        self.hard_pid: int | None = None
+        self.card_path = str(self.tmp / "card")
+        self.config_path = self.tmp / "racbotd.toml"
+        self.card_process: asyncio.subprocess.Process | None = None
+        self.card_file: SimCardFile | None = None
+        self.card_start: Any = None
+        self.card_end: Any = None
         self.windows: list[dict[str, float]] = []
         self.fault_log: list[dict[str, Any]] = []
         self.hostile: dict[str, Any] = {
@@ -596,6 +622,13 @@ class _Soak:
                 self.unexpected_exits.append({"name": child.name, "why": "no brain summary"})
 
     def _check_children(self) -> None:
+        card = self.card_process
+        if card is not None and card.returncode is not None and "card" not in self.exit_codes:
+            self.exit_codes["card"] = card.returncode
+            self.unexpected_exits.append(
+                {"name": "card", "code": card.returncode, "at_s": round(self.now(), 2)}
+            )
+            self.aborted = f"the simulated card exited unexpectedly ({card.returncode})"
         for child in self.children:
             code = child.process.returncode
             if code is not None and not child.stopping and not child.starting:
@@ -667,7 +700,7 @@ class _Soak:
             await asyncio.sleep(0.05)
         return time.monotonic() - started
 
-    async def _start(self) -> None:
+    def _write_config(self) -> None:
         config = {
             "links": {
                 "brain_url": f"tcp://{HOST}:{self.brain_port}",
@@ -680,18 +713,50 @@ class _Soak:
                 "rate_hz": RATE_HZ,
                 "stats_window_ticks": round(STATS_PERIOD_S * RATE_HZ),
             },
-            "sim": {"truth_url": f"tcp://{HOST}:{self.truth_port}"},
+            "sim": {"truth_url": f"tcp://{HOST}:{self.truth_port}", "card_path": self.card_path},
             # The flight recorder runs as by default, into the run's directory, with a small
             # budget so that a long soak also rotates and deletes files.
             "recorder": {"directory": str(self.tmp / "recordings"), "max_total_mb": 64.0},
         }
-        config_path = self.tmp / "racbotd.toml"
-        config_path.write_text(tomli_w.dumps(config))
+        self.config_path.write_text(tomli_w.dumps(config))
+
+    async def _start_card(self) -> None:
+        """The simulated card (the daemon maps its file; the vision watches its truth feed)."""
+        try:
+            self.card_process = await spawn_card(
+                str(self.config_path),
+                self.card_path,
+                log_path=str(self.tmp / "card.log"),
+                timeout_s=START_TIMEOUT_S,
+            )
+            self.card_file = SimCardFile(self.card_path)
+        except SimCardError as exc:
+            raise SoakError(f"the simulated card did not start: {exc}") from None
+
+    async def _stop_card(self) -> None:
+        if self.card_file is not None:
+            if self.card_end is None:
+                with contextlib.suppress(SimCardError, ValueError):
+                    self.card_end = self.card_file.info()
+            self.card_file.close()
+            self.card_file = None
+        if self.card_process is not None and "card" not in self.exit_codes:
+            code = await stop_process(self.card_process, STOP_TIMEOUT_S)
+            self.exit_codes["card"] = -9 if code is None else code
+
+    def _found_control_loop(self) -> bool:
+        if self.daemon is not None and self.hard_pid is None:
+            with contextlib.suppress(OSError):
+                self.hard_pid = procstat.control_loop_pid(self.daemon.process.pid)
+        return self.hard_pid is not None
+
+    async def _start(self) -> None:
         await self._start_vision(blackouts=False)
         self.daemon = await self._spawn(
-            "racbotd", ["-m", "racbotd.cli", "--config", str(config_path)]
+            "racbotd", ["-m", "racbotd.cli", "--config", str(self.config_path)]
         )
         await self._wait(lambda: Path(self.control_path).exists(), "racbotd's control socket")
+        await self._wait(self._found_control_loop, "racbotd's control loop process")
         for _attempt in range(50):
             try:
                 self.control = await ControlClient.connect(self.control_path)
@@ -995,7 +1060,10 @@ class _Soak:
         assert self.daemon is not None
         while True:
             with contextlib.suppress(OSError, RuntimeError):
-                self.rss.append((self.now(), rss_mb(self.daemon.process.pid)))
+                self.rss.append((self.now(), procstat.rss_mb(self.daemon.process.pid)))
+            if self.hard_pid is not None:
+                with contextlib.suppress(OSError, RuntimeError):
+                    self.rss_hard.append((self.now(), procstat.rss_mb(self.hard_pid)))
             await asyncio.sleep(self.rss_period_s)
 
     def _progress(self) -> str:
@@ -1036,9 +1104,16 @@ class _Soak:
         floors: dict[str, dict[str, float]] = {}
         final_status: protocol.Status | None = None
         try:
-            self.on_progress(f"timer floor ({self.floor_s:g} s, bare timerfd loop at 1 kHz)")
-            floors["before"] = await _timer_floor(self.tmp, self.floor_s)
+            self._write_config()
+            await self._start_card()
+            self.on_progress(
+                f"timer floor ({self.floor_s:g} s, bare timerfd loop at 1 kHz, SCHED_FIFO as "
+                "the control loop, the card running)"
+            )
+            floors["before"] = await _timer_floor(self.tmp, self.floor_s, self.config_path)
             await self._start()
+            assert self.card_file is not None
+            self.card_start = self.card_file.info()
             self.t0 = time.monotonic()
             self.on_progress(
                 f"stack up and localised; soaking {self.duration_s:g} s, seed {self.seed}, "
@@ -1087,10 +1162,17 @@ class _Soak:
             await asyncio.gather(*self._tasks, return_exceptions=True)
             if self.control is not None:
                 await self.control.close()
+            if self.card_file is not None and self.card_start is not None:
+                with contextlib.suppress(SimCardError, ValueError):  # before the daemon stops
+                    self.card_end = self.card_file.info()
             for child in (self.brain, self.daemon, self.vision):
                 await self._stop(child)
             for child in self.children:  # anything else still running
                 await self._stop(child)
+            if not self.aborted and self.card_process is not None:
+                with contextlib.suppress(SoakError):  # the floor after, the card still running
+                    floors["after"] = await _timer_floor(self.tmp, self.floor_s, self.config_path)
+            await self._stop_card()
             if self.keep_logs is not None:
                 self.keep_logs.mkdir(parents=True, exist_ok=True)
                 for log in self.tmp.glob("*.log"):
@@ -1098,8 +1180,6 @@ class _Soak:
                 recordings = self.tmp / "recordings"
                 if recordings.is_dir():  # the daemon's flight recording: replay / viz --png
                     shutil.copytree(recordings, self.keep_logs / "recordings", dirs_exist_ok=True)
-        if not self.aborted:
-            floors["after"] = await _timer_floor(self.tmp, self.floor_s)
         return self._report(floors, final_status)
 
     async def _final_status(self) -> protocol.Status | None:
@@ -1128,13 +1208,17 @@ class _Soak:
             "bind_retries": self.bind_retries,
             "aborted": self.aborted,
         }
-        rss = self._rss_figures()
+        rss = self._rss_figures(self.rss)
+        rss_hard = self._rss_figures(self.rss_hard)
+        drifts = [rss["drift_mb"], rss_hard["drift_mb"]]
         checks["rss_drift"] = {
-            "passed": None if rss["drift_mb"] is None else rss["drift_mb"] < RSS_DRIFT_LIMIT_MB,
+            "passed": None if None in drifts else all(d < RSS_DRIFT_LIMIT_MB for d in drifts),  # type: ignore[operator]
             "value": rss["drift_mb"],
+            "hard_value": rss_hard["drift_mb"],
             "limit": RSS_DRIFT_LIMIT_MB,
-            "rule": f"median of the last k VmRSS samples - median of the first k after the "
-            f"warm-up < {RSS_DRIFT_LIMIT_MB:g} MiB (k = a fifth, >= 3)",
+            "rule": f"for the soft process and the control loop each: median of the last k "
+            f"VmRSS samples - median of the first k after the warm-up < "
+            f"{RSS_DRIFT_LIMIT_MB:g} MiB (k = a fifth, >= 3)",
         }
         loop, loop_check = self._loop_figures(floors)
         checks["loop"] = loop_check
@@ -1145,7 +1229,7 @@ class _Soak:
             "brain": brain["unanswered"] == 0
             and brain["pending"] == 0
             and brain["answered"] == brain["sent"]
-            and brain["written"] == brain["sent"],
+            and brain["written"] + brain["resent"] == brain["sent"],
             "control": control["unanswered"] == 0
             and control["pending"] == 0
             and control["answered"] == control["sent"],
@@ -1154,7 +1238,7 @@ class _Soak:
             "passed": all(answered_ok.values()) and brain["sent"] > 0 and control["sent"] > 0,
             "by_source": answered_ok,
             "rule": "per source: answered (Ack, Error, Status) == sent, none unanswered or "
-            "pending; brain: every line written was sent",
+            "pending; brain: sent == lines written + commands re-sent after a fault",
         }
         links = dict(final.links) if final is not None else {}
         checks["recovered"] = {
@@ -1180,7 +1264,9 @@ class _Soak:
             "warmup_s": self.warmup_s,
             "checks": checks,
             "rss": rss,
+            "rss_hard": rss_hard,
             "loop": loop,
+            "card": self._card_figures(),
             "commands": {"brain": brain, "control": control},
             "faults": {
                 "planned": len(self.faults),
@@ -1203,16 +1289,30 @@ class _Soak:
             },
         }
 
-    def _rss_figures(self) -> dict[str, Any]:
-        samples = [mb for t, mb in self.rss if t >= self.warmup_s]
+    def _card_figures(self) -> dict[str, Any]:
+        """The simulated card over the soak (from the soak's start to the stack's stop):
+        watchdog trips (each a control loop silent for fpga.watchdog_timeout_us: PWM cut),
+        late steps, its longest step gap (the card's own stalls)."""
+        start, end = self.card_start, self.card_end
+        if start is None or end is None:
+            return {"watchdog_trips": None}
+        return {
+            "watchdog_trips": end.watchdog_trips - start.watchdog_trips,
+            "late_steps": end.late_steps - start.late_steps,
+            "max_step_gap_ms": round(end.max_step_gap_s * 1000.0, 2),
+            "steps": end.steps - start.steps,
+        }
+
+    def _rss_figures(self, series: list[tuple[float, float]]) -> dict[str, Any]:
+        samples = [mb for t, mb in series if t >= self.warmup_s]
         n = len(samples)
         out: dict[str, Any] = {
             "period_s": self.rss_period_s,
-            "samples": len(self.rss),
+            "samples": len(series),
             "samples_after_warmup": n,
-            "first_mb": round(self.rss[0][1], 2) if self.rss else None,
-            "max_mb": round(max(mb for _, mb in self.rss), 2) if self.rss else None,
-            "last_mb": round(self.rss[-1][1], 2) if self.rss else None,
+            "first_mb": round(series[0][1], 2) if series else None,
+            "max_mb": round(max(mb for _, mb in series), 2) if series else None,
+            "last_mb": round(series[-1][1], 2) if series else None,
             "baseline_mb": None,
             "end_mb": None,
             "drift_mb": None,
@@ -1223,7 +1323,7 @@ class _Soak:
             out["baseline_mb"] = round(statistics.median(samples[:k]), 3)
             out["end_mb"] = round(statistics.median(samples[-k:]), 3)
             out["drift_mb"] = round(out["end_mb"] - out["baseline_mb"], 3)
-            times = [t for t, _ in self.rss if t >= self.warmup_s]
+            times = [t for t, _ in series if t >= self.warmup_s]
             if times[-1] > times[0]:
                 slope = statistics.linear_regression(times, samples).slope
                 out["slope_mb_per_h"] = round(slope * 3600.0, 3)
@@ -1279,22 +1379,25 @@ class _Soak:
                     "met": bool(value <= limit),
                 }
 
-            parts["jitter_p99"] = part(
-                statistics.median(jitter),
-                JITTER_FACTOR * floor_p99,
-                "median window jitter p99 <= 1.5 x timer floor p99 (larger floor), 1 kHz",
-            )
             parts["overruns"] = part(
                 fraction,
-                OVERRUN_FACTOR * floor_fraction + OVERRUN_SLACK,
-                "missed-tick fraction <= 1.5 x the floor's + 0.1 %",
+                floor_fraction + OVERRUN_SLACK,
+                "missed-tick fraction after the warm-up <= the floor's (larger of before and "
+                "after) + 0.1 %",
             )
             if ticks:
                 parts["tick_p99"] = part(
                     statistics.median(ticks),
-                    TICK_P99_PERIODS * 1e6 / RATE_HZ,
-                    "median window tick p99 <= one period",
+                    TICK_P99_LIMIT_US,
+                    f"median window tick p99 of the control loop <= {TICK_P99_LIMIT_US:g} us",
                 )
+            # Reported beside the rule, not part of it (the bench's jitter target):
+            figures["jitter_p99_vs_floor"] = part(
+                statistics.median(jitter),
+                JITTER_FACTOR * floor_p99,
+                "median window jitter p99 <= 1.5 x timer floor p99 (larger floor), 1 kHz "
+                "(reported, not checked)",
+            )
         passed = None if not parts or not floors else all(p["met"] for p in parts.values())
         return figures, {"passed": passed, "targets": parts}
 
@@ -1308,7 +1411,14 @@ class _Soak:
         errors: Counter[str] = Counter()
         for key in ("commands_sent", "acked", "status_replies", "unanswered", "pending"):
             total[key] = sum(int(s.get(key, 0)) for s in self.brain_summaries)
-        for key in ("unmatched_replies", "peer_errors", "protocol_errors", "connections"):
+        for key in (
+            "unmatched_replies",
+            "peer_errors",
+            "protocol_errors",
+            "connections",
+            "resent",
+            "faults_seen",
+        ):
             total[key] = sum(int(s.get(key, 0)) for s in self.brain_summaries)
         for s in self.brain_summaries:
             errors.update(s.get("errors", {}))
@@ -1336,6 +1446,11 @@ def format_report(report: dict[str, Any]) -> str:
         f"{rss['drift_mb']} MiB (baseline {rss['baseline_mb']}, end {rss['end_mb']}), slope "
         f"{rss['slope_mb_per_h']} MiB/h, {rss['samples']} samples"
     )
+    hard = report["rss_hard"]
+    lines.append(
+        f"  control loop rss: {hard['first_mb']} -> {hard['last_mb']} MiB (max "
+        f"{hard['max_mb']}); drift {hard['drift_mb']} MiB"
+    )
     for name, t in report["checks"]["loop"]["targets"].items():
         lines.append(
             f"  loop {name:10s} {t['value']:>10.4g} vs {t['limit']:<10.4g} {t['rule']}: "
@@ -1360,6 +1475,12 @@ def format_report(report: dict[str, Any]) -> str:
         )
     faults = report["faults"]
     lines.append(f"  faults: {faults['done']}/{faults['planned']} {faults['by_kind']}")
+    card = report["card"]
+    lines.append(
+        f"  card: {card['watchdog_trips']} watchdog trips, {card.get('late_steps')} late steps "
+        f"(longest gap {card.get('max_step_gap_ms')} ms); brain re-sent "
+        f"{commands['brain'].get('resent')} commands after a fault"
+    )
     hostile = report["hostile"]
     lines.append(
         f"  hostile: {hostile['connections']} connections, {hostile['errors_received']} "

@@ -24,7 +24,7 @@ from racbotd.fpga import Hostmot4Driver, MmapRegisterWindow
 from racbotd.fpga.simcard import SimCardError, SimCardFile
 from racbotd.paths import sim_card_path
 
-__all__ = ["Backend", "open_backend"]
+__all__ = ["Backend", "open_backend", "window_of"]
 
 
 class Backend:
@@ -72,6 +72,15 @@ class Backend:
             self.card.close()
 
 
+def window_of(config: RacbotdConfig) -> tuple[str, int, int]:
+    """(path, offset, size) of the card's register window: the robot's card, or the
+    simulated card's file."""
+    fpga = config.fpga
+    if fpga.backend == "hostmot4":
+        return fpga.device_path, fpga.window_offset_bytes, fpga.window_size_bytes
+    return sim_card_path(config), 0, fpga.window_size_bytes
+
+
 def open_backend(config: RacbotdConfig) -> Backend:
     """Map the card's window for the soft side (nothing is written to the card).
 
@@ -80,11 +89,11 @@ def open_backend(config: RacbotdConfig) -> Backend:
         SimCardError: no simulated card is running at ``sim.card_path`` (how to start one).
     """
     fpga = config.fpga
+    window = window_of(config)
     if fpga.backend == "hostmot4":
-        window = (fpga.device_path, fpga.window_offset_bytes, fpga.window_size_bytes)
         mapping = MmapRegisterWindow(*window)
         return Backend("hostmot4", window, mapping, Hostmot4Driver(mapping, fpga))
-    path = sim_card_path(config)
+    path = window[0]
     card = SimCardFile(path)
     try:
         if not card.alive():
@@ -92,7 +101,6 @@ def open_backend(config: RacbotdConfig) -> Backend:
                 f"the simulated card at {path} is not running (its process ended): start one "
                 "with `racbot-sim card`"
             )
-        window = (path, 0, fpga.window_size_bytes)
         mapping = MmapRegisterWindow(*window)
     except BaseException:
         card.close()

@@ -21,6 +21,7 @@ import contextlib
 import logging
 import os
 import socket
+import subprocess
 import sys
 import time
 from collections.abc import Callable
@@ -62,28 +63,21 @@ class ControlLoop:
     Args:
         config: the validated configuration (sent to the process as plain values).
         window: (path, offset, size) of the card's register window.
-        on_tick: called with each :class:`~racbotd.realtime.records.TickRecord`.
-        on_event: called with each event (``[name, time_s, ...]``).
-        on_exit: called with the exit status if the process ends while not stopping.
-        clock: the daemon's clock (CLOCK_MONOTONIC, as the control loop's).
+
+    :meth:`bind` gives it the daemon's callbacks (before :meth:`attach`): ``on_tick`` gets
+    each :class:`~racbotd.realtime.records.TickRecord`, ``on_event`` each event
+    (``[name, time_s, ...]``), ``on_exit`` the exit status if the process ends while not
+    stopping; ``clock`` is the daemon's (CLOCK_MONOTONIC, as the control loop's).
     """
 
-    def __init__(
-        self,
-        config: Any,
-        window: tuple[str, int, int],
-        on_tick: Callable[[TickRecord], None],
-        on_event: Callable[[list[Any]], None],
-        on_exit: Callable[[int], None],
-        clock: Callable[[], float] = time.monotonic,
-    ) -> None:
+    def __init__(self, config: Any, window: tuple[str, int, int]) -> None:
         self._config = config
         self._window = window
-        self._on_tick = on_tick
-        self._on_event = on_event
-        self._on_exit = on_exit
-        self._clock = clock
-        self.process: asyncio.subprocess.Process | None = None
+        self._on_tick: Callable[[TickRecord], None] = lambda _record: None
+        self._on_event: Callable[[list[Any]], None] = lambda _event: None
+        self._on_exit: Callable[[int], None] = lambda _status: None
+        self._clock: Callable[[], float] = time.monotonic
+        self.process: subprocess.Popen[bytes] | None = None
         self._sock: socket.socket | None = None
         self._waiter: asyncio.Task[None] | None = None
         self._stopping = False
@@ -92,6 +86,21 @@ class ControlLoop:
         self.sends_dropped = 0
         self.bad_records = 0
         self.exit_status: int | None = None
+
+    def bind(
+        self,
+        on_tick: Callable[[TickRecord], None],
+        on_event: Callable[[list[Any]], None],
+        on_exit: Callable[[int], None],
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        """Where records, events and the process's end go (see the class docstring)."""
+        self._on_tick, self._on_event, self._on_exit, self._clock = (
+            on_tick,
+            on_event,
+            on_exit,
+            clock,
+        )
 
     @property
     def pid(self) -> int | None:
@@ -103,26 +112,32 @@ class ControlLoop:
         """The process runs and its channel is open."""
         return self._sock is not None and self.exit_status is None
 
-    async def start(self) -> None:
-        """Start the process and send ``init``; records flow once it has configured the card.
+    def spawn(self) -> None:
+        """Start the process and send it ``init`` (no event loop needed: racbotd calls this
+        before its heavy imports, so the loop's own start-up overlaps them). Records wait
+        in the channel until :meth:`attach`.
 
         Raises:
             ControlLoopError: the process could not be started.
         """
+        if self.process is not None:
+            return
         ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         for sock in (ours, theirs):
             with contextlib.suppress(OSError):
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SOCKET_BUFFER_BYTES)
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, SOCKET_BUFFER_BYTES)
+        path, offset, size = self._window
+        init = encode_message("init", plain_config(self._config), path, offset, size)
+        if len(init) > MAX_RECORD_BYTES:
+            ours.close()
+            theirs.close()
+            raise ControlLoopError(f"the configuration is too large to send ({len(init)} bytes)")
         try:
-            self.process = await asyncio.create_subprocess_exec(
-                sys.executable,
-                "-m",
-                "racbotd.realtime",
-                "--fd",
-                str(theirs.fileno()),
+            self.process = subprocess.Popen(
+                [sys.executable, "-m", "racbotd.realtime", "--fd", str(theirs.fileno())],
                 pass_fds=(theirs.fileno(),),
-                stdin=asyncio.subprocess.DEVNULL,
+                stdin=subprocess.DEVNULL,
                 env={**os.environ, "PYTHONUNBUFFERED": "1"},
             )
         except OSError as exc:
@@ -130,16 +145,22 @@ class ControlLoop:
             raise ControlLoopError(f"cannot start the control loop's process: {exc}") from exc
         finally:
             theirs.close()
+        ours.send(init)
         ours.setblocking(False)
         self._sock = ours
-        path, offset, size = self._window
-        init = encode_message("init", plain_config(self._config), path, offset, size)
-        if len(init) > MAX_RECORD_BYTES:
-            raise ControlLoopError(f"the configuration is too large to send ({len(init)} bytes)")
-        ours.send(init)
-        asyncio.get_running_loop().add_reader(ours.fileno(), self._readable)
-        self._waiter = asyncio.create_task(self._wait(), name="control-loop-exit")
         log.info("control loop process started (pid %d)", self.process.pid)
+
+    async def start(self) -> None:
+        """:meth:`spawn` (unless done already), then :meth:`attach`."""
+        self.spawn()
+        await self.attach()
+
+    async def attach(self) -> None:
+        """Read the channel from this event loop, and watch the process's exit."""
+        assert self.process is not None and self._sock is not None
+        loop = asyncio.get_running_loop()
+        loop.add_reader(self._sock.fileno(), self._readable)
+        self._waiter = asyncio.create_task(self._wait(), name="control-loop-exit")
 
     def send(self, record: list[Any]) -> bool:
         """Send one message (``[name, *fields]``) without blocking; False if it was dropped
@@ -196,8 +217,9 @@ class ControlLoop:
         self._sock = None
 
     async def _wait(self) -> None:
-        assert self.process is not None
-        code = await self.process.wait()
+        process = self.process
+        assert process is not None
+        code = await _exited(process)
         self.exit_status = code
         self._readable()  # the last records (its "stopped" event)
         self._close_channel()
@@ -211,17 +233,41 @@ class ControlLoop:
         process = self.process
         if process is None:
             return None
-        if process.returncode is None:
+        if process.poll() is None:
             self.send(["stop"])
             try:
                 async with asyncio.timeout(STOP_TIMEOUT_S):
-                    await process.wait()
+                    await _exited(process)
             except TimeoutError:
                 log.error("control loop did not stop within %.0f s: killed", STOP_TIMEOUT_S)
                 process.kill()
-                await process.wait()
+                await _exited(process)
         if self._waiter is not None:
             with contextlib.suppress(asyncio.CancelledError):
                 await self._waiter
+        else:  # never attached: read what it said before it stopped
+            self._readable()
         self._close_channel()
+        self.exit_status = process.returncode
         return process.returncode
+
+
+async def _exited(process: subprocess.Popen[bytes]) -> int:
+    """Wait for ``process`` to exit without blocking the event loop (a pidfd where the
+    kernel has them, else a thread); its exit status."""
+    if process.poll() is not None:
+        return process.returncode
+    loop = asyncio.get_running_loop()
+    try:
+        pidfd = os.pidfd_open(process.pid)
+    except (AttributeError, OSError):
+        return await asyncio.to_thread(process.wait)
+    done = loop.create_future()
+    loop.add_reader(pidfd, lambda: done.done() or done.set_result(None))
+    try:
+        while process.poll() is None:
+            await done
+    finally:
+        loop.remove_reader(pidfd)
+        os.close(pidfd)
+    return process.returncode

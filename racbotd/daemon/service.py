@@ -129,13 +129,18 @@ class Daemon:
         config: RacbotdConfig,
         notifier: Notifier | None = None,
         clock: Callable[[], float] = time.monotonic,
+        control_loop: ControlLoop | None = None,
     ) -> None:
         self.config = config
         self.notifier = notifier if notifier is not None else Notifier.from_env()
         self.clock = clock
         self.backend: Backend | None = None
         self.core = SoftCore(config)
-        self.loop: ControlLoop | None = None
+        self.loop: ControlLoop | None = control_loop
+        """The control loop's process (racbotd's command line starts it before this object
+        exists, so that its start-up overlaps the heavy imports of this side)."""
+        if control_loop is not None:
+            control_loop.bind(self._on_tick, self._on_event, self._on_loop_exit, clock)
         self.stats = LoopStatistics(config.scheduler.stats_window_ticks)
         self.recording: RecordingWriter | None = None
         self.recorder: FlightRecorder | None = None
@@ -256,14 +261,9 @@ class Daemon:
         gc.collect()
         gc.freeze()
         _release_free_heap()
-        self.loop = ControlLoop(
-            config,
-            backend.window,
-            self._on_tick,
-            self._on_event,
-            self._on_loop_exit,
-            clock=self.clock,
-        )
+        if self.loop is None:
+            self.loop = ControlLoop(config, backend.window)
+            self.loop.bind(self._on_tick, self._on_event, self._on_loop_exit, self.clock)
         await self.loop.start()
         try:
             async with asyncio.timeout(START_TIMEOUT_S):
@@ -362,7 +362,11 @@ class Daemon:
             log.exception("%s, and clearing the PWM from the soft side failed", why)
 
     def _on_loop_exit(self, status: int) -> None:
-        """The control loop's process ended on its own: motors off, exit non-zero."""
+        """The control loop's process ended on its own: motors off, exit non-zero (unless a
+        stop was already asked for, and the signal reached both processes)."""
+        if self._stop.is_set() and status == 0:
+            log.info("the control loop stopped on the stop signal too")
+            return
         log.error("the control loop's process exited (status %d) while running", status)
         self._fail_safe("the control loop died")
         self.request_stop(1)

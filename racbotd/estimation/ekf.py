@@ -206,7 +206,7 @@ class OdometryVisionEKF:
         self._H[0, 0] = self._H[1, 1] = self._H[2, 2] = 1.0
         self._ekf = _PoseEKF(config, self._b, self._n)
         self._ekf.R = self._R
-        # Module-level callables, not lambdas: the estimator pickles (flight-recorder snapshots).
+        # filterpy calls these for every update (the Jacobian is constant, the model linear).
         self._hjac = functools.partial(_constant_jacobian, self._H)
         self._hx = _measured_pose
         self.frames_accepted = 0

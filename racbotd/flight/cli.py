@@ -3,7 +3,7 @@
 ``record DEST`` saves the running daemon's flight recording of the last (or next) seconds:
 it asks the daemon for its current file, then copies the files of that run that cover the
 window into DEST (each file starts with a snapshot, so the copy replays on its own).
-``replay PATH`` re-runs the core on a recording and reports any divergence.
+``replay PATH`` re-runs both cores on a recording and reports any divergence.
 Heavy imports (numpy, the core) happen inside the handlers: racbotctl starts fast.
 """
 
@@ -38,12 +38,14 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     record.set_defaults(handler=_record)
     replay = commands.add_parser(
         "replay",
-        help="re-run estimator and controller on a recording, report divergence",
-        description="Rebuild the daemon's core from a recording's configuration and first "
-        "snapshot, feed it the recorded commands, camera frames and counter reads, and compare "
-        "every tick's outputs, PWM writes and answers with the recorded ones, bit for bit. "
-        "PATH: a .rec file, or a directory (its newest run). Exit 0: identical; 1: diverged; "
-        "2: not a readable recording.",
+        help="re-run the control loop and the soft side on a recording, report divergence",
+        description="Rebuild both of the daemon's cores (the control loop's and the soft "
+        "side's: planner, EKF, rules) from a recording's configuration and each file's "
+        "snapshot, feed them the recorded counter reads, card faults, commands, camera frames "
+        "and tick records, and compare every tick's inputs and outputs, every control-loop "
+        "event, every message to the control loop and every answer with the recorded ones, "
+        "bit for bit. PATH: a .rec file, or a directory (its newest run, file by file). "
+        "Exit 0: identical; 1: diverged; 2: not a readable recording.",
     )
     replay.add_argument("path", metavar="PATH", help="a recording file or directory")
     replay.add_argument("--json", action="store_true", help="one JSON object on stdout")

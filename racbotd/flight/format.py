@@ -18,9 +18,9 @@ kind   fields after the kind
 ``S``  t_s, ``{"hard": HardCore.state(), "soft": SoftCore.state()}``: both cores'
        explicit state (plain values, arrays as ``[shape, bytes]``, no pickle); the
        second object of every file: a replay starts there
-``P``  name, fields: a message sent to the control loop before this file began (the
-       newest ``plan``, ``correction`` and ``kick``): payloads for the hard side's
-       replay if their ids first appear in this file; not compared
+``P``  name, fields: a ``plan``, ``correction`` or ``kick`` sent to the control loop
+       after the snapshot was asked for and before this file began (it may take them
+       after its snapshot): payloads for the hard side's replay; not compared
 ``R``  the fields of a ``T``: the previous file's last tick, when the control loop ran it
        after taking the snapshot (in the same pass of its loop): replayed by the hard
        side only (the soft side's state already has it)
@@ -164,18 +164,22 @@ def recording_files(path: str) -> list[str]:
     if not os.path.isdir(path):
         return [path]
     headers: list[tuple[float, int, str, str]] = []
+    refused: RecordingError | None = None
     for name in sorted(os.listdir(path)):
         if not name.endswith(FILE_SUFFIX):
             continue
         full = os.path.join(path, name)
         try:
             header = read_header(full)
-        except RecordingError:
+        except RecordingError as exc:
+            refused = refused or exc
             continue
         headers.append(
             (float(header["created_unix_s"]), int(header["file_index"]), header["run_id"], full)
         )
     if not headers:
+        if refused is not None and "format version" in str(refused):
+            raise refused  # recordings of another format: say so
         raise RecordingError(f"{path}: no flight recording ({FILE_SUFFIX} files) in this directory")
     newest_run = max(headers)[2]
     return [h[3] for h in sorted(headers, key=lambda h: h[1]) if h[2] == newest_run]

@@ -11,8 +11,9 @@ tests and offline runs). Nothing here touches a file or a clock.
 Files: when the current file's records have grown past ``max_file_bytes`` (or the sink
 asked for a new one after dropping data), the shell asks the control loop for a snapshot of
 its state; with it and the soft core's own, :meth:`FlightRecorder.begin_file` opens the
-next file (a header, the ``S`` record, the newest plan, correction and kick sent as ``P``
-records), so every file replays on its own (:mod:`racbotd.flight.replay`). Every chunk
+next file (a header, the ``S`` record, and as ``P`` records the plans, corrections and
+kicks sent since the snapshot was asked for), so every file replays on its own
+(:mod:`racbotd.flight.replay`). Every chunk
 after a file's first starts with an ``N`` record numbering it: a chunk the writer dropped
 is a hole the replay sees.
 
@@ -42,7 +43,9 @@ Chunk = tuple[int, bytes]
 DEFAULT_CHUNK_BYTES = 64 << 10
 """Bytes gathered before a chunk goes to the sink (~0.2 s of ticks at 1 kHz)."""
 _PAYLOADS = frozenset({"plan", "correction", "kick"})
-"""Messages whose newest is carried into the next file (``P`` records)."""
+"""Messages carried into the next file (``P`` records) when sent after the snapshot request."""
+MAX_CARRIED = 1024
+"""Messages kept for the next file's ``P`` records (the snapshot's answer takes a few ms)."""
 
 
 class FlightRecorder:
@@ -80,7 +83,9 @@ class FlightRecorder:
         self._file_bytes = 0
         self._chunk = 0  # number of the chunk being filled, in the current file
         self._opening = False
-        self._newest: dict[str, list[Any]] = {}  # the newest plan, correction, kick sent
+        # Plans, corrections and kicks sent since the snapshot was asked for (from the start
+        # for the first file): the control loop may take them after its snapshot.
+        self._carried: list[list[Any]] = []
         self._last_tick: TickRecord | None = None
         self.rotation_due = True  # the first file is due at the first tick boundary
 
@@ -88,9 +93,9 @@ class FlightRecorder:
     def begin_file(self, time_s: float, snapshot: dict[str, Any]) -> None:
         """Start a new file: what is buffered goes to the previous one (records before the
         first file are dropped: the snapshot holds their effect), then the header, the
-        cores' ``snapshot`` (``{"hard": ..., "soft": ...}``) at ``time_s`` and the newest
-        plan, correction and kick sent (``P``: the control loop may take them after its
-        snapshot) open the next one."""
+        cores' ``snapshot`` (``{"hard": ..., "soft": ...}``) at ``time_s`` and the plans,
+        corrections and kicks sent since the snapshot was asked for (``P``: the control
+        loop may take them after its snapshot) open the next one."""
         self.flush()
         self.file_index += 1
         header = {
@@ -106,8 +111,9 @@ class FlightRecorder:
         self._opening = True
         self._append(self._pack(header))
         self._append(self._pack(("S", time_s, snapshot)))
-        for message in self._newest.values():
+        for message in self._carried:
             self._append(self._pack(("P", *message)))
+        self._carried = []
         last = self._last_tick
         if last is not None and last.inputs.time_s > time_s:
             # The control loop ticked once between its snapshot and sending it (both in one
@@ -153,8 +159,10 @@ class FlightRecorder:
 
     def rotation_requested(self) -> None:
         """The shell asked the control loop for the snapshot that opens the next file (so it
-        is not asked again while the answer is on its way)."""
+        is not asked again while the answer is on its way). What was sent before the request
+        reaches the control loop before it: its snapshot holds it."""
         self.rotation_due = False
+        self._carried = []
 
     # --- records -------------------------------------------------------------------------------
     def tick(self, record: TickRecord) -> None:
@@ -174,8 +182,8 @@ class FlightRecorder:
         name = message[0]
         if name != "alive":
             self._append(self._pack(("M", delivered, *message)))
-            if name in _PAYLOADS:
-                self._newest[name] = message
+            if name in _PAYLOADS and delivered and len(self._carried) < MAX_CARRIED:
+                self._carried.append(message)
 
     def execute(self, time_s: float, source: str, message: Any, may_release_halt: bool) -> None:
         """A command handed to the soft core now (its answer follows in a ``C`` record,
@@ -232,6 +240,7 @@ class LockstepTap:
     def begin_file(self) -> None:
         """Open a new file now, between two ticks, with both cores' state."""
         sim = self.sim
+        self.recorder.rotation_requested()  # the snapshot is taken now: nothing in flight
         self.recorder.begin_file(sim.time_s, {"hard": sim.hard.state(), "soft": sim.soft.state()})
 
     def save(self, directory: str) -> list[str]:

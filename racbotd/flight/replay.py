@@ -39,6 +39,7 @@ from __future__ import annotations
 import heapq
 import math
 import os
+import struct
 from collections import Counter, deque
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -101,6 +102,10 @@ a file boundary: the replay offers at the tick that took them)."""
 _MODE_AT = TICK_OUTPUTS_AT + StepOutput._fields.index("mode")
 _N_TIMING = len(TickTiming._fields)
 _N_INPUTS = len(TickInputs._fields)
+_TICK_NAMES = (*TickInputs._fields, *TICK_FIELDS)
+_pack_tick = struct.Struct(f"<{len(_TICK_NAMES)}d").pack
+"""A tick's inputs and outputs as float64 bytes (every field is exact in float64): equal
+bytes are equal values bit for bit (the field by field comparison runs only otherwise)."""
 
 Index = tuple[str, int]
 """(file, position of the record in it; the header is 0)."""
@@ -489,8 +494,9 @@ class _Replay:
         mine_soft = self.soft.state()
         self.soft.outbox.clear()
         for key, recorded in (state.get("soft") or {}).items():
-            if not _same(_plain(mine_soft.get(key)), recorded):
-                self._diverge(index, time_s, f"snapshot:soft.{key}", "...", "...")
+            where, theirs, mine = _difference(recorded, _plain(mine_soft.get(key)), key)
+            if where is not None:
+                self._diverge(index, time_s, f"snapshot:soft.{where}", theirs, mine)
 
     def finish(self) -> ReplayReport:
         report = self.report
@@ -598,12 +604,12 @@ class _Replay:
         self._offer(inputs)
         hard.soft_alive(t if quiet is None else _alive_at(t, quiet))
         mine_inputs, out = hard.tick(t)
-        for name, theirs, mine_value in zip(TickInputs._fields, inputs, mine_inputs, strict=True):
-            if not _same(mine_value, theirs):
-                self._diverge(index, t, name, theirs, mine_value)
-        for name, theirs, mine_value in zip(TICK_FIELDS, rec[TICK_OUTPUTS_AT:], out, strict=True):
-            if not _same(mine_value, theirs):
-                self._diverge(index, t, name, theirs, mine_value)
+        recorded = rec[TICK_OUTPUTS_AT - _N_INPUTS :]
+        if _pack_tick(*mine_inputs, *out) != _pack_tick(*recorded):  # else: bit for bit
+            replayed = (*mine_inputs, *out)
+            for name, theirs, value in zip(_TICK_NAMES, recorded, replayed, strict=True):
+                if not _same(value, theirs):
+                    self._diverge(index, t, name, theirs, value)
         self._compare_events(index, t, mine)
 
     def _offer(self, inputs: TickInputs) -> None:
@@ -888,6 +894,23 @@ def _plain(value: Any) -> Any:
     if isinstance(value, dict):
         return {k: _plain(v) for k, v in value.items()}
     return value
+
+
+def _difference(theirs: Any, mine: Any, path: str) -> tuple[str | None, Any, Any]:
+    """Where two plain values first differ (a dotted path), and the values there."""
+    if isinstance(theirs, dict) and isinstance(mine, dict) and theirs.keys() == mine.keys():
+        for key in theirs:
+            found = _difference(theirs[key], mine[key], f"{path}.{key}")
+            if found[0] is not None:
+                return found
+        return None, None, None
+    if isinstance(theirs, list) and isinstance(mine, list) and len(theirs) == len(mine):
+        for k, (a, b) in enumerate(zip(theirs, mine, strict=True)):
+            found = _difference(a, b, f"{path}[{k}]")
+            if found[0] is not None:
+                return found
+        return None, None, None
+    return (None, None, None) if _same(mine, theirs) else (path, theirs, mine)
 
 
 def _same(mine: Any, theirs: Any) -> bool:

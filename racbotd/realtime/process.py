@@ -230,8 +230,11 @@ def _loop(
         stop["signal"] = signum
 
     signal.set_wakeup_fd(wake_w, warn_on_full_buffer=False)
-    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
-        signal.signal(sig, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    # Ctrl-C or a closed terminal reaches the whole process group: stopping the loop is the
+    # soft side's decision (it sends ``stop``), not the terminal's.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGHUP, signal.SIG_IGN)
     epoll = select.epoll()
     sock_fd = sock.fileno()
     epoll.register(sock_fd, select.EPOLLIN | select.EPOLLRDHUP)

@@ -54,7 +54,14 @@ from sim.plant import PlantState
 from sim.plant_config import PlantConfig, plant_config_from_control
 from sim.vision_model import VisionModel
 
-__all__ = ["TICK_HZ", "CameraSettings", "Trace", "run_lockstep"]
+__all__ = [
+    "ONE_COMMAND_DEADMAN_S",
+    "TICK_HZ",
+    "CameraSettings",
+    "Trace",
+    "one_command_config",
+    "run_lockstep",
+]
 
 TICK_HZ = 1000.0
 """Control rate [Hz]: the daemon's 1 kHz target."""
@@ -70,6 +77,19 @@ _TICK_ROW = struct.Struct(f"<{len(_TRUE_FIELDS) + len(TICK_INPUT_FIELDS) + len(T
 record (TickTiming, TickInputs, StepOutput)."""
 _REC = len(_TRUE_FIELDS)
 """Column of the tick record's first field in a packed tick."""
+
+
+ONE_COMMAND_DEADMAN_S = 60.0
+"""safety.command_timeout_s of the scenarios that send one setVelocity per motion, as the
+paper's figures do: a brain streams setVelocity and the control loop's deadman (0.5 s by
+default) stops an unrepeated one, so these runs lengthen it past their duration."""
+
+
+def one_command_config(config: RacbotdConfig | None = None) -> RacbotdConfig:
+    """``config`` (default: the default) with the deadman of :data:`ONE_COMMAND_DEADMAN_S`."""
+    base = config if config is not None else RacbotdConfig()
+    safety = base.safety.model_copy(update={"command_timeout_s": ONE_COMMAND_DEADMAN_S})
+    return base.model_copy(update={"safety": safety})
 
 
 @dataclass(frozen=True)

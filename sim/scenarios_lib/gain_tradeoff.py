@@ -3,7 +3,8 @@
 The paper: tuning K_y for near-zero error is possible but makes the control *hard*, with a
 high overshoot when a disturbance hits. Here, for each K_y of a range (K_h fixed at its
 default), the robot runs ``SetVelocity(angle=0, speed=0.3)`` from the origin (command at
-0.1 s, default camera) and is disturbed twice, both forces lateral in the robot frame at a
+0.1 s, one command: the deadman lengthened, ``one_command_config``; default camera) and
+is disturbed twice, both forces lateral in the robot frame at a
 point 6 cm ahead of the axle (so they turn the robot through their moment):
 
 - a push: 3 N for [1.5, 1.8) s (a collision);
@@ -22,7 +23,7 @@ import numpy as np
 import protocol
 from racbotd.config import ControlConfig, KinematicControllerConfig, RacbotdConfig
 from sim.disturbances import ExternalForce
-from sim.scenarios_lib._runner import CameraSettings, run_lockstep
+from sim.scenarios_lib._runner import CameraSettings, one_command_config, run_lockstep
 from sim.scenarios_lib.types import Goal, Line, MetricSpec, Panel, PlotSpec, ScenarioResult
 
 NAME = "gain-tradeoff"
@@ -126,8 +127,8 @@ def run(seed: int) -> ScenarioResult:
     default_ky = KinematicControllerConfig().k_y_per_m2
     overview = None
     for i, ky in enumerate(K_Y_PER_M2):
-        config = RacbotdConfig(
-            control=ControlConfig(kinematic=KinematicControllerConfig(k_y_per_m2=ky))
+        config = one_command_config(
+            RacbotdConfig(control=ControlConfig(kinematic=KinematicControllerConfig(k_y_per_m2=ky)))
         )
         tr = run_lockstep(
             DURATION_S,

@@ -1,6 +1,7 @@
 """setvelocity-disturbed (paper Fig. 7): setVelocity 0.3 m/s at angle 0 under abuse.
 
-From the origin (heading 0) the brain sends ``SetVelocity(angle=0, speed=0.3)`` at 0.1 s; the
+From the origin (heading 0) the brain sends one ``SetVelocity(angle=0, speed=0.3)`` at 0.1 s (the
+deadman lengthened past the run: ``one_command_config``); the
 planner's virtual points run along the line y = 0. The left wheel is held twice (an obstacle
 or a hand: [2.0, 2.4) s and [4.5, 4.9) s), and the camera is blacked out for [3.0, 4.0) s of
 capture time (the paper covered the robot's marker), so the EKF runs on odometry alone then.
@@ -16,7 +17,7 @@ import numpy as np
 
 import protocol
 from sim.disturbances import BlockWheel
-from sim.scenarios_lib._runner import CameraSettings, run_lockstep
+from sim.scenarios_lib._runner import CameraSettings, one_command_config, run_lockstep
 from sim.scenarios_lib.types import Goal, Line, MetricSpec, Panel, PlotSpec, ScenarioResult, rms
 
 NAME = "setvelocity-disturbed"
@@ -80,6 +81,7 @@ def run(seed: int) -> ScenarioResult:
         DURATION_S,
         seed,
         script=[(COMMAND_S, msg)],
+        config=one_command_config(),
         schedule=schedule,
         camera=CameraSettings(blackout_s=BLACKOUT_S),
     )

@@ -2,7 +2,8 @@
 
 From the origin (heading 0) the brain sends ``SetVelocity(speed=0.3)`` with the angles
 0, 1.3, -0.3 and 1.3 rad, 4 s apart (the first at 0.1 s); each new command replaces the
-last (PROTOCOL.md: no queue) and the planner anchors a new line at the robot. Default camera.
+last (PROTOCOL.md: no queue) and the planner anchors a new line at the robot (one command per
+angle, as in the paper: the deadman lengthened, ``one_command_config``). Default camera.
 All errors are of the true pose and twist.
 """
 
@@ -11,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 import protocol
-from sim.scenarios_lib._runner import CameraSettings, run_lockstep
+from sim.scenarios_lib._runner import CameraSettings, one_command_config, run_lockstep
 from sim.scenarios_lib.types import (
     Goal,
     Line,
@@ -75,7 +76,9 @@ def run(seed: int) -> ScenarioResult:
         (t, protocol.SetVelocity(seq=k, stamp_s=t, angle_rad=a, speed_mps=SPEED_MPS))
         for k, (t, a) in enumerate(zip(times, ANGLES_RAD, strict=True))
     ]
-    tr = run_lockstep(DURATION_S, seed, script=script, camera=CameraSettings())
+    tr = run_lockstep(
+        DURATION_S, seed, script=script, camera=CameraSettings(), config=one_command_config()
+    )
     commanded = np.full_like(tr.t_s, np.nan)
     for t, a in zip(times, ANGLES_RAD, strict=True):
         commanded[tr.t_s >= t] = a

@@ -93,40 +93,70 @@ def test_lockstep_demo_drives_the_robot_to_its_setpoint_and_answers_every_comman
     assert summary["max_abs_duty"] <= 1.0
 
 
-def test_bench_quick_json_emits_every_figure_of_issue_9():
-    result = run("racbot-sim", "bench", "--quick", "--json", timeout_s=300.0)
-    assert result.returncode == 0, result.stderr
+BENCH_FIGURES = (
+    "step_us",
+    "step_vision_us",
+    "soft_tick_us",
+    "soft_frame_us",
+    "recorder_tick_us",
+    "ekf_floor_us",
+    "tick_after_sleep_us",
+    "jitter_us",
+    "timer_floor_us",
+    "hard_tick_us",
+    "load_jitter_us",
+    "load_floor_us",
+    "halt_ms",
+    "loopback_ms",
+)
+"""Percentile figures of ``racbot-sim bench``: {p50, p99, max} each."""
+BENCH_TARGETS = {
+    "jitter_p99",
+    "load_overruns",
+    "hard_tick_p99",
+    "halt_p99",
+    "hard_rss_mb",
+    "pss_total_mb",
+    "hard_cpu_percent",
+    "startup_s",
+    "sim_speed_x",
+}
+
+
+def test_bench_quick_json_emits_every_figure_and_target():
+    result = run("racbot-sim", "bench", "--quick", "--json", timeout_s=400.0)
+    assert result.returncode == 0, result.stderr[-3000:]
     figures = json.loads(result.stdout)
     for key in (
         "decode_msgs_per_s",
         "ingest_msgs_per_s",
         "sim_speed_x",
         "rss_mb",
+        "hard_rss_mb",
+        "pss_total_mb",
+        "hard_cpu_percent",
+        "card_cpu_percent",
         "startup_s",
     ):
         assert figures[key] >= 0, key
-    for key in (
-        "step_us",
-        "step_vision_us",
-        "ekf_floor_us",
-        "jitter_us",
-        "jitter_500_us",
-        "timer_floor_us",
-        "halt_ms",
-        "loopback_ms",
-    ):
-        assert 0 <= figures[key]["p50"] <= figures[key]["p99"], key
-    for key in ("jitter_us", "jitter_500_us", "timer_floor_us", "step_us"):
-        assert figures[key]["p99"] <= figures[key]["max"], key
-    assert figures["overruns"] >= 0 and figures["overruns_500"] >= 0
+    for key in BENCH_FIGURES:
+        value = figures[key]
+        assert 0 <= value["p50"] <= value["p99"] <= value["max"], (key, value)
+    for key in ("overruns", "timer_floor_overruns", "load_overruns", "load_floor_overruns"):
+        assert isinstance(figures[key], int) and figures[key] >= 0, key
+    # The floor runs under the control loop's own scheduling (SCHED_FIFO where permitted).
+    floors = figures["floor_runs"]
+    for phase in ("alone", "hog"):
+        assert set(floors[phase]) == {"before", "after"}
+        assert {f["policy"] for f in floors[phase].values()} == {figures["hard_policy"]}
+    # Every Halt is a sample; the card sees the clear only when it samples between the
+    # clear and the braking tick that follows it.
+    assert figures["halts"] + figures["halts_missing"] >= 10
+    assert figures["halts"] >= 1
+    assert figures["daemon_exit_codes"] and set(figures["daemon_exit_codes"].values()) == {0}
+    assert len(figures["startup_runs_s"]) >= 3
     assert all(step["rate"] > 0 for step in figures["ingest_steps"])
-    assert set(figures["targets"]) == {
-        "step_p99",
-        "jitter_p99",
-        "overruns_500",
-        "halt_p99",
-        "sim_speed_x",
-        "rss_mb",
-        "startup_s",
-    }
+    for gone in ("jitter_500_us", "overruns_500", "step_no_ekf_us", "snapshot_us"):
+        assert gone not in figures, gone
+    assert set(figures["targets"]) == BENCH_TARGETS
     assert all(isinstance(t["met"], bool) for t in figures["targets"].values())

@@ -127,6 +127,9 @@ def test_exec_start_pre_checks_the_config_exec_start_uses(unit):
         ("RestartSec", "1s"),
         ("TimeoutStopSec", "5s"),
         ("KillSignal", "SIGTERM"),
+        ("KillMode", "mixed"),
+        ("LimitRTPRIO", "50"),
+        ("LimitMEMLOCK", "infinity"),
         ("User", "racbotd"),
         ("Group", "racbotd"),
         ("SupplementaryGroups", "racbot-fpga"),
@@ -152,11 +155,14 @@ def test_unit_has_required_setting(unit, key, expected):
     assert last(unit["Service"], key) == expected
 
 
-def test_real_time_options_are_off(unit):
-    for key in ("CPUSchedulingPolicy", "CPUSchedulingPriority", "CPUAffinity", "Nice"):
+def test_only_the_control_loop_is_real_time(unit):
+    """The loop sets SCHED_FIFO on itself (the unit grants the limit); a unit-wide policy
+    would make the soft side real-time too, so none is set; its priority fits the limit."""
+    for key in ("CPUSchedulingPolicy", "CPUSchedulingPriority", "Nice"):
         assert last(unit["Service"], key) is None
-    text = UNIT.read_text(encoding="utf-8")
-    assert "#CPUSchedulingPolicy=fifo" in text  # documented, commented out
+    from racbotd.config import RacbotdConfig
+
+    assert RacbotdConfig().scheduler.realtime_priority <= int(last(unit["Service"], "LimitRTPRIO"))
 
 
 def test_installs_into_multi_user_target(unit):

@@ -11,6 +11,7 @@ dropped and counted instead, and the hole is seen).
 
 from __future__ import annotations
 
+import collections
 import math
 import os
 import threading
@@ -218,6 +219,16 @@ def test_rotated_files_each_replay_alone_and_as_one(tmp_path):
     whole = replay_recording(str(tmp_path))
     assert whole.identical, whole.summary()
     assert whole.ticks == run.soft.counters.ticks and len(whole.files) == len(paths)
+    # A file's starting state that is not where the previous file's replay arrived is found.
+    objects = list(iter_file(str(paths[2])))
+    objects[1][2]["soft"]["counters"][0] += 1  # ticks
+    _rewrite(paths[2], objects)
+    assert replay_recording(str(paths[2])).identical  # alone: it starts there
+    report = replay_recording(str(tmp_path))
+    # At its start, and at the next file's (the replay went on from the tampered state).
+    assert report.divergences == 2 and report.first is not None
+    assert (report.first.file, report.first.record) == (str(paths[2]), 1)
+    assert report.first.what == "snapshot:soft.counters[0]"
 
 
 def test_a_tampered_counter_read_is_found_at_its_record(eventful_run, tmp_path):
@@ -326,6 +337,11 @@ def test_version_1_garbage_and_truncated_files(eventful_run, tmp_path, capsys):
         replay_recording(str(v1))
     with pytest.raises(RecordingError, match="format version 1"):
         load_recording(str(v1))
+    (tmp_path / "old").mkdir()
+    v1.rename(tmp_path / "old" / v1.name)
+    v1 = tmp_path / "old" / v1.name
+    with pytest.raises(RecordingError, match="format version 1"):  # a directory of them
+        replay_recording(str(tmp_path / "old"))
     junk = tmp_path / f"junk{FILE_SUFFIX}"
     junk.write_bytes(b"\x93\x01\x02")
     for bad in (v1, junk):
@@ -417,6 +433,8 @@ class _LiveOrder:
         self.rec = FlightRecorder(self.config.model_dump(mode="json"), 0, 1 << 40)
         self.channel: list[list[Any]] = []  # soft -> hard, not yet handled
         self.silent = False  # the soft side sends nothing (a stalled soft side)
+        self.lag = 0  # passes of the control loop the soft side is behind
+        self.inbox: collections.deque[list[tuple[str, Any]]] = collections.deque()
         self.seq = 0
         self.k = 0
         self._flush()  # the start's correction, before the first file: carried over
@@ -431,11 +449,19 @@ class _LiveOrder:
     def _events(self) -> None:
         events = list(self.hard.events)
         self.hard.events.clear()
-        for event in events:
-            self.rec.event(event)
-            if event[0] == "snapshot":
-                self.rec.begin_file(event[1], {"hard": event[2], "soft": self.soft.state()})
-            self.soft.on_event(event)
+        self._receive([("H", event) for event in events])
+
+    def _receive(self, records: list[tuple[str, Any]]) -> None:
+        """The soft side takes what the control loop sent (in order), as the shell does."""
+        for kind, item in records:
+            if kind == "T":
+                self.soft.on_tick(item)
+                self.rec.tick(item)
+            else:
+                self.rec.event(item)
+                if item[0] == "snapshot":
+                    self.rec.begin_file(item[1], {"hard": item[2], "soft": self.soft.state()})
+                self.soft.on_event(item)
             self._flush()
 
     def tick(self, frame: bool = True) -> None:
@@ -450,11 +476,14 @@ class _LiveOrder:
             self.hard.soft_alive(t - 0.0002)  # an "alive" (not recorded)
         inputs, out = self.hard.tick(t)
         record = TickRecord(TickTiming(t - 0.00001, 0, 42.0), inputs, out)
-        self.soft.on_tick(record)
-        self.rec.tick(record)
-        self._flush()
-        self._events()
-        if frame and self.k % FRAME_EVERY == 0:
+        events = list(self.hard.events)
+        self.hard.events.clear()
+        # The tick record first, then the pass's events (racbotd.realtime.process); the
+        # soft side may be ``lag`` passes behind.
+        self.inbox.append([("T", record), *(("H", e) for e in events)])
+        while len(self.inbox) > self.lag:
+            self._receive(self.inbox.popleft())
+        if frame and (self.k % FRAME_EVERY == 0 or self.lag):
             x, y, h = self.sim.robot.plant.pose()
             obs = protocol.Observation(robot_id=0, x_m=x, y_m=y, heading_rad=h)
             vf = protocol.VisionFrame(
@@ -485,6 +514,15 @@ class _LiveOrder:
         self.seq += 1
         return self.seq
 
+    def request_snapshot(self) -> None:
+        """As the shell's watchdog does: the request, then a correction on its way."""
+        self.channel.append(["snapshot"])
+        self.rec.rotation_requested()
+        sample = self.soft.last_vision  # the same pose again: a new correction
+        self.rec.fused(self.k * DT, tuple(sample))
+        self.soft.fuse(sample)
+        self._flush()
+
 
 def test_the_daemons_own_order_of_records_replays_identically(tmp_path):
     live = _LiveOrder()
@@ -506,13 +544,22 @@ def test_the_daemons_own_order_of_records_replays_identically(tmp_path):
     assert live.soft.mode == "point"
     live.command(protocol.Halt(seq=live.next_seq(), stamp_s=0.0))  # handled before a tick
     live.run(0.1)
-    live.channel.append(["snapshot"])  # a new file, its snapshot taken before a tick
+    live.request_snapshot()  # a new file, its snapshot taken before a tick
     live.run(0.3)
+    live.lag = 4  # the soft side falls behind: a frame a pass, each correction taken...
+    live.run(0.02)
+    live.request_snapshot()  # ... the next ones after the snapshot, before the file opens
+    live.run(0.02)
+    live.lag = 0
+    live.run(0.1)
     live.rec.flush()
     paths = write_chunks(live.rec.chunks, str(tmp_path), "live")
-    assert len(paths) == 2
+    assert len(paths) == 3
     kinds = [obj[0] for obj in iter_file(paths[1]) if isinstance(obj, list)]
-    assert kinds[:2] == ["S", "P"] and "R" in kinds[:5]  # the tick after the snapshot
+    assert kinds[:2] == ["S", "P"]  # the correction sent after the request
+    assert "R" in kinds and kinds.index("R") < kinds.index("T")  # the tick after the snapshot
+    kinds = [obj[0] for obj in iter_file(paths[2]) if isinstance(obj, list)]
+    assert kinds[:6] == ["S", "P", "P", "P", "P", "P"]  # on their way when it was taken
     events = [e[0] for e in load_recording(str(tmp_path)).events]
     for name in ("soft_timeout", "fault", "fault_cleared", "halt"):
         assert name in events, name
@@ -525,14 +572,18 @@ def test_the_daemons_own_order_of_records_replays_identically(tmp_path):
 
 
 # --- the recorder and the writer --------------------------------------------------------------
-def test_the_recorder_numbers_chunks_and_carries_the_newest_payloads():
+def test_the_recorder_numbers_chunks_and_carries_what_the_snapshot_may_lack():
     recorder = FlightRecorder({}, 0, 1 << 30, chunk_bytes=200)
-    recorder.sent(["correction", 1, 0.0, 0.0, 0.0, 1.0, 1.0], True)  # before any file
+    correction = ["correction", 1, 0.0, 0.0, 0.0, 1.0, 1.0]
+    recorder.sent(correction, True)  # after the control loop's start, before the first file
     recorder.begin_file(0.0, {"hard": {}, "soft": {}})
-    recorder.sent(["plan", 2, ["idle"]], True)
-    recorder.sent(["correction", 3, 0.1, 0.0, 0.0, 1.0, 1.0], False)
     for k in range(20):
         recorder.event(["encoder_glitch", k * DT, k])
+    recorder.sent(["correction", 2, 0.1, 0.0, 0.0, 1.0, 1.0], True)  # before the request
+    recorder.rotation_requested()
+    recorder.sent(["plan", 3, ["idle"]], True)  # on its way while the snapshot is taken
+    recorder.sent(["correction", 4, 0.2, 0.0, 0.0, 1.0, 1.0], True)
+    recorder.sent(["kick", 5, 0.3, 0.31], False)  # never delivered
     recorder.begin_file(0.1, {"hard": {}, "soft": {}})
     recorder.flush()
     files: dict[int, list[Any]] = {}
@@ -541,10 +592,10 @@ def test_the_recorder_numbers_chunks_and_carries_the_newest_payloads():
         unpacker.feed(data)
         files.setdefault(index, []).extend(unpacker)
     first, second = files[0], files[1]
-    assert [r[0] for r in first[1:3]] == ["S", "P"] and first[2][1:3] == ["correction", 1]
+    assert [r[0] for r in first[1:3]] == ["S", "P"] and first[2][1:] == correction
     numbers = [r[1] for r in first if isinstance(r, list) and r[0] == "N"]
     assert numbers == list(range(1, len(numbers) + 1)) and len(numbers) > 3
-    assert [r[:3] for r in second[2:4]] == [["P", "correction", 3], ["P", "plan", 2]]
+    assert [r[:3] for r in second[2:]] == [["P", "plan", 3], ["P", "correction", 4]]
 
 
 def test_writer_keeps_the_directory_under_its_budget_deleting_the_oldest(tmp_path):
@@ -638,3 +689,131 @@ def test_the_default_directory_follows_systemd_then_xdg_then_home():
         "/x/state/racbotd/recordings"
     )
     assert default_directory({"HOME": "/h"}) == "/h/.local/state/racbotd/recordings"
+
+
+def test_a_trajectory_compiled_across_a_file_boundary_replays(tmp_path):
+    """A long setTrajectory still compiling when a new file opens: the directory replays it
+    recompiled; the new file alone takes its plan from the recording."""
+    live = _LiveOrder()
+    live.run(0.2)
+    waypoints = [
+        protocol.Waypoint(x_m=0.05 * k, y_m=0.1 * math.sin(k / 2.0), vx_mps=0.0, vy_mps=0.0)
+        for k in range(1, 20)
+    ]
+    message = protocol.SetTrajectory(seq=live.next_seq(), stamp_s=0.0, waypoints=waypoints)
+    now = live.k * DT + 0.0004
+    live.rec.execute(now, "brain", message, True)
+    job = live.soft.command(message, "brain", now)
+    assert isinstance(job, PlanJob) and not job.advance()
+    live.request_snapshot()
+    live.run(0.01)  # the new file opens while it compiles
+    while not job.advance():
+        pass
+    live.rec.command(live.k * DT + 0.0004, "brain", message, live.soft.finish(job))
+    live._flush()
+    live.run(0.5)
+    live.rec.flush()
+    paths = write_chunks(live.rec.chunks, str(tmp_path), "job")
+    whole = replay_recording(str(tmp_path))
+    assert whole.identical and not whole.notes, whole.summary()
+    alone = replay_recording(paths[1])
+    assert alone.identical, alone.summary()
+    assert "compiled across the file boundary" in alone.summary()
+
+
+def test_a_halt_whose_pwm_clear_fails_and_a_dead_card_replay(tmp_path):
+    run = _Run()
+    run.run(0.2)
+    run.run(0.3, repeat=run.velocity)
+    run.sim.robot.card.inject_fault("write", None, 1)
+    run.command(protocol.Halt(seq=run.next_seq(), stamp_s=run.t))  # its PWM clear raises
+    run.run(0.1)
+    run.sim.robot.card.inject_fault("write", None, 0)  # every write from now on: card dead
+    run.command(protocol.SetPoint(seq=run.next_seq(), stamp_s=run.t, x_m=0.1, y_m=0.0))
+    run.run(0.2)
+    assert run.soft.card_dead
+    [path] = run.save(tmp_path)
+    events = load_recording(str(path)).events
+    halt_fault = next(e for e in events if e[0] == "fault")
+    assert "clearing the PWM on Halt failed" in halt_fault[2]
+    assert "card_dead" in [e[0] for e in events]
+    report = replay_recording(str(path))
+    assert report.identical, report.summary()
+    assert report.tick_errors > 100  # the dead card's hands-off ticks
+
+
+def test_the_snapshots_name_every_attribute_that_evolves():
+    """A new attribute of the soft core or the EKF must be added to its state() (or here,
+    as configuration): otherwise replays diverge after a file boundary."""
+    config = _config()
+    soft = SoftCore(config)
+    saved = {
+        "estimator",
+        "planner",
+        "kicker",
+        "vision_clock",
+        "counters",
+        "outbox",
+        "fault_reason",
+        "card_dead",
+        "operator_halt",
+        "last",
+        "last_vision",
+        "halt_times",
+        "_next_plan_id",
+        "_next_correction_id",
+        "_next_kick_id",
+        "_correction_due",
+    }
+    constants = {"config", "robot_id", "events", "_min_confidence", "_require_localised"}
+    assert set(vars(soft)) == saved | constants
+    assert len(soft.state()) == len(saved) - 2  # the three id counters are one entry
+    ekf_saved = {
+        "_ekf",  # its x and P
+        "_t",
+        "_records",
+        "_base_x",
+        "_base_p",
+        "_base_t",
+        "_open_t0",
+        "_open_ticks",
+        "_obx",
+        "_oby",
+        "_obh",
+        "_x",
+        "_y",
+        "_h",
+        "_c",
+        "_s",
+        "_kl",
+        "_kr",
+        "_last_fused_t",
+        "_localised",
+        "_reloc",
+        "frames_accepted",
+        "frames_rejected_outlier",
+        "frames_dropped_too_old",
+        "frames_dropped_not_finite",
+        "frames_dropped_future",
+        "relocations",
+    }
+    ekf_constants = {
+        "config",
+        "_H",
+        "_R",
+        "_b",
+        "_cal",
+        "_future_tol",
+        "_gate",
+        "_history",
+        "_hjac",
+        "_hx",
+        "_interval",
+        "_inv_b",
+        "_max_records",
+        "_max_replayed",
+        "_max_var",
+        "_n",
+        "_timeout",
+    }
+    assert set(vars(soft.estimator)) == ekf_saved | ekf_constants

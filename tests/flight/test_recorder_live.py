@@ -43,14 +43,15 @@ async def test_a_live_run_is_recorded_and_replays_identically(tmp_path) -> None:
         counters = stack.core.counters
     # The daemon has stopped: everything is on disk.
     recording = load_recording(str(directory))
-    assert recording.tick_count + len(recording.errors) == counters.ticks
+    assert recording.tick_count == counters.ticks  # every tick record the soft side got
     assert len(recording.commands) == counters.commands >= 3
     assert [c.message["type"] for c in recording.commands][-3:] == [
         "SetVelocity",
         "SetPoint",
         "Halt",
     ]
-    assert len(recording.vision) == counters.vision_frames > 10
+    # Frames that came before the first file opened are in its snapshot (the EKF's state).
+    assert 10 < len(recording.vision) <= counters.vision_frames
     assert len(recording.truth) > 10  # the simulated robot's true pose, for the visualiser
     assert recording.ticks["x_m"].max() > 0.1  # it drove
 
@@ -83,9 +84,13 @@ async def test_racbotctl_record_saves_a_window_that_replay_reproduces(tmp_path) 
         assert record.status == 0, record.stderr
     copied = sorted(saved.iterdir())
     everything = sorted(directory.iterdir())
-    # The window's files only: the newest ones (0.5 MiB of records is ~1.4 s at 1 kHz).
+    # The window's files only: consecutive files at the end of the run (0.5 MiB of records
+    # is ~1.2 s at 1 kHz; one more file may have opened between the copy and the stop).
+    names = [p.name for p in everything]
     assert 1 <= len(copied) < len(everything)
-    assert [p.name for p in copied] == [p.name for p in everything][-len(copied) :]
+    start = names.index(copied[0].name)
+    assert [p.name for p in copied] == names[start : start + len(copied)]
+    assert start + len(copied) >= len(names) - 1
     assert [str(p) for p in copied] == record.stdout.split()
 
     replay = await racbotctl("replay", str(saved))

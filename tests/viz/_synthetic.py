@@ -11,7 +11,7 @@ import numpy as np
 
 import protocol
 from racbotd.control.interfaces import Mode
-from racbotd.flight.format import FORMAT_NAME, FORMAT_VERSION, TICK_FIELDS
+from racbotd.flight.format import FORMAT_NAME, FORMAT_VERSION, TICK_FIELDS, TICK_INPUT_FIELDS
 
 CIRCLE_CENTRE_M = (0.5, -0.25)
 CIRCLE_RADIUS_M = 0.6
@@ -74,7 +74,9 @@ def _tick(t_s: float, noise: np.ndarray) -> list:
         adaptation_frozen=False,
         fault=False,
     )
-    return ["T", t_s, 0, 0, False, False, *(values[name] for name in TICK_FIELDS)]
+    inputs = dict.fromkeys(TICK_INPUT_FIELDS, 0)
+    inputs.update(deadline_s=t_s, time_s=t_s, watchdog_tripped=False, outputs_held=False)
+    return ["T", *inputs.values(), *(values[name] for name in TICK_FIELDS)]
 
 
 def write_circle_recording(path: Path, duration_s: float = CIRCLE_PERIOD_S) -> Path:
