@@ -169,7 +169,7 @@ class MotorConfig(_Frozen):
     back_emf_compensation: bool = Field(
         False,
         description="Apply V = R*I + k_e*omega (k_e = 1 / k_i) instead of the paper's "
-        "V = R*I [-]. Source: DESIGN.md on eq. (25). Off reproduces the paper exactly.",
+        "V = R*I [-]. Source: CONTROL.md on eq. (25). Off reproduces the paper exactly.",
     )
     pwm_full_scale_count: int = Field(
         32767,
@@ -754,16 +754,16 @@ class FpgaConfig(_Frozen):
 
     backend: Literal["sim", "hostmot4"] = Field(
         "sim",
-        description="Register window backend [-]: 'sim' = the simulator's HOSTMOT-4 register "
-        "model in the daemon's process, 'hostmot4' = mmap of the real card. Source: DESIGN.md "
-        "(backends behind one interface). Default sim so that a laptop never touches /dev/mem.",
+        description="Register window backend [-]: 'sim' = the simulated card (SIMULATOR.md), "
+        "'hostmot4' = mmap of the real card; the same driver runs over both. Default sim so "
+        "that a laptop never touches /dev/mem.",
     )
     device_path: str = Field(
         "/sys/bus/pci/devices/0000:00:0c.0/resource5",
         min_length=1,
         description="Device file mapped for backend 'hostmot4' [path]: the card's BAR5 "
         "resource file, or /dev/mem with window_offset_bytes = the BAR's physical address. "
-        "Source: hostmot4-registers.md (LinuxCNC hostmot2 maps BAR5 of PLX 9030 cards); the PCI "
+        "Source: Mesa HOSTMOT-4 / LinuxCNC hostmot2 (BAR5 of PLX 9030 cards); the PCI "
         "address is an assumption: find it with `lspci -d 10b5:9030`.",
     )
     window_offset_bytes: int = Field(
@@ -777,8 +777,8 @@ class FpgaConfig(_Frozen):
         ge=HOSTMOT4_WINDOW_MIN_BYTES,
         le=1 << 20,
         multiple_of=4,
-        description="Length of the mapped window [bytes]. Source: hostmot4-registers.md: the "
-        "map ends at 0xCE; 256 covers it (mmap rounds up to a page).",
+        description="Length of the mapped window [bytes]. Source: the register map "
+        "(racbotd/fpga/hostmot4.py) ends at 0xCE; 256 covers it (mmap rounds up to a page).",
     )
     pwm_channel_left: int = Field(
         0, ge=0, le=3, description="PWM generator driving the left motor [0..3]. Source: wiring."
@@ -815,7 +815,7 @@ class FpgaConfig(_Frozen):
         description="WDTimeOut: time without a reload after which the card cuts the PWMs "
         "[us] (about 1 us per count, 16-bit register). Source: assumption: 20 ms = 20 missed "
         "1 kHz ticks, the same bound as control.loop.max_tick_period_s: long enough to ride "
-        "out a GC pause or scheduler hiccup (DESIGN.md measures ~0.6 ms overshoot), short "
+        "out a GC pause or scheduler hiccup (~0.6 ms, `racbot-sim bench`), short "
         "enough that a robot at 1 m/s coasts only ~2 cm before the bridge is cut.",
     )
     pwm_rate_register: int = Field(
@@ -823,7 +823,7 @@ class FpgaConfig(_Frozen):
         ge=1,
         le=0xFFFF,
         description="RATE register [-]: PWM frequency = 33 MHz / 1024 * RATE / 65536. Source: "
-        "hostmot4-registers.md; assumption: 40672 gives 20.0 kHz, above hearing and with a "
+        "Mesa HOSTMOT-4 register map; assumption: 40672 gives 20.0 kHz, above hearing and with a "
         "period (50 us) comparable to the armature's L/R, so the current ripple stays small.",
     )
     kicker_port: Literal["A", "B"] = Field(
@@ -1167,7 +1167,7 @@ class SchedulerConfig(_Frozen):
         "auto",
         description="Wake-up mechanism [-]: timerfd (Linux, absolute deadlines, missed ticks "
         "counted by the kernel) or the event loop's call_at; auto = timerfd where available. "
-        "Source: DESIGN.md, measured by `racbot-sim bench`.",
+        "Source: measured by `racbot-sim bench`.",
     )
     cpu_dma_latency_us: int = Field(
         0,
@@ -1186,20 +1186,23 @@ class SchedulerConfig(_Frozen):
         le=99,
         description="SCHED_FIFO priority of the control loop's process [1..99]; 0: the normal "
         "scheduler. Without the permission (CAP_SYS_NICE, or LimitRTPRIO in the unit) it logs "
-        "one line and runs on the normal scheduler. Source: DESIGN.md: ros2_control's update "
+        "one line and runs on the normal scheduler. Source: ros2_control's update "
         "loop runs at FIFO 50, the priority of threaded IRQ handlers on a PREEMPT_RT kernel.",
     )
-    cpu_affinity: list[Annotated[int, Field(ge=0, le=4095)]] = Field(
-        default_factory=list,
+    cpu_affinity: list[Annotated[int, Field(ge=-4096, le=4095)]] = Field(
+        default_factory=lambda: [-1],
         max_length=64,
-        description="CPUs the control loop's process may run on [cpu numbers]; empty: any. "
-        "Source: assumption: on the robot, pin it to a core the soft side does not favour.",
+        description="CPUs the control loop's process may run on [cpu numbers; negative ones "
+        "count from the last, -1 = the last CPU]; empty: any. A CPU the control loop does not "
+        "share keeps its caches warm: pinned, its CPU use fell from 22 % to 14 % of a core on "
+        "this 2-CPU machine (DAEMON.md). On a machine of one CPU the pin is left out. Source: "
+        "measured; ros2_control pins its update loop too.",
     )
     lock_memory: bool = Field(
         True,
         description="mlockall() in the control loop's process, so a page fault never stalls a "
         "tick [-]; without the permission (LimitMEMLOCK) one log line and it runs on. Source: "
-        "DESIGN.md (ros2_control locks memory).",
+        "ros2_control locks memory too.",
     )
     stats_window_ticks: int = Field(
         10000,

@@ -25,8 +25,9 @@ trips, step duration percentiles), exit 0; 1 if a step failed. It asks for SCHED
 hardware and must not fall behind when the machine is busy.
 
 Clock: a step every 1/``sim.card_rate_hz`` s (default 2 kHz) on absolute CLOCK_MONOTONIC
-deadlines (the daemon's timerfd :class:`~racbotd.daemon.timer.PeriodicTimer`), in an asyncio
-loop that also serves the ground-truth feed (``sim.truth_url`` at ``sim.truth_rate_hz``,
+deadlines, read from a blocking timerfd by a thread of its own (an asyncio timer cost ~50 us
+a wake-up here: a quarter of a core at 2 kHz); the process's asyncio loop serves the
+ground-truth feed (``sim.truth_url`` at ``sim.truth_rate_hz``,
 poses of the plant, published from the step when due, stamped with the step's time; empty
 url: no feed). A step's time ``now`` is its deadline (it runs its start jitter later, tens
 of microseconds): the plant advances on the exact grid, 2 sub-steps of 0.25 ms per 0.5 ms
@@ -131,6 +132,7 @@ import signal
 import struct
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -152,7 +154,6 @@ from racbotd.fpga.simcard import (
 
 if TYPE_CHECKING:
     from racbotd.config import RacbotdConfig
-    from racbotd.daemon.timer import PeriodicTimer
     from sim.disturbances import Disturbance
     from sim.robot import SimulatedRobot
     from sim.truth import TruthPublisher
@@ -483,10 +484,9 @@ class SharedCard:
         self._publish(now)
         if done is not None:
             self._mb32[1] = done
-        truth = self.truth
-        if truth is not None and now >= self._truth_due_s:
+        if self.truth is not None and now >= self._truth_due_s:
             self._truth_due_s = max(self._truth_due_s + self._truth_period_s, now)
-            truth.publish()
+            self.publish_truth(now)
 
     def _advance(self, dt: float) -> None:
         # SimulatedRobot.advance splits dt at a watchdog trip; a remainder of a few ulps
@@ -711,11 +711,21 @@ class SharedCard:
             log.warning(message + " (logged once)", *args)
 
     # --- ground truth -------------------------------------------------------------------------
-    def attach_truth(self, publisher: TruthPublisher, rate_hz: float) -> None:
+    def attach_truth(
+        self,
+        publisher: TruthPublisher,
+        rate_hz: float,
+        publish: Callable[[float], None] | None = None,
+    ) -> None:
         """Publish ``publisher``'s frames from the step, at ``rate_hz`` (it is stopped with
-        the card: :meth:`stop`)."""
+        the card: :meth:`stop`); ``publish(time)``: how a step hands one over (default:
+        ``publisher.publish()`` at once, in the step's thread)."""
         self.truth = publisher
         self._truth_period_s = 1.0 / rate_hz
+        self.publish_truth = publish if publish is not None else (lambda _t: publisher.publish())
+
+    def publish_truth(self, now: float) -> None:
+        """Hand one ground-truth frame over (replaced by :meth:`attach_truth`)."""
 
     async def stop(self) -> None:
         """State stopped on the information page, truth feed closed."""
@@ -783,71 +793,134 @@ async def _start_truth(
     return publisher
 
 
-async def _serve(config: RacbotdConfig, path: str) -> int:
-    from racbotd.daemon.timer import PeriodicTimer, TickInfo
+class _Steps(threading.Thread):
+    """The card's clock: a step every period on absolute CLOCK_MONOTONIC deadlines, read
+    from a blocking timerfd in a thread of its own (the asyncio loop of the process serves
+    only the truth feed). A step's time is its deadline; the kernel counts the deadlines
+    that passed while the thread was held up, so a late step simply has a longer dt."""
 
+    def __init__(
+        self,
+        rate_hz: float,
+        on_step: Callable[[float], None],
+        on_error: Callable[[BaseException], None],
+        stats_window: int,
+    ) -> None:
+        super().__init__(name="card-steps", daemon=True)
+        from racbotd.daemon.timer import LoopStatistics
+        from racbotd.realtime.timerfd import timerfd_api
+
+        self.period_ns = max(1, round(1e9 / rate_hz))
+        self.rate_hz = 1e9 / self.period_ns
+        self.stats = LoopStatistics(stats_window)
+        self._on_step = on_step
+        self._on_error = on_error
+        self._api = timerfd_api()
+        self._fd = self._api.create(nonblocking=False)
+        self._halt = threading.Event()
+
+    def run(self) -> None:
+        fd, period = self._fd, self.period_ns
+        t0 = (time.monotonic_ns() // period + 1) * period
+        self._api.arm_absolute(fd, t0, period)
+        index = 0
+        record, on_step = self.stats.record, self._on_step
+        perf = time.perf_counter
+        try:
+            while not self._halt.is_set():
+                expirations = int.from_bytes(os.read(fd, 8), sys.byteorder)
+                woke = time.monotonic()
+                index += expirations
+                deadline = (t0 + (index - 1) * period) / 1e9
+                t = perf()
+                on_step(deadline)
+                record(woke - deadline, perf() - t, woke, expirations - 1)
+        except BaseException as exc:
+            self._on_error(exc)
+        finally:
+            os.close(fd)
+
+    def stop(self) -> None:
+        """End after the current step (within one period); waits for it."""
+        self._halt.set()
+        if self.is_alive():
+            self.join(timeout=2.0)
+
+
+async def _serve(config: RacbotdConfig, path: str) -> int:
     simcfg = config.sim
     robot_id = config.robot.id
     pid = _owner(path)  # before binding the truth port: a second card names its owner
     if pid is not None:
         raise CardBusyError(path, pid)
+    loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     failure: list[BaseException] = []
     shared: SharedCard | None = None
 
-    def on_tick(info: TickInfo) -> None:
+    def on_step(now: float) -> None:
         assert shared is not None
-        shared.step(info.deadline_s)
+        shared.step(now)
         if shared.steps == 1:
             try:
                 ours = os.stat(path).st_ino == inode
             except OSError:
                 ours = False
             if not ours:  # two cards started on one stale file at once: the other won
-                on_error(CardBusyError(path, _owner(path) or 0))
-                return
-            print(f"card ready: {path} (pid {shared.pid}, {timer.rate_hz:g} Hz)", flush=True)
-            log.info("card running on %s (%s timer)", path, timer.mechanism)
+                raise CardBusyError(path, _owner(path) or 0)
+            print(f"card ready: {path} (pid {shared.pid}, {steps.rate_hz:g} Hz)", flush=True)
+            log.info("card running on %s (timerfd, a thread of its own)", path)
 
-    def on_error(exc: BaseException) -> None:
+    def on_error(exc: BaseException) -> None:  # in the step thread
         log.error("card step failed: %r", exc, exc_info=exc)
         failure.append(exc)
-        stop.set()
+        loop.call_soon_threadsafe(stop.set)
 
-    def card_clock() -> float:  # the time of the step being published
-        return shared.card_time_s if shared is not None else time.monotonic()
+    truth_frame: list[object] = [time.monotonic()]  # the time of the step being published
 
-    timer = PeriodicTimer(simcfg.card_rate_hz, on_tick, on_error=on_error)
+    def card_clock() -> float:
+        return truth_frame[0]  # type: ignore[return-value]
+
+    steps = _Steps(simcfg.card_rate_hz, on_step, on_error, config.scheduler.stats_window_ticks)
     robot = build_robot(config)
     truth = None
     if simcfg.truth_url:
         truth = await _start_truth(
             robot, robot_id, simcfg.truth_url, simcfg.truth_rate_hz, card_clock
         )
-    loop = asyncio.get_running_loop()
+    # The step thread must get the interpreter at once when its timer fires: the loop
+    # thread's work (a truth frame) gives it back within 0.2 ms, not the default 5 ms.
+    sys.setswitchinterval(0.0002)
     inode = -1
     try:
         for signum in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(signum, stop.set)
         try:
-            mapped, inode = create_card_file(path, robot_id=robot_id, rate_hz=timer.rate_hz)
+            mapped, inode = create_card_file(path, robot_id=robot_id, rate_hz=steps.rate_hz)
         except OSError as exc:
             raise _StartError(f"cannot create {path}: {exc.strerror or exc}") from None
-        shared = SharedCard(robot, mapped, robot_id=robot_id, rate_hz=timer.rate_hz)
+        shared = SharedCard(robot, mapped, robot_id=robot_id, rate_hz=steps.rate_hz)
         if truth is not None:
-            shared.attach_truth(truth, simcfg.truth_rate_hz)
+            publisher = truth
+
+            def publish(now: float) -> None:  # in the step thread: sample now, send there
+                poses = publisher.sample(now)
+                if poses is not None:
+                    loop.call_soon_threadsafe(publisher.publish_sampled, now, poses)
+
+            shared.attach_truth(publisher, simcfg.truth_rate_hz, publish)
             truth = None
-        timer.start()
+        steps.start()
         await stop.wait()
     finally:
         # The signal handlers stay until the file is gone: a second SIGTERM (a supervisor's,
         # after the terminal's SIGINT) must not kill the card half-way through its cleanup.
-        timer.stop()
+        steps.stop()
         if truth is not None:
             await truth.stop()
         if shared is not None:
             await shared.stop()
-            _log_summary(shared, timer)
+            _log_summary(shared, steps)
             shared.close()
         with contextlib.suppress(FileNotFoundError):
             if os.stat(path).st_ino == inode:  # never remove a file another card made
@@ -857,8 +930,8 @@ async def _serve(config: RacbotdConfig, path: str) -> int:
     return 1 if failure else 0
 
 
-def _log_summary(shared: SharedCard, timer: PeriodicTimer) -> None:
-    snap = timer.stats.snapshot()
+def _log_summary(shared: SharedCard, steps: _Steps) -> None:
+    snap = steps.stats.snapshot()
     log.info(
         "card stopped: %d steps, %d late (longest gap %.1f ms), %d stalled, %d watchdog "
         "trips, %d implied reloads; step p50 %.0f us, p99 %.0f us, max %.0f us; start "

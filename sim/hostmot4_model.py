@@ -1,8 +1,8 @@
 """Simulated HOSTMOT-4 card: a :class:`RegisterWindow` with the card's layout and semantics.
 
 The daemon's :class:`~racbotd.fpga.hostmot4.Hostmot4Driver` runs unchanged over this model.
-Semantics (register map: ``hostmot4-registers.md``; behaviour not on that page is read from
-LinuxCNC ``hal_m5i20`` and marked "reading" below):
+Semantics (register map: :mod:`racbotd.fpga.hostmot4`; behaviour the map does not say is read
+from LinuxCNC ``hal_m5i20`` and marked "reading" below):
 
 - Counter0..3 / SecCounter0..3 (channels 0..7): 32-bit, wrap. They count the deltas of the
   encoder positions the robot feeds (:meth:`feed_encoder`) while GModeReg counter enable is

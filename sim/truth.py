@@ -1,7 +1,7 @@
 """Ground-truth feed: the plant's true poses, for the fake vision service to observe.
 
-In real time the simulated robot lives in the daemon's process (DESIGN.md, "Where the
-simulated robot lives"); it publishes its true pose here and the fake vision service, in its
+In real time the simulated robot lives in the card's process (``racbot-sim card``); it
+publishes its true pose here and the fake vision service, in its
 own process, subscribes and adds the camera's noise, latency and losses on top.
 
 Wire format: the protocol's own, no new message type. A truth feed is a TCP stream of
@@ -263,17 +263,30 @@ class TruthPublisher:
 
     def publish(self) -> None:
         """Sample the poses now and offer the frame to every subscriber (never blocks)."""
-        if not self._subscribers:
-            return
         now = self._clock()
+        poses = self.sample(now)
+        if poses is not None:
+            self.publish_sampled(now, poses)
+
+    def sample(self, time_s: float) -> tuple[Observation, ...] | None:
+        """The poses at ``time_s`` for a frame (None: no subscriber, or ``poses_at`` failed).
+        Safe in another thread than the event loop's (the card samples in its step)."""
+        if not self._subscribers:
+            return None
         try:
-            poses = tuple(self._poses_at(now))
+            return tuple(self._poses_at(time_s))
         except Exception:
             self.poses_errors += 1
             if self.poses_errors == 1:  # once with the traceback, then only counted
-                log.exception("poses_at(%.3f) failed; such frames are skipped", now)
+                log.exception("poses_at(%.3f) failed; such frames are skipped", time_s)
+            return None
+
+    def publish_sampled(self, time_s: float, poses: tuple[Observation, ...] | None) -> None:
+        """Offer a frame of ``poses`` sampled at ``time_s`` to every subscriber (in the event
+        loop's thread; never blocks)."""
+        if poses is None:
             return
-        frame = (self.frames_published, now, poses)
+        frame = (self.frames_published, time_s, poses)
         self.frames_published += 1
         for subscriber in self._subscribers:
             subscriber.queue.put(frame)

@@ -1,7 +1,7 @@
 """Where the card's registers are: the robot's card (``hostmot4``) or the simulated one (``sim``).
 
 Either way the registers are a memory-mapped window driven by the same
-:class:`~racbotd.fpga.hostmot4.Hostmot4Driver` (DESIGN.md: one interface, the same driver
+:class:`~racbotd.fpga.hostmot4.Hostmot4Driver` (one interface, the same driver
 code on the robot and in every simulated test):
 
 - ``hostmot4``: the card's PCI register window (``fpga.device_path`` at

@@ -32,7 +32,7 @@ from racbotd.realtime.records import (
     MAX_RECORD_BYTES,
     RecordError,
     TickRecord,
-    decode,
+    decode_all,
     encode_message,
 )
 
@@ -47,8 +47,9 @@ SOCKET_BUFFER_BYTES = 4 * 1024 * 1024
 """Asked for each direction of the channel (the kernel caps it at net.core.*mem_max): the
 soft side may fall behind by this many tick records' bytes before records are dropped."""
 STOP_TIMEOUT_S = 3.0
-RECORDS_PER_CALLBACK = 32
-"""Records handled per readiness callback (~0.5 ms of work at most): after a stall of this
+RECORDS_PER_CALLBACK = 2
+"""Datagrams handled per readiness callback (8 tick records, ~0.3 ms of work at most): after
+a stall of this
 side a backlog of tick records is worked off between other callbacks (a Halt arriving on a
 link meanwhile is read at the next turn, not behind the whole backlog)."""
 
@@ -193,16 +194,17 @@ class ControlLoop:
                 self._close_channel()
                 return
             try:
-                record = decode(data)
+                records = decode_all(data)
             except RecordError as exc:
                 self.bad_records += 1
                 log.error("control loop sent a bad record: %s", exc)
                 continue
-            self.records_in += 1
-            if isinstance(record, TickRecord):
-                on_tick(record)
-            else:
-                on_event(record)
+            for record in records:
+                self.records_in += 1
+                if isinstance(record, TickRecord):
+                    on_tick(record)
+                else:
+                    on_event(record)
         now = self._clock()
         if now - self._last_sent_s >= ALIVE_PERIOD_S:
             self.send(["alive"])

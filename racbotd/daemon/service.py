@@ -1,6 +1,6 @@
 """The asyncio shell of racbotd's soft side, and the supervisor of its control loop.
 
-racbotd is two processes (DESIGN.md, "Hard and soft tasks"): this one (asyncio, uvloop)
+racbotd is two processes (DAEMON.md, "Shape"): this one (asyncio, uvloop)
 runs the links, the codec, the control socket, Telemetry and Status, the flight recorder,
 the planner and the EKF around a :class:`~racbotd.daemon.core.SoftCore`; the control loop
 (:mod:`racbotd.realtime`) runs the 1 kHz tick in a process of its own, started and watched
@@ -942,6 +942,11 @@ class _Commands:
         daemon = self._daemon
         clock = time.perf_counter
         while self._job is not None:
+            # Yield first: what is already waiting (the rest of a burst of frames: a Halt
+            # behind the trajectory) runs before the next slice.
+            await asyncio.sleep(0)
+            if self._job is None:
+                return
             job, pending = self._job
             end = clock() + PLAN_SLICE_S
             finished = False
@@ -953,14 +958,13 @@ class _Commands:
                     break
             if finished:
                 self._job = None
+                self._task = None
                 daemon._answer(pending, daemon.core.finish(job))
                 daemon._flush_outbox()
+                # The commands that waited, in order; a new job gets a task of its own.
                 while self._waiting and self._job is None:
                     self._run(self._waiting.popleft())
-                if self._job is None:
-                    return
-                continue
-            await asyncio.sleep(0)
+                return
 
     def drop_all(self, why: str) -> None:
         """Drop the job being compiled and every waiting command; each answered

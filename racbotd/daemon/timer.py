@@ -14,7 +14,7 @@ Two mechanisms, same semantics:
   deadline. Its resolution is the loop's: about 1 ms on uvloop, ~1 ms late on the stock loop
   (epoll's millisecond timeout is rounded up).
 
-DESIGN.md, "Real time in Python, measured here": measure against a bare timer floor in the
+On a shared machine, measure against a bare timer floor in the
 same run; :func:`measure_timer_jitter` does that (``python -m racbotd.daemon.timer``).
 """
 

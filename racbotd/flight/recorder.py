@@ -79,7 +79,11 @@ class FlightRecorder:
         self._chunk_bytes = chunk_bytes
         self._sink = sink if sink is not None else self.chunks.append
         self._pack = msgpack.Packer(use_bin_type=True).pack
-        self._buf = bytearray()
+        # Packed records, or callables that pack one (a command's message is packed when the
+        # chunk is handed over, not in the callback that executes it: a 256-waypoint
+        # setTrajectory costs ~0.5 ms to dump, and a Halt may be right behind it).
+        self._buf: list[bytes | Callable[[], bytes]] = []
+        self._buf_bytes = 0
         self._file_bytes = 0
         self._chunk = 0  # number of the chunk being filled, in the current file
         self._opening = False
@@ -139,20 +143,27 @@ class FlightRecorder:
     def flush(self) -> None:
         """Hand what is buffered to the sink as one chunk."""
         if self._buf and self.file_index >= 0:
-            self._sink((self.file_index, bytes(self._buf)))
+            data = b"".join(part if isinstance(part, bytes) else part() for part in self._buf)
+            self._sink((self.file_index, data))
             if not self._opening:
                 self._chunk += 1
         self._buf.clear()
+        self._buf_bytes = 0
 
-    def _append(self, data: bytes) -> None:
+    def _append(self, data: bytes | Callable[[], bytes], size_bytes: int = 0) -> None:
+        """A packed record (or a callable packing it when the chunk is flushed, counted as
+        ``size_bytes``)."""
         buf = self._buf
         if not buf and not self._opening and self.file_index >= 0:
             marker = self._pack(("N", self._chunk))
-            buf += marker
+            buf.append(marker)
+            self._buf_bytes += len(marker)
             self._file_bytes += len(marker)
-        buf += data
-        self._file_bytes += len(data)
-        if len(buf) >= self._chunk_bytes:
+        size = len(data) if isinstance(data, bytes) else size_bytes
+        buf.append(data)
+        self._buf_bytes += size
+        self._file_bytes += size
+        if self._buf_bytes >= self._chunk_bytes:
             self.flush()
         if self._file_bytes >= self._max_file_bytes:
             self.rotation_due = True
@@ -188,11 +199,14 @@ class FlightRecorder:
     def execute(self, time_s: float, source: str, message: Any, may_release_halt: bool) -> None:
         """A command handed to the soft core now (its answer follows in a ``C`` record,
         later when it is a trajectory compiled in slices)."""
-        self._append(
-            self._pack(
-                ("X", time_s, source, message.model_dump(exclude_none=True), may_release_halt)
-            )
-        )
+        pack = self._pack
+
+        def packed() -> bytes:
+            wire = message.model_dump(exclude_none=True)
+            return pack(("X", time_s, source, wire, may_release_halt))
+
+        waypoints = getattr(message, "waypoints", None)
+        self._append(packed, 64 + 40 * (len(waypoints) if waypoints else 0))
 
     def command(self, time_s: float, source: str, message: Any, result: Any) -> None:
         """One command and its answer (``result``: Accepted, KickPulse or Refused)."""

@@ -1,7 +1,7 @@
 """HOSTMOT-4 driver: the card's register protocol over any :class:`RegisterWindow`.
 
-Register map and bit meanings: ``/work/shared/reference/hostmot4-registers.md`` (Mesa
-4I65/5I20 HOSTMOT-4, LinuxCNC ``hal_m5i20``/REGMAP4E). Names below follow that page.
+Register map and bit meanings: the constants below (Mesa 4I65/5I20 HOSTMOT-4, as LinuxCNC's
+``hal_m5i20``/REGMAP4E name them); SIMULATOR.md describes their semantics.
 
 Lifecycle (ros2_control style): :meth:`Hostmot4Driver.configure` once (safe, ordered), then
 per control tick :meth:`latch_and_read_counts`, :meth:`write_pwm`, :meth:`reload_watchdog`
@@ -9,7 +9,8 @@ per control tick :meth:`latch_and_read_counts`, :meth:`write_pwm`, :meth:`reload
 :meth:`shutdown` at the end or on any fault (PWMs cleared before anything else).
 
 The per-tick methods allocate nothing but the returned tuple: offsets, masks and bound
-methods are looked up once in ``__init__``.
+methods are looked up once in ``__init__``; over the card's mmap (a window offering
+``register_views``) they go straight to its 16/32-bit cells, their offsets checked once.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import time
 from typing import TYPE_CHECKING
 
 from racbotd.control.motor import pwm_word_to_register
-from racbotd.fpga.window import RegisterAccessError, RegisterWindow
+from racbotd.fpga.window import RegisterAccessError, RegisterWindow, check_access
 
 if TYPE_CHECKING:  # pydantic models at type-check time only: the control loop's
     # process never imports pydantic (it gets the validated values as plain attributes)
@@ -127,6 +128,8 @@ GMODE_IRQ_MASK = 1 << 5
 GMODE_IRQ_STATUS = 1 << 6  # status
 GMODE_STOP_ON_WATCHDOG = 1 << 7  # SOT
 
+_I_GCONT, _I_GMODE, _I_WDTIMER = REG_GCONTREG >> 1, REG_GMODEREG >> 1, REG_WDTIMER >> 1
+"""Their cells in a window's 16-bit view."""
 CONFIGURE_SETTLE_S = 0.05
 """How long :meth:`Hostmot4Driver.configure` waits for the watchdog to run after its reload
 [s] (the simulated card takes up to one step, 0.5 ms; a busy machine more)."""
@@ -184,6 +187,10 @@ class Hostmot4Driver:
         "_cfg",
         "_ctr_l",
         "_ctr_r",
+        "_i_ctr_l",
+        "_i_ctr_r",
+        "_i_pwm_l",
+        "_i_pwm_r",
         "_inv_ctr_l",
         "_inv_ctr_r",
         "_inv_pwm_l",
@@ -195,6 +202,8 @@ class Hostmot4Driver:
         "_pwm_r",
         "_read16",
         "_read32",
+        "_v16",
+        "_v32",
         "_window",
         "_write16",
         "_write32",
@@ -219,6 +228,21 @@ class Hostmot4Driver:
         self._kick_port = REG_PORTA if a else REG_PORTB
         self._kick_ddr = REG_PORTA_DDR if a else REG_PORTB_DDR
         self._kick_mask = 1 << config.kicker_bit
+        # The per-tick registers through the window's cells when it offers them (the mmap of
+        # the card): offsets checked here once, then one load or store each per access.
+        views_of = getattr(window, "register_views", None)
+        views = views_of() if callable(views_of) else None
+        self._v16: memoryview | None = None
+        self._v32: memoryview | None = None
+        if views is not None:
+            size = window.size_bytes
+            for offset in (REG_GCONTREG, REG_GMODEREG, REG_WDTIMER, self._pwm_l, self._pwm_r):
+                check_access(offset, 2, size)
+            for offset in (self._ctr_l, self._ctr_r):
+                check_access(offset, 4, size)
+            self._v16, self._v32 = views
+        self._i_ctr_l, self._i_ctr_r = self._ctr_l >> 2, self._ctr_r >> 2
+        self._i_pwm_l, self._i_pwm_r = self._pwm_l >> 1, self._pwm_r >> 1
 
     @property
     def config(self) -> FpgaConfig:
@@ -296,10 +320,18 @@ class Hostmot4Driver:
     def latch_and_read_counts(self) -> tuple[int, int]:
         """Latch all counters (one instant), then read (left, right) as unsigned 32-bit
         values, negated modulo 2**32 for an inverted wheel."""
-        self._write16(REG_GCONTREG, GCONT_LATCH_ALL_COUNTERS)
-        read32 = self._read32
-        left = read32(self._ctr_l)
-        right = read32(self._ctr_r)
+        v16 = self._v16
+        if v16 is not None:
+            v16[_I_GCONT] = GCONT_LATCH_ALL_COUNTERS
+            v32 = self._v32
+            assert v32 is not None
+            left = v32[self._i_ctr_l]
+            right = v32[self._i_ctr_r]
+        else:
+            self._write16(REG_GCONTREG, GCONT_LATCH_ALL_COUNTERS)
+            read32 = self._read32
+            left = read32(self._ctr_l)
+            right = read32(self._ctr_r)
         if self._inv_ctr_l:
             left = -left & _MASK32
         if self._inv_ctr_r:
@@ -316,12 +348,21 @@ class Hostmot4Driver:
             word_left = _invert_word(word_left)
         if self._inv_pwm_r:
             word_right = _invert_word(word_right)
+        v16 = self._v16
+        if v16 is not None:
+            v16[self._i_pwm_l] = pwm_word_to_register(word_left)
+            v16[self._i_pwm_r] = pwm_word_to_register(word_right)
+            return
         self._write16(self._pwm_l, pwm_word_to_register(word_left))
         self._write16(self._pwm_r, pwm_word_to_register(word_right))
 
     def reload_watchdog(self) -> None:
         """Reload WDTimer from WDTimeOut (GContReg bit 4): once per tick, after write_pwm."""
-        self._write16(REG_GCONTREG, GCONT_RELOAD_WATCHDOG)
+        v16 = self._v16
+        if v16 is not None:
+            v16[_I_GCONT] = GCONT_RELOAD_WATCHDOG
+        else:
+            self._write16(REG_GCONTREG, GCONT_RELOAD_WATCHDOG)
 
     # --- other -----------------------------------------------------------------------------
     def clear_all_pwm(self) -> None:
@@ -343,6 +384,9 @@ class Hostmot4Driver:
 
     def watchdog_tripped(self) -> bool:
         """SOT set and WDTimer at 0: the card has cut the PWMs (hal_m5i20's estop-in)."""
+        v16 = self._v16
+        if v16 is not None:
+            return bool(v16[_I_GMODE] & GMODE_STOP_ON_WATCHDOG) and v16[_I_WDTIMER] == 0
         return bool(self._read16(REG_GMODEREG) & GMODE_STOP_ON_WATCHDOG) and (
             self._read16(REG_WDTIMER) == 0
         )

@@ -130,6 +130,15 @@ class MmapRegisterWindow(RegisterWindow):
     def _closed(self, offset: int, width: int) -> RegisterAccessError:
         return RegisterAccessError(offset, width, f"window on {self._path!r} is closed")
 
+    def register_views(self) -> tuple[memoryview, memoryview] | None:
+        """The window as 16- and 32-bit cells (index = offset // width), for a driver that
+        checked its own offsets once and accesses them every tick (one aligned load or store
+        each, without this class's per-access checks). None on a big-endian host (values
+        must be swapped) or once closed."""
+        if _SWAP or self._v16 is None or self._v32 is None:
+            return None
+        return self._v16, self._v32
+
     def read16(self, offset: int) -> int:
         """See :meth:`RegisterWindow.read16`."""
         v = self._v16

@@ -332,8 +332,9 @@ class HardCore:
             self._event("card_dead", now_s, reason)
         self._stage = ""
         new = self.fault_reason is None
+        if new or reason != self.fault_reason:  # a card failing every tick: one event
+            self._event("fault", now_s, reason, failures, new)
         self.fault_reason = reason
-        self._event("fault", now_s, reason, failures, new)
 
     def _clear_fault(self, now_s: float, plan_id: int) -> bool:
         """Leave the fault: the card configured again, the step restarted from the pose it

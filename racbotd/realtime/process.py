@@ -32,6 +32,7 @@ import collections
 import contextlib
 import ctypes
 import gc
+import math
 import os
 import select
 import signal
@@ -40,14 +41,17 @@ import struct
 import sys
 import time
 import traceback
+from collections.abc import Sequence
 from typing import Any
 
 from racbotd.fpga.hostmot4 import Hostmot4Driver
 from racbotd.fpga.mmap_window import MmapRegisterWindow
+from racbotd.fpga.window import FpgaError
 from racbotd.realtime.core import HardCore
 from racbotd.realtime.params import Params
 from racbotd.realtime.records import (
     MAX_RECORD_BYTES,
+    TICKS_PER_DATAGRAM,
     RecordError,
     TickRecord,
     decode,
@@ -71,6 +75,17 @@ _PR_SET_PDEATHSIG = 1
 CPU_DMA_LATENCY_PATH = "/dev/cpu_dma_latency"
 
 
+def _log(level: str, message: str) -> None:
+    """One line on stderr in racbotd's log format (this process has no logging module):
+    timestamped, unless journald stamps the lines itself."""
+    prefix = ""
+    if not os.environ.get("JOURNAL_STREAM"):
+        now = time.time()
+        prefix = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(now))
+        prefix += f",{int(now % 1 * 1000):03d} "
+    print(f"{prefix}{level} racbotd.loop: {message}", file=sys.stderr, flush=True)
+
+
 def _libc() -> ctypes.CDLL:
     return ctypes.CDLL(None, use_errno=True)
 
@@ -89,12 +104,13 @@ def _scheduling(params: Any) -> tuple[list[str], int | None]:
             lines.append(
                 f"memory not locked: mlockall: {os.strerror(err)} (LimitMEMLOCK in the unit)"
             )
-    if sched.cpu_affinity:
+    cpus = affinity_cpus(sched.cpu_affinity, os.sched_getaffinity(0))
+    if cpus:
         try:
-            os.sched_setaffinity(0, set(sched.cpu_affinity))
-            lines.append(f"CPU affinity {sorted(sched.cpu_affinity)}")
+            os.sched_setaffinity(0, cpus)
+            lines.append(f"CPU affinity {sorted(cpus)}")
         except OSError as exc:
-            lines.append(f"CPU affinity {list(sched.cpu_affinity)} refused: {exc.strerror}")
+            lines.append(f"CPU affinity {sorted(cpus)} refused: {exc.strerror}")
     if sched.realtime_priority > 0:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(sched.realtime_priority))
@@ -108,6 +124,18 @@ def _scheduling(params: Any) -> tuple[list[str], int | None]:
     if line:
         lines.append(line)
     return lines, fd
+
+
+def affinity_cpus(configured: Sequence[int], allowed: set[int]) -> set[int]:
+    """The CPUs of ``scheduler.cpu_affinity``: CPU numbers, negative ones counting from the
+    last of the ``allowed`` ones (-1: the last); empty: no pin, and none where only one CPU
+    is allowed. A negative number beyond the allowed ones is left out."""
+    if not configured or len(allowed) < 2:
+        return set()
+    ordered = sorted(allowed)
+    cpus = {cpu for cpu in configured if cpu >= 0}
+    cpus |= {ordered[cpu] for cpu in configured if -len(ordered) <= cpu < 0}
+    return cpus
 
 
 def hold_cpu_dma_latency(
@@ -135,8 +163,13 @@ def hold_cpu_dma_latency(
 
 
 class _Channel:
-    """The non-blocking sending side of the channel: tick records dropped when full, events
-    kept (bounded) and sent first when it takes again."""
+    """The non-blocking sending side of the channel.
+
+    Tick records are gathered :data:`~racbotd.realtime.records.TICKS_PER_DATAGRAM` to a
+    datagram (one system call and one wake-up of the soft side per few ticks instead of
+    every tick), sent at once when an event follows them (order kept); a full channel drops
+    them and counts them. Events are kept (bounded) and sent first when it takes again.
+    """
 
     def __init__(self, sock: socket.socket) -> None:
         self.sock = sock
@@ -144,8 +177,11 @@ class _Channel:
         self.dropped = 0
         self._dropped_reported = 0
         self._send = sock.send
+        self._batch: list[bytes] = []
 
     def events(self, events: list[list[Any]]) -> None:
+        """Queue events behind the ticks before them (sent by :meth:`flush`)."""
+        self.send_ticks()
         for event in events:
             if len(self.pending) < MAX_PENDING_EVENTS:
                 self.pending.append(encode_message(*event))
@@ -163,18 +199,30 @@ class _Channel:
         return True
 
     def tick(self, datagram: bytes, now_s: float) -> None:
+        """One tick record; sent with the ones before it once there are enough."""
+        batch = self._batch
+        batch.append(datagram)
+        if len(batch) >= TICKS_PER_DATAGRAM:
+            self.send_ticks(now_s)
+
+    def send_ticks(self, now_s: float = math.nan) -> None:
+        """Send the gathered tick records now (dropped and counted if the channel is full)."""
+        batch = self._batch
+        if not batch:
+            return
+        count = len(batch)
         if self.dropped != self._dropped_reported and self.flush():
             self.pending.append(
                 encode_message("dropped", now_s, self.dropped - self._dropped_reported)
             )
             self._dropped_reported = self.dropped
-        if not self.flush():
-            self.dropped += 1
-            return
         try:
-            self._send(datagram, socket.MSG_DONTWAIT)
+            if not self.flush():
+                raise BlockingIOError
+            self._send(b"".join(batch), socket.MSG_DONTWAIT)
         except BlockingIOError:
-            self.dropped += 1
+            self.dropped += count
+        batch.clear()
 
 
 def run(sock: socket.socket) -> int:
@@ -183,10 +231,10 @@ def run(sock: socket.socket) -> int:
     try:
         init = decode(sock.recv(MAX_RECORD_BYTES))
     except (TimeoutError, OSError, RecordError) as exc:
-        print(f"racbotd control loop: no init record: {exc}", file=sys.stderr)
+        _log("ERROR", f"no init record: {exc}")
         return EXIT_FAILED
     if isinstance(init, TickRecord) or init[0] != "init":
-        print("racbotd control loop: the first record was not init", file=sys.stderr)
+        _log("ERROR", "the first record was not init")
         return EXIT_FAILED
     _, config, path, offset, size = init
     params = Params(config)
@@ -194,7 +242,7 @@ def run(sock: socket.socket) -> int:
     channel = _Channel(sock)
     try:
         window = MmapRegisterWindow(path, offset, size)
-    except OSError as exc:  # FpgaOpenError is one
+    except (OSError, FpgaError) as exc:  # the soft side says why, with the path
         channel.events([["fatal", time.monotonic(), f"cannot map the card: {exc}"]])
         channel.flush()
         return EXIT_FAILED
@@ -205,11 +253,13 @@ def run(sock: socket.socket) -> int:
     try:
         return _loop(sock, channel, core, params, lines)
     except BaseException:
-        traceback.print_exc()
+        failure = traceback.format_exc()
         try:
             core.shutdown()
+            cleared = "PWM cleared"
         except Exception:
-            traceback.print_exc()
+            cleared = "clearing the PWM failed too:\n" + traceback.format_exc()
+        _log("CRITICAL", f"the control loop failed ({cleared}):\n{failure}")
         return EXIT_FAILED
     finally:
         window.close()
@@ -280,10 +330,7 @@ def _loop(
                 if mask & hup and running:
                     running = False
                     status = EXIT_SOFT_GONE
-                    print(
-                        "racbotd control loop: the daemon's soft side went away: PWM cleared",
-                        file=sys.stderr,
-                    )
+                    _log("ERROR", "the daemon's soft side went away: PWM cleared")
             elif fd == timer_fd:
                 try:
                     expirations = int.from_bytes(read(timer_fd, 8), sys.byteorder)
@@ -312,6 +359,7 @@ def _loop(
                 channel.events(core.events)
                 channel.flush()
     core.shutdown()
+    channel.send_ticks()
     core.events.append(["stopped", monotonic(), status, channel.dropped])
     channel.events(core.events)
     channel.flush()

@@ -4,11 +4,12 @@ The two processes talk over one ``AF_UNIX`` ``SOCK_SEQPACKET`` socket pair: each
 one datagram (boundaries kept, order kept, bounded by the socket buffers), sent without
 blocking; a side that cannot send drops and counts, it never waits.
 
-- **Tick records** (hard -> soft, one per tick) are a fixed ``struct`` (:data:`TICK`,
-  kind byte ``T``): the tick's timing, its inputs (time, counter reads, watchdog state, the
-  ids of the plan, correction and kick in force, the odometry) and the 43 outputs of the
-  control step (:class:`~racbotd.control.StepOutput`). The soft side's EKF propagates on
-  the travels, Telemetry and the recorder read the outputs.
+- **Tick records** (hard -> soft, one per tick, :data:`TICKS_PER_DATAGRAM` to a datagram)
+  are a fixed ``struct`` (:data:`TICK`, kind byte ``T``): the tick's timing, its inputs
+  (time, counter reads, watchdog state, the ids of the plan, correction and kick in force,
+  the odometry) and the 43 outputs of the control step
+  (:class:`~racbotd.control.StepOutput`). The soft side's EKF propagates on the travels,
+  Telemetry and the recorder read the outputs.
 - **Messages** (both ways, kind byte ``M``) are msgpack arrays whose first element names
   them: soft -> hard :data:`TO_HARD` (``init``, ``halt``, ``plan``, ``correction``,
   ``kick``, ``alive``, ``snapshot``, ``stop``); hard -> soft events :data:`EVENTS`.
@@ -31,17 +32,23 @@ __all__ = [
     "EVENTS",
     "MAX_RECORD_BYTES",
     "TICK",
+    "TICKS_PER_DATAGRAM",
     "TO_HARD",
     "RecordError",
     "TickInputs",
     "TickRecord",
     "TickTiming",
     "decode",
+    "decode_all",
     "encode_message",
     "encode_tick",
     "message",
 ]
 
+TICKS_PER_DATAGRAM = 4
+"""Tick records per datagram (4 ms at 1 kHz): the control loop sends a few at once, so the
+channel costs it one system call, and the soft side one wake-up, per few ticks. An event
+sends the ticks before it at once."""
 MAX_RECORD_BYTES = 256 * 1024
 """Largest datagram either side sends (a 256-waypoint plan is ~60 KiB); the socket buffers
 are sized for it."""
@@ -185,3 +192,14 @@ def decode(datagram: bytes) -> TickRecord | list[Any]:
             raise RecordError("a message must be a non-empty array starting with its name")
         return body
     raise RecordError(f"unknown record kind {kind!r}")
+
+
+def decode_all(datagram: bytes) -> list[TickRecord | list[Any]]:
+    """Every record of a datagram: several tick records back to back, or one message;
+    RecordError as :func:`decode`."""
+    size = TICK.size
+    if datagram[:1] == b"T" and len(datagram) > size:
+        if len(datagram) % size:
+            raise RecordError(f"tick records of {len(datagram)} bytes, not a multiple of {size}")
+        return [decode(datagram[i : i + size]) for i in range(0, len(datagram), size)]
+    return [decode(datagram)]

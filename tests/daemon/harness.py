@@ -166,6 +166,13 @@ class Stack:
         """The simulated robot as the card process reports it (pose(), state)."""
         return CardPlant(self.card)
 
+    async def halt_cleared_after(self, sent_s: float) -> float:
+        """When the control loop cleared the PWM for the first Halt after ``sent_s`` (its
+        clock, read right before the three register writes; its ``halt`` event)."""
+        times = self.core.halt_times
+        await wait_until(lambda: any(t > sent_s for t in times.values()))
+        return min(t for t in times.values() if t > sent_s)
+
     @property
     def loop_pid(self) -> int:
         """The pid of the daemon's control-loop process."""

@@ -28,6 +28,7 @@ import pytest
 
 import protocol
 from racbotd.control_client import ControlClient
+from racbotd.fpga.simcard import SimCardFile
 from sim._procs import free_port
 
 pytestmark = pytest.mark.skipif(
@@ -72,7 +73,8 @@ def workdir() -> Iterator[Path]:
 
 
 def write_config(workdir: Path, extra: str = "", name: str = "racbotd.toml") -> tuple[Path, Path]:
-    """A config file whose links go to free ports where nothing listens; (file, socket path)."""
+    """A config file whose links go to free ports where nothing listens, and whose simulated
+    card is ``workdir/card``; (file, socket path)."""
     control = workdir / "control.sock"
     config = workdir / name
     config.write_text(
@@ -82,10 +84,30 @@ def write_config(workdir: Path, extra: str = "", name: str = "racbotd.toml") -> 
         f'control_socket_path = "{control}"\n'
         "[sim]\n"
         'truth_url = ""\n'
+        f'card_path = "{workdir / "card"}"\n'
         "[recorder]\n"
         f'directory = "{workdir / "recordings"}"\n' + extra
     )
     return config, control
+
+
+def start_card(processes: list[Process], workdir: Path, config: Path) -> Process:
+    """The simulated card on ``workdir/card`` (the config's), running before this returns."""
+    card = Process(
+        "card",
+        ["sim.cli", "card", "--config", str(config), "--path", str(workdir / "card")],
+        workdir,
+        _env(),
+    )
+    processes.append(card)
+    deadline = time.monotonic() + READY_TIMEOUT_S
+    while not (workdir / "card").exists():
+        if card.popen.poll() is not None or time.monotonic() > deadline:
+            pytest.fail(f"the simulated card did not start:\n{card.stderr()[-2000:]}")
+        time.sleep(0.02)
+    with SimCardFile(str(workdir / "card")) as info:
+        info.wait_running(READY_TIMEOUT_S)
+    return card
 
 
 class NotifySocket:
@@ -244,6 +266,7 @@ def assert_ready_watchdog_and_clean_stop(
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
 def test_ready_watchdog_then_a_clean_stop_on_a_signal(workdir, notify, processes, signum):
     config, control = write_config(workdir)
+    start_card(processes, workdir, config)
     process = racbotd(
         processes,
         workdir,
@@ -265,6 +288,7 @@ def test_ready_watchdog_then_a_clean_stop_on_a_signal(workdir, notify, processes
 # --- the control socket -------------------------------------------------------------------------
 def test_control_socket_mode_status_and_second_daemon_refused(workdir, notify, processes):
     config, control = write_config(workdir)
+    start_card(processes, workdir, config)
     first = racbotd(processes, workdir, "--config", str(config), NOTIFY_SOCKET=notify.path)
     notify.wait_for(is_ready, READY_TIMEOUT_S, first)
     info = os.lstat(control)
@@ -304,6 +328,7 @@ def test_control_socket_mode_status_and_second_daemon_refused(workdir, notify, p
 
 def test_stale_control_socket_of_a_killed_daemon_is_taken_over(workdir, notify, processes):
     config, control = write_config(workdir)
+    start_card(processes, workdir, config)
     killed = racbotd(processes, workdir, "--config", str(config), NOTIFY_SOCKET=notify.path)
     notify.wait_for(is_ready, READY_TIMEOUT_S, killed)
     killed.kill()  # SIGKILL: no cleanup, the socket file stays with nobody listening
@@ -380,7 +405,8 @@ def test_sim_robot_forces_the_sim_backend(workdir, notify, processes):
     assert process.stop(signal.SIGTERM) == 0, process.stderr()[-3000:]
     notify.wait_for(lambda ls: "STOPPING=1" in ls, 1.0)
     stderr = process.stderr()
-    assert "sim backend forced" in stderr and "backend sim opened" in stderr, stderr
+    assert "sim backend forced" in stderr and "card: sim (" in stderr, stderr
+    assert "card running on" in stderr  # racbot-sim robot started the card itself
     assert "PWM cleared, outputs disabled" in stderr
     assert not control.exists()
 
@@ -423,4 +449,5 @@ def test_live_demo_json(workdir):
     assert summary["halt_ok"] is True, summary
     assert summary["final_pose_error_m"] is not None, summary
     assert summary["final_pose_error_m"] < 0.02, summary
-    assert summary["exit_codes"] == {"brain": 0, "racbotd": 0, "vision": 0}, summary
+    assert summary["exit_codes"] == {"brain": 0, "racbotd": 0, "vision": 0, "card": 0}, summary
+    assert summary["failures"] == [] and summary["fault_held"] is False, summary

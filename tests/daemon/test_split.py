@@ -2,8 +2,8 @@
 frame costs the control loop nothing.
 
 The daemon of tests/daemon/harness.py (soft side in this event loop, control loop and card
-in processes of their own). Times are measured on the card's side (its information page:
-the card step that saw the PWM registers go to zero, 0.5 ms resolution); bounds generous.
+in processes of their own). A Halt's latency is from the brain's send to the control loop's
+clear of the card's PWM registers (both CLOCK_MONOTONIC); bounds generous.
 """
 
 from __future__ import annotations
@@ -85,12 +85,10 @@ async def test_a_halt_behind_a_256_waypoint_trajectory_clears_the_pwm_within_5_m
         halt = brain.session.next_seq()
         sent_at = brain.send(protocol.Halt(seq=halt, stamp_s=time.monotonic()))
         await wait_until(lambda: bool(brain.replies_to(halt)))
-        await wait_until(lambda: stack.truth().last_pwm_zero_s > sent_at)
-        latency_s = stack.truth().last_pwm_zero_s - sent_at
+        latency_s = await stack.halt_cleared_after(sent_at) - sent_at
         print(
-            f"\nHalt {pause_s * 1e3:.0f} ms behind the trajectory: PWM zero after "
-            f"{latency_s * 1e3:.2f} ms (card side); the frame's decode takes "
-            f"{decode * 1e3:.2f} ms here now"
+            f"\nHalt {pause_s * 1e3:.0f} ms behind the trajectory: PWM registers zero after "
+            f"{latency_s * 1e3:.2f} ms; the frame's decode takes {decode * 1e3:.2f} ms here now"
         )
         # 5 ms on this machine unloaded (the decode ~1.7 ms of it); a loaded machine decodes
         # slower, and the Halt may wait for one decode: the bound grows with it.

@@ -127,3 +127,16 @@ def test_a_deadman_stop_is_the_loops_own_and_counted_once() -> None:
     assert sim.soft.counters.deadman_stops == 1 and math.isclose(
         _true_speed(sim), 0.0, abs_tol=0.02
     )
+
+
+def test_cpu_affinity_counts_negative_cpus_from_the_last_allowed_and_skips_one_cpu() -> None:
+    from racbotd.realtime.process import affinity_cpus
+
+    default = RacbotdConfig().scheduler.cpu_affinity
+    assert affinity_cpus(default, {0, 1}) == {1}  # the default: the last CPU
+    assert affinity_cpus(default, {2, 5, 7}) == {7}  # of those the process may use
+    assert affinity_cpus([-1, -2], {0, 1, 2, 3}) == {2, 3}
+    assert affinity_cpus([0, -1], {0, 1, 2}) == {0, 2}
+    assert affinity_cpus([-3], {0, 1}) == set()  # beyond the allowed ones: left out
+    assert affinity_cpus(default, {0}) == set()  # one CPU: no pin
+    assert affinity_cpus([], {0, 1}) == set()

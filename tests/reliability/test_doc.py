@@ -20,7 +20,7 @@ def _tests_in(path: pathlib.Path) -> set[str]:
 
 
 def test_every_test_named_in_reliability_md_exists():
-    named = re.findall(r"`(test_\w+\.py)::(test_\w+)", DOC.read_text())
+    named = re.findall(r"`((?:\.\./\w+/)?test_\w+\.py)::(test_\w+)", DOC.read_text())
     assert len(named) >= 15  # the fault table
     missing = [
         f"{file}::{test}"
