@@ -163,9 +163,11 @@ def _percentiles_us(samples_ns: list[int]) -> dict[str, float]:
 
 
 def run_bench(
-    quick: bool = False, progress: Callable[[str], None] | None = None
+    quick: bool = False, progress: Callable[[str], None] | None = None, smoke: bool = False
 ) -> dict[str, object]:
-    """Every figure of ``racbot-sim bench`` in one run (``quick``: shorter, ~100 s)."""
+    """Every figure of ``racbot-sim bench`` in one run (``quick``: shorter, ~100 s;
+    ``smoke``: the fewest repetitions, ~40 s, to check that the bench works: its figures
+    are too few to report)."""
     from racbotd.estimation._timing import measure_estimator_us
     from sim.bench_live import measure_live
     from sim.lockstep import measure_sim_speed_x
@@ -177,21 +179,37 @@ def run_bench(
 
     started = time.monotonic()
     say("in-process: decoder, the daemon's tick (lock-step), EKF, lock-step speed ...")
-    frames, batches = (5_000, 5) if quick else (20_000, 9)
-    ekf = measure_estimator_us(1_000 if quick else 5_000)
+    # Repetitions (full, quick, smoke): decoder frames and batches, EKF updates, lock-step
+    # ticks, lock-step seconds, ticks after a sleep.
+    size = 2 if smoke else 1 if quick else 0
+    frames, batches = ((20_000, 9), (5_000, 5), (2_000, 3))[size]
+    ekf = measure_estimator_us((5_000, 1_000, 300)[size])
     results: dict[str, object] = {
         "machine": _machine(),
         **decode_rate(frames_per_batch=frames, batches=batches),
-        **daemon_tick_us(10_000 if quick else 60_000),
+        **daemon_tick_us((60_000, 10_000, 3_000)[size]),
         "ekf_floor_us": percentiles(ekf["filterpy_floor"]),
         "ekf_predict_us": percentiles(ekf["predict"]),
         "ekf_update_us": percentiles(ekf["update"]),
         "ekf_late_frame_us": percentiles(ekf["frame_latent"]),
-        "sim_speed_x": measure_sim_speed_x(3.0 if quick else 10.0),
-        **tick_after_sleep_us(1000 if quick else 3000),
+        "sim_speed_x": measure_sim_speed_x((10.0, 3.0, 1.0)[size]),
+        **tick_after_sleep_us((3000, 1000, 300)[size]),
     }
     results["in_process_s"] = round(time.monotonic() - started, 1)
-    results.update(measure_live(quick=quick, progress=say))
+    if smoke:
+        live = measure_live(
+            quick=True,
+            phase_s=3.0,
+            cpu_s=3.0,
+            halts=10,
+            step_s=1.0,
+            rates=(500, 2000),
+            extra_starts=0,
+            progress=say,
+        )
+    else:
+        live = measure_live(quick=quick, progress=say)
+    results.update(live)
     results["bench_s"] = round(time.monotonic() - started, 1)
     results["targets"] = check_targets(results)
     return results

@@ -23,8 +23,11 @@ another) is refused at its Hello and counted in ``auth_failures``.
 Fault recovery, as a real brain does it: the daemon holds its outputs off after a fault (a
 card watchdog trip, PROTOCOL.md §5) until a new motion command clears it, so when a
 Telemetry shows mode ``fault`` the brain re-sends the motion command in force (the last
-setVelocity, setTrajectory or setPoint it sent, unless a Halt came after it), at most once
-every :data:`RESEND_PERIOD_S` while the fault lasts; counted in ``resent``.
+setVelocity or setPoint it sent, unless a Halt came after it), at most once every
+:data:`RESEND_PERIOD_S` while the fault lasts; counted in ``resent``. A setTrajectory is
+not re-sent as it was: its first segment starts from wherever the robot stopped, so the
+path it asks for is usually no longer feasible (``infeasible_trajectory``); the brain
+sends a setPoint to its last waypoint instead (:func:`recovery_command`).
 
 Operator injection: :meth:`BrainService.inject` sends a command at once on every live
 connection; the CLI feeds it from stdin lines in the scenario syntax
@@ -39,6 +42,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import logging
+import math
 import sys
 import threading
 import time
@@ -118,6 +122,24 @@ class BrainSummary:
 class _Pending:
     command_type: str
     sent_s: float
+
+
+def recovery_command(command: ScenarioCommand) -> ScenarioCommand:
+    """What to send again for ``command`` after a fault: the command itself, except that a
+    setTrajectory becomes a setPoint to its last waypoint (heading along its velocity there,
+    if any): the robot was stopped somewhere along the path, and a trajectory re-sent from
+    there usually is not feasible any more."""
+    message = command.message
+    if not isinstance(message, protocol.SetTrajectory):
+        return command
+    last = message.waypoints[-1]
+    heading = None
+    if last.vx_mps != 0.0 or last.vy_mps != 0.0:
+        heading = math.atan2(last.vy_mps, last.vx_mps)
+    point = protocol.SetPoint(
+        seq=message.seq, stamp_s=message.stamp_s, x_m=last.x_m, y_m=last.y_m, heading_rad=heading
+    )
+    return ScenarioCommand(command.at_s, point, command.line)
 
 
 class BrainSession:
@@ -223,7 +245,8 @@ class BrainSession:
             if self._in_force is not None:
                 self.summary.resent += 1
                 self._last_resend_s = now_s
-                out.append(self._send(self._in_force, now_s, lines, "re-sent after a fault"))
+                again = recovery_command(self._in_force)
+                out.append(self._send(again, now_s, lines, "re-sent after a fault"))
         while self._next < len(commands) and self._t0 + commands[self._next].at_s <= now_s:
             command = commands[self._next]
             self._next += 1
@@ -235,7 +258,7 @@ class BrainSession:
     def _send(self, command: ScenarioCommand, now_s: float, lines: list[str], when: str) -> Message:
         message = command.build(self.link.next_seq(), now_s)
         if message.type in MOTION_TYPES:
-            self._in_force = command
+            self._in_force = command  # a recovery setPoint replaces its trajectory
         elif message.type == "Halt":
             self._in_force = None
         if len(self._pending) >= MAX_PENDING:

@@ -25,10 +25,13 @@ def _bench(args: argparse.Namespace) -> int:
 
     from sim.bench import format_bench, format_markdown, run_bench
 
-    results = run_bench(quick=args.quick, progress=None if args.json else _stderr_line)
+    results = run_bench(
+        quick=args.quick, progress=None if args.json else _stderr_line, smoke=args.smoke
+    )
     print(json.dumps(results) if args.json else format_bench(results))
     if args.markdown:
         command = "racbot-sim bench" + (" --quick" if args.quick else "")
+        command += " --smoke" if args.smoke else ""
         command += f" --markdown {args.markdown}"
         Path(args.markdown).write_text(format_markdown(results, command))
     return 0
@@ -858,7 +861,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_card_parser(commands)
     bench = commands.add_parser("bench", help="measure speed figures next to their floors")
-    bench.add_argument("--quick", action="store_true", help="fewer repetitions")
+    bench.add_argument("--quick", action="store_true", help="fewer repetitions (~100 s)")
+    bench.add_argument(
+        "--smoke",
+        action="store_true",
+        help="the fewest repetitions (~40 s): checks that the bench runs, figures not for reports",
+    )
     bench.add_argument("--json", action="store_true", help="one JSON object on stdout")
     bench.add_argument(
         "--markdown", metavar="FILE", help="also write the figures as Markdown (BENCHMARKS.md)"

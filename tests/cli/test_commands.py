@@ -123,8 +123,9 @@ BENCH_TARGETS = {
 }
 
 
-def test_bench_quick_json_emits_every_figure_and_target():
-    result = run("racbot-sim", "bench", "--quick", "--json", timeout_s=400.0)
+def test_bench_json_emits_every_figure_and_target():
+    # --smoke: every part of --quick and of the full bench, with the fewest repetitions.
+    result = run("racbot-sim", "bench", "--smoke", "--json", timeout_s=400.0)
     assert result.returncode == 0, result.stderr[-3000:]
     figures = json.loads(result.stdout)
     for key in (

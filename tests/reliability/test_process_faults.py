@@ -382,16 +382,31 @@ async def test_a_killed_daemon_leaves_a_stale_socket_and_a_restart_starts_safe()
         with contextlib.closing(probe), pytest.raises(ConnectionRefusedError):
             probe.connect(str(r.control))
 
-        # A restarted daemon takes the socket over and starts safe: PWM zero, at rest, idle.
+        # A restarted daemon takes the socket over and starts safe: idle, counters zero; a
+        # robot it finds still coasting (the card outlived the daemon) it brakes to rest
+        # (idle is the Halt's reference: none) and then drives nothing: what is left on the
+        # PWM is the braking's disturbance estimate, under 1 % duty (far below what moves
+        # the robot).
         index = len(r.brain.received)
         restarted = await r.start_daemon("restarted")
         await wait_until(lambda: r.brain.writer is not first_writer, START_TIMEOUT_S)
         await wait_until(lambda: bool(r.telemetry_since(index)), START_TIMEOUT_S)
         first = r.telemetry_since(index)[0]
-        assert first.mode == "idle" and first.pwm == [0, 0], first
-        assert abs(first.v_mps) < 0.01
+        assert first.mode == "idle", first
         status = await r.status()
         assert status.counters["faults"] == 0 and status.counters["commands"] == 0
+        full_scale = 32767
+
+        def at_rest_and_released() -> bool:
+            now = time.monotonic()
+            last = r.telemetry_since(index)[-1]
+            still = r.truth.speed(now - 0.5, now) < 0.005
+            return still and max(abs(w) for w in last.pwm) < 0.01 * full_scale
+
+        await wait_until(at_rest_and_released, 5.0)
+        await asyncio.sleep(0.5)
+        assert at_rest_and_released()
+        assert all(t.mode == "idle" for t in r.telemetry_since(index))
         # And it drives for the brain again.
         await r.localised(index)
         commander = Commander(brain_channel(r.brain), rate_hz=20.0, status_every=10**9).start()

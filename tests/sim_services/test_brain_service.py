@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import time
 
 import pytest
 
 import protocol
-from sim.brain_service import BrainService
+from sim.brain_service import RESEND_PERIOD_S, BrainService, BrainSession, BrainSummary
 from sim.scenario import parse_operator_line, parse_scenario
 from tests.sim_services._helpers import WAIT_S, RobotClient, hello_frame, raw_exchange, raw_frame
 
@@ -188,3 +189,53 @@ async def test_brain_refuses_a_bad_hello_with_its_code_then_closes(payload, code
         await brain.stop()
     assert first.role == "brain" and second.code == code and third is None
     assert summary.connections == 0 and summary.commands_sent == 0
+
+
+RECOVERY_PLAN = """\
+[[command]]
+at_s = 0.0
+type = "SetVelocity"
+angle_rad = 0.0
+speed_mps = 0.3
+
+[[command]]
+at_s = 1.0
+type = "SetTrajectory"
+waypoints = [{x_m = 0.5, y_m = 0.0, vx_mps = 0.3, vy_mps = 0.0},
+             {x_m = 1.0, y_m = 0.5, vx_mps = 0.0, vy_mps = 0.3}]
+
+[[command]]
+at_s = 3.0
+type = "Halt"
+"""
+
+
+def test_after_a_fault_the_brain_re_sends_its_command_and_a_trajectory_as_a_set_point() -> None:
+    """The daemon holds a fault until a motion command clears it; a trajectory re-sent
+    from wherever the robot stopped would usually be infeasible, so the brain re-sends it
+    as a setPoint to its last waypoint (heading along the velocity there), at most once a
+    RESEND_PERIOD_S while the fault lasts, and nothing once a Halt came after it."""
+    session = BrainSession(parse_scenario(RECOVERY_PLAN), BrainSummary())
+    fault = protocol.Telemetry(seq=1, **{**TELEMETRY, "mode": "fault", "faults": ["trip"]})
+    period = RESEND_PERIOD_S
+    session.start(0.0)
+    sent, _ = session.due(0.0)
+    assert [m.type for m in sent] == ["SetVelocity"]
+    session.receive(fault, 0.1)
+    again, _ = session.due(0.1)
+    assert [m.type for m in again] == ["SetVelocity"] and again[0].seq > sent[0].seq
+    session.receive(fault, 0.1 + period / 2)  # too soon: not yet again
+    assert session.due(0.1 + period / 2)[0] == []
+    assert [m.type for m in session.due(1.0)[0]] == ["SetTrajectory"]
+    session.receive(fault, 1.1)
+    (point,), _ = session.due(1.1)
+    assert isinstance(point, protocol.SetPoint)
+    assert (point.x_m, point.y_m) == (1.0, 0.5)
+    assert point.heading_rad == pytest.approx(math.pi / 2)
+    session.receive(fault, 1.1 + period)  # the setPoint is now the command in force
+    (point_again,), _ = session.due(1.1 + period)
+    assert isinstance(point_again, protocol.SetPoint)
+    assert [m.type for m in session.due(3.0)[0]] == ["Halt"]
+    session.receive(fault, 3.0 + period)
+    assert session.due(3.0 + period)[0] == []  # halted: nothing in force
+    assert session.summary.resent == 3
