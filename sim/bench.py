@@ -501,36 +501,38 @@ ANALYSIS = """## What holds the missed targets back
 Read with the JSON of the same run (`racbot-sim bench --json`): `phase_health` (CPU of each
 process, hypervisor steal, faults per phase), `floor_runs`, `startup_parts_s`,
 `halt_samples` / `halt_soft_ms` / `halt_loop_ms`, `command_delay_ms`, `daemon_log_events`.
-Figures in brackets: `racbot-sim bench --quick` of 2026-12-17 on this VM.
+Figures in brackets: a full `racbot-sim bench --json` of 2026-12-17 on this VM, the one
+above.
 
-- **This machine.** It is a shared VM whose speed moves: the same code measures 3-4x slower
-  than when this file was last written (msgpack's bare unpack 0.48 M vs 1.59 M msg/s; the
-  control step alone, `racbotd.control._timing`, 37-47 us p50 on the last commit before
-  the split and 37 us on this tree, vs 10.5 us then; the pre-split lock-step runner 10-12x
-  beside this one's 9.1-9.4x, vs its 30.5x then). Its kernel runs with preemption model `none`
-  (a SCHED_FIFO task waits for a busy kernel path of another task to end), the hypervisor
-  steals CPU time (`steal_ms`), other people's processes run on it, and the simulated card
-  is a process here (~30 % of a core at 2 kHz, SCHED_FIFO like the control loop). The bare
-  floor at the control loop's priority misses 0 to 80 ticks in 8 s depending on the minute.
-- **`hard_cpu_percent`** [14.9 % vs 8 %]: the tick is `HardCore.tick` in CPython, 88 us p50
-  live (`hard_tick_us`), 61 us in process (`step_us`), about 60 % of it `ControlStep.step`
-  (the paper's blocks) and the rest the driver's register accesses, plus the epoll, the
-  channel and the timer wake-up. On this machine 8 % needs the whole period's work under
-  ~80 us; lever: a leaner step (fewer calls, no NamedTuple per tick) or a compiled one.
-- **`startup_s`** [2.47 s vs 1.5 s]: `startup_parts_s`: the soft process's imports (0.8 s),
-  then the control loop's own start (1.65 s: a second interpreter importing the control
-  code, then mlockall of every mapped page), then the first tick (10 ms). Levers: start the
-  control loop first, in parallel with the soft side's imports; keep its imports minimal.
-- **`halt_p99`** [2.94 ms vs 2 x 1.01 ms]: per Halt (`halt_samples`), the time is the soft
-  side's (stamp -> the soft side executing it: p99 2.5 ms; the control loop's part: p50
-  0.12 ms): the soft process runs on the normal scheduler and waits its turn on a busy
-  machine. Levers: the soft side at a low SCHED_FIFO priority (or a higher CFS weight), or
-  Halts read by a thread of the control loop.
-- **`load_overruns`** [9 vs 1.5 x 0]: beside one CPU-bound process the control loop missed
-  9 ticks in 8 s where the bare floor missed none; with a floor of 0 the limit is 0, and
-  the floor's own count moves between 0 and 30 from one run to the next, so this target
-  flips with the minute. The daemon's phase has more processes runnable (soft, vision,
-  brain, hog) than the floor's.
+- **This machine.** A shared 2-vCPU VM: its kernel runs with preemption model `none` (a
+  SCHED_FIFO task that wakes waits until a busy kernel path of another task ends), the
+  hypervisor steals CPU time (`steal_ms`, 30-170 ms per 30 s phase), other people's
+  processes run on it, and the simulated card is a process here (~30 % of a core at
+  2 kHz, SCHED_FIFO like the control loop; on the robot it is the FPGA). The bare floor at
+  the control loop's priority missed 37-105 ticks of 30 000 alone and 1-26 beside a
+  CPU-bound process (`floor_runs`: before and after the daemon's phases).
+- **`hard_cpu_percent`** [15.1 % vs 8 %]: the tick is `HardCore.tick` in CPython: 106 us
+  p50 live from wake-up to record sent (`hard_tick_us`) against 57 us warm in process
+  (`step_us`); right after a sleep the same tick takes 110 us p50, 80 us with the PM QoS
+  request the loop holds (`tick_after_sleep_us`): at 1 kHz the caches are cold at every
+  tick. About 60 % of a tick is `ControlStep.step` (the paper's blocks), the rest the
+  driver's six register accesses, the plan sample, odometry and the record. 8 % needs the
+  whole period's work under ~80 us on this machine; lever: a leaner step (fewer calls and
+  tuples per tick) or a compiled one.
+- **`startup_s`** [1.89 s vs 1.5 s]: `startup_parts_s`: 0.66 s to the first log line (the
+  interpreter, pydantic and the configuration), then 1.16 s to the control loop's
+  scheduling event: the soft side's imports of numpy, SciPy and filterpy (filterpy's
+  package imports `scipy.special` and `scipy.ndimage` whatever the daemon uses; `scipy.stats`
+  is deferred) and its start; the control loop, spawned first, is ready in ~0.2 s and waits
+  for its init record. Lever: import filterpy's EKF module without its package.
+- **`halt_p99`** [2.79 ms vs 2 x 0.54 ms; p50 0.71 ms]: a Halt wakes two processes (the soft
+  side: p50 0.46 ms, p99 1.88 ms from the brain's stamp to executing it; then the control
+  loop: p50 0.17 ms, p99 1.69 ms to the PWM clear) where the loopback floor wakes one,
+  and each wake-up has this kernel's tail. Levers: the soft side at a low SCHED_FIFO
+  priority or a higher CFS weight; a preemptible kernel on the robot.
+- **`load_overruns`** [50 vs 1.5 x 26]: beside one CPU-bound process the control loop missed
+  0.17 % of its ticks; the floor's own count moved between 1 and 26 from its run before the
+  daemon's phases to its run after, so this target flips with the minute.
 - **The soft side under load.** It handles every tick record (`soft_tick_us`,
   `recorder_tick_us`), vision, commands (~70 us each in process for a setVelocity) and
   Telemetry; short of CPU it falls behind: the channel's records come first and brain
@@ -538,9 +540,9 @@ Figures in brackets: `racbot-sim bench --quick` of 2026-12-17 on this VM.
   replies are dropped when its brain send queue fills (log `send queue full`), and the
   control loop's soft-side timeout stops the robot (log `heard nothing from this side`).
   The same limits `ingest_msgs_per_s`.
-- **`sim_speed_x`** [8.2 vs 20]: mostly the machine (above: the pre-split runner makes
-  10-12x on it now); the split costs ~20 % (both cores, plans and corrections as records).
-  The lock-step run is the hard tick (~60 % of it), the plant (~25 %), the soft side (~10 %).
+- **`sim_speed_x`** [9.3 vs 20]: mostly the machine (the pre-split runner made 10-12x on
+  it); the split costs ~20 % (both cores, plans and corrections as records). The lock-step
+  run is the hard tick (~60 % of it), the plant (~25 %), the soft side (~10 %).
 """
 
 

@@ -127,6 +127,8 @@ def _demo_run_line(index: int, s: LiveDemoSummary) -> str:
     error = "-" if s.final_pose_error_m is None else f"{s.final_pose_error_m * 100:.2f} cm"
     missed = "-" if s.missed_tick_fraction is None else f"{s.missed_tick_fraction:.2%}"
     verdict = "ok" if not s.failures else "FAILED: " + "; ".join(s.failures)
+    if s.logs_dir:
+        verdict += f" (logs and recording kept in {s.logs_dir})"
     return (
         f"run {index}: setPoint error {error}, acked {s.commands_acked}/{s.commands_sent}, "
         f"missed ticks {missed}, faults {len(s.faults)}, re-sent {s.resent}: {verdict}"
@@ -149,6 +151,8 @@ def _print_demo(s: LiveDemoSummary) -> None:
         print(f"daemon fault: {fault}")
     if s.resent:
         print(f"the brain re-sent its command in force {s.resent} times after a fault")
+    if s.logs_dir:
+        print(f"this run failed: its logs and flight recording are kept in {s.logs_dir}")
     stop = f" (stopped {s.halt_stop_s:.2f} s after it)" if s.halt_stop_s else ""
     print(f"Halt stopped the robot: {'yes' if s.halt_ok else 'NO'}{stop}")
     if s.loop_overruns is not None:

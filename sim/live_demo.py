@@ -107,6 +107,8 @@ class LiveDemoSummary:
     """Commands the brain re-sent because Telemetry showed a fault."""
     failures: list[str] = field(default_factory=list)
     """Why the run failed (empty: it passed), from :func:`judge`."""
+    logs_dir: str | None = None
+    """Where a failed run's logs and flight recording were kept (without ``--keep-logs``)."""
 
 
 @dataclass
@@ -354,10 +356,27 @@ async def _run(
                 shutil.copytree(recordings, keep_logs / "recordings", dirs_exist_ok=True)
         failed = {name: code for name, code in summary.exit_codes.items() if code != 0}
         logs = {p.name: (tmp / f"{p.name}.log").read_text(errors="replace")[-2000:] for p in procs}
-        shutil.rmtree(tmp, ignore_errors=True)
+        if failed or sys.exc_info()[0] is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
     if failed:
         details = "\n".join(f"--- {name} log tail ---\n{logs.get(name, '')}" for name in failed)
         raise LiveDemoError(f"processes did not stop cleanly: {failed}\n{details}")
+    try:
+        _judge_with_brain(summary, brain)
+    finally:
+        if summary.failures and keep_logs is None:
+            # A failed run keeps its logs and recording for a look (replay, viz --png).
+            for path in (card_path, control_path):
+                with contextlib.suppress(OSError):
+                    os.unlink(path)
+            summary.logs_dir = str(tmp)
+        else:
+            shutil.rmtree(tmp, ignore_errors=True)
+    return summary
+
+
+def _judge_with_brain(summary: LiveDemoSummary, brain: _Process) -> None:
+    """The brain's own summary into ``summary``, then the verdict."""
     brain_summary = next(
         (
             json.loads(line)
@@ -375,7 +394,6 @@ async def _run(
     summary.unanswered = brain_summary["unanswered"]
     summary.resent = brain_summary.get("resent", 0)
     summary.failures = judge(summary)
-    return summary
 
 
 def judge(summary: LiveDemoSummary) -> list[str]:

@@ -383,10 +383,17 @@ class Hostmot4Driver:
         return self._read16(REG_WDTIMER)
 
     def watchdog_tripped(self) -> bool:
-        """SOT set and WDTimer at 0: the card has cut the PWMs (hal_m5i20's estop-in)."""
+        """The card's watchdog has cut the PWMs: SOT set and WDTimer at 0 (hal_m5i20's
+        estop-in), or SOT set and the global PWM enable cleared. The second stays true after
+        a reload: a trip between a tick's check and its own reload makes WDTimer count again
+        while the bridges stay cut until :meth:`configure` re-enables them."""
         v16 = self._v16
         if v16 is not None:
-            return bool(v16[_I_GMODE] & GMODE_STOP_ON_WATCHDOG) and v16[_I_WDTIMER] == 0
-        return bool(self._read16(REG_GMODEREG) & GMODE_STOP_ON_WATCHDOG) and (
-            self._read16(REG_WDTIMER) == 0
-        )
+            gmode = v16[_I_GMODE]
+            wd_timer = v16[_I_WDTIMER]
+        else:
+            gmode = self._read16(REG_GMODEREG)
+            wd_timer = self._read16(REG_WDTIMER)
+        if not gmode & GMODE_STOP_ON_WATCHDOG:
+            return False
+        return wd_timer == 0 or not gmode & GMODE_PWM_ENABLE

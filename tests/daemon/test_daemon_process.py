@@ -411,17 +411,18 @@ def test_sim_robot_forces_the_sim_backend(workdir, notify, processes):
     assert not control.exists()
 
 
-def test_live_demo_json(workdir):
-    started = time.monotonic()
+def _demo(*args: str) -> tuple[int, str, str]:
+    """``racbot-sim demo ARGS`` as a process of its own group (a hung demo is killed with its
+    children); (exit status, stdout, stderr)."""
     popen = subprocess.Popen(
-        [sys.executable, "-m", "sim.cli", "demo", "--json"],
+        [sys.executable, "-m", "sim.cli", "demo", *args],
         cwd=REPO_ROOT,
         env=_env(),
         stdin=subprocess.DEVNULL,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-        start_new_session=True,  # its own group: a hung demo is killed with its children
+        start_new_session=True,
     )
     try:
         out, err = popen.communicate(timeout=DEMO_TIMEOUT_S)
@@ -429,8 +430,14 @@ def test_live_demo_json(workdir):
         if popen.poll() is None:
             os.killpg(popen.pid, signal.SIGKILL)
             popen.communicate(timeout=STOP_TIMEOUT_S)
+    return popen.returncode, out, err
+
+
+def test_live_demo_json(workdir):
+    started = time.monotonic()
+    code, out, err = _demo("--json")
     print(f"\nracbot-sim demo --json: {time.monotonic() - started:.1f} s")
-    assert popen.returncode == 0, f"stdout:\n{out[-2000:]}\nstderr:\n{err[-3000:]}"
+    assert code == 0, f"stdout:\n{out[-2000:]}\nstderr:\n{err[-3000:]}"
     summary = json.loads(out.strip().splitlines()[-1])
     assert isinstance(summary, dict)
     for key in (
@@ -451,3 +458,20 @@ def test_live_demo_json(workdir):
     assert summary["final_pose_error_m"] < 0.02, summary
     assert summary["exit_codes"] == {"brain": 0, "racbotd": 0, "vision": 0, "card": 0}, summary
     assert summary["failures"] == [] and summary["fault_held"] is False, summary
+    assert summary["logs_dir"] is None  # a run that passed leaves nothing behind
+
+
+def test_a_failed_demo_run_says_why_exits_1_and_keeps_its_logs(workdir):
+    # 5 s: the scenario's final setPoint (at 8 s) is never sent, so the robot ends far off.
+    code, out, err = _demo("--duration", "5", "--json")
+    summary = json.loads(out.strip().splitlines()[-1])
+    kept = Path(summary["logs_dir"]) if summary.get("logs_dir") else None
+    try:
+        assert code == 1, err[-3000:]
+        assert any("from the final setPoint" in f for f in summary["failures"]), summary
+        assert kept is not None and (kept / "racbotd.log").is_file(), summary
+        assert list((kept / "recordings").glob("*")), "the flight recording is kept"
+        assert not (kept / "card").exists() and not (kept / "control.sock").exists()
+    finally:
+        if kept is not None:
+            shutil.rmtree(kept, ignore_errors=True)

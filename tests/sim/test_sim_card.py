@@ -487,3 +487,32 @@ def test_configure_then_an_immediate_latch_does_not_trip_but_arming_alone_does(b
     bench.step(count=10)
     assert shared.watchdog_trips == 1 and shared.implied_reloads == 1
     assert bench.robot.card.pwm_output(0)[1] and not driver.watchdog_tripped()
+
+
+def test_a_trip_between_the_hosts_check_and_its_reload_is_still_seen(bench):
+    """The host checks the watchdog, the card trips (the host ~20 ms late), then the host's
+    reload of that same tick reaches the card: WDTimer counts again, but the bridges stay
+    cut until the host re-enables them. The host must see the trip on its next tick, or it
+    drives a robot whose outputs are off without knowing (the robot stands still, every
+    command acknowledged)."""
+    driver, shared = bench.driver, bench.shared
+    timeout_s = driver.config.watchdog_timeout_us * 1e-6
+    period_s = 0.0005
+    bench.configure()
+    driver.write_pwm(*FORWARD)
+    driver.reload_watchdog()
+    bench.step()
+    # The host is late: the card steps on until one period before the timeout.
+    bench.step(period_s, round(timeout_s / period_s) - 1)
+    assert not driver.watchdog_tripped()  # the host's late tick checks: not yet
+    bench.step(period_s, 2)  # the card trips
+    assert shared.watchdog_trips == 1 and bench.robot.card.pwm_output(0) == (0.0, False)
+    driver.write_pwm(*FORWARD)  # the rest of that tick: PWM and the reload
+    driver.reload_watchdog()
+    bench.step()
+    assert bench.window.read16(hm.REG_WDTIMER) > 0  # the reload took: WDTimer counts again
+    assert bench.robot.card.pwm_output(0) == (0.0, False)  # and the bridges stay cut
+    assert driver.watchdog_tripped()  # the next tick sees it
+    bench.configure()
+    bench.step()
+    assert bench.robot.card.pwm_output(0)[1] and not driver.watchdog_tripped()
