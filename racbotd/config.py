@@ -1194,8 +1194,8 @@ class SchedulerConfig(_Frozen):
         max_length=64,
         description="CPUs the control loop's process may run on [cpu numbers; negative ones "
         "count from the last, -1 = the last CPU]; empty: any. A CPU the control loop does not "
-        "share keeps its caches warm: pinned, its CPU use fell from 22 % to 14 % of a core on "
-        "this 2-CPU machine (DAEMON.md). On a machine of one CPU the pin is left out. Source: "
+        "share keeps its caches warm and its wake-ups short (`racbot-sim bench`: "
+        "hard_cpu_percent, jitter_us). On a machine of one CPU the pin is left out. Source: "
         "measured; ros2_control pins its update loop too.",
     )
     lock_memory: bool = Field(

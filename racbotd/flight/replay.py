@@ -63,7 +63,7 @@ from racbotd.fpga.window import RegisterAccessError
 from racbotd.motion import Accepted, PlanJob, Refused
 from racbotd.motion.plan import decode_plan
 from racbotd.realtime.core import HardCore
-from racbotd.realtime.records import TickInputs, TickRecord, TickTiming
+from racbotd.realtime.records import CORE_EVENTS, TickInputs, TickRecord, TickTiming
 
 __all__ = ["Divergence", "ReplayDriver", "ReplayReport", "replay_recording"]
 
@@ -81,19 +81,6 @@ _COMMAND_TYPES: dict[str, type[protocol.Message]] = {
         protocol.Kick,
     )
 }
-CORE_EVENTS = frozenset(
-    {
-        "fault",
-        "fault_cleared",
-        "fault_clear_failed",
-        "card_dead",
-        "halt",
-        "deadman",
-        "soft_timeout",
-        "encoder_glitch",
-    }
-)
-"""Events HardCore's tick and halt emit (the replayed core emits them again)."""
 _TICK_EVENTS = CORE_EVENTS - {"halt"}
 _HALT_GROUP = frozenset({"fault", "card_dead"})  # a Halt whose PWM clear failed emits these
 _STATE_TIMING_KEYS = ("last_soft_s", "offered_plan", "offered_correction", "offered_kick")

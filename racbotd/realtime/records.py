@@ -29,6 +29,7 @@ import msgpack
 from racbotd.control.interfaces import Mode, Pose, StepOutput
 
 __all__ = [
+    "CORE_EVENTS",
     "EVENTS",
     "MAX_RECORD_BYTES",
     "TICK",
@@ -55,10 +56,8 @@ are sized for it."""
 
 TO_HARD = frozenset({"init", "halt", "plan", "correction", "kick", "alive", "snapshot", "stop"})
 """Messages the soft side sends (see :mod:`racbotd.realtime.core` for their fields)."""
-EVENTS = frozenset(
+CORE_EVENTS = frozenset(
     {
-        "started",
-        "scheduling",
         "fault",
         "fault_cleared",
         "fault_clear_failed",
@@ -67,13 +66,19 @@ EVENTS = frozenset(
         "deadman",
         "soft_timeout",
         "encoder_glitch",
-        "bad_message",
-        "snapshot",
-        "dropped",
-        "stopped",
-        "fatal",
     }
 )
+"""Events of :class:`~racbotd.realtime.core.HardCore`'s tick and halt (a replayed core emits
+them again)."""
+EVENTS = CORE_EVENTS | {
+    "started",
+    "scheduling",
+    "bad_message",
+    "snapshot",
+    "dropped",
+    "stopped",
+    "fatal",
+}
 """Events the hard side sends: ``[name, time_s, ...]``."""
 
 

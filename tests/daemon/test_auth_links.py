@@ -94,10 +94,11 @@ async def test_a_brain_without_the_key_is_refused_and_the_daemon_runs_on(tmp_pat
         overrides = {**auth(path, brain=True), "links": brain_at(port)}
         async with running_stack(overrides) as stack:
             link = stack.daemon.brain
-            ticks = stack.core.counters.ticks
-            await wait_until(lambda: link.stats.auth_failures >= 3)  # it keeps retrying
+            # The link starts before the control loop ticks: failures are counted from here.
+            failures, ticks = link.stats.auth_failures, stack.core.counters.ticks
+            await wait_until(lambda: link.stats.auth_failures >= failures + 3)  # it retries
             status = await status_over_control(stack.control_path)
-            assert stack.core.counters.ticks > ticks  # the loop never stopped
+            await wait_until(lambda: stack.core.counters.ticks > ticks + 100)  # loop runs on
             assert stack.daemon.vision.up
     assert status.counters["brain_auth_failures"] >= 3
     assert status.counters["auth_failures"] == status.counters["brain_auth_failures"]

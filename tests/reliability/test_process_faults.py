@@ -299,6 +299,9 @@ async def test_a_frozen_daemon_is_stopped_by_the_cards_watchdog_then_recovers() 
     async with rig() as r:
         process = await driving(r)
         loop_pid = await r.loop_pid()
+        # Counted from here: a stall of the whole VM (steal) longer than the 20 ms watchdog
+        # while driving is a fault of its own, cleared by the next streamed command.
+        faults = (await r.status()).counters["faults"]
         trips = r.card.info().watchdog_trips
         now = time.monotonic()
         before = r.truth.speed(now - 0.3, now)
@@ -331,7 +334,8 @@ async def test_a_frozen_daemon_is_stopped_by_the_cards_watchdog_then_recovers() 
         faulted = next(t for t in r.telemetry_since(index) if t.mode == "fault")
         assert "watchdog" in faulted.faults[0] and faulted.pwm == [0, 0]
         status = await r.status()
-        assert status.counters["faults"] == 1 and status.mode == "fault"
+        assert status.counters["faults"] == faults + 1, r.stderr()[-4000:]
+        assert status.mode == "fault"
         # The brain's next command clears the fault; its Halt stops the robot.
         again = Commander(brain_channel(r.brain), rate_hz=20.0, status_every=10**9).start()
         await asyncio.sleep(0.8)
