@@ -40,7 +40,7 @@ from racbotd.estimation._scipy_stats import import_filterpy_ekf
 from racbotd.estimation.gating import RelocationDetector, chi_square_threshold
 from racbotd.estimation.history import Record, compose, split_ticks
 
-ExtendedKalmanFilter = import_filterpy_ekf()  # filterpy's, without its scipy.stats import
+ExtendedKalmanFilter = import_filterpy_ekf()  # filterpy's EKF alone, scipy.stats deferred
 
 __all__ = ["EstimatorStatus", "OdometryVisionEKF"]
 
