@@ -4,9 +4,6 @@ The package holds the daemon (asyncio shell), its pure control core and estimato
 HOSTMOT-4 FPGA driver. The wire format it speaks lives in the sibling package ``protocol``.
 """
 
-from importlib.metadata import PackageNotFoundError, version
-
-try:
-    __version__ = version("racbotd")
-except PackageNotFoundError:  # running from a source tree that was never installed
-    __version__ = "0+unknown"
+__version__ = "0.1.0"
+"""The one place the version is written (pyproject.toml reads it from here). A constant, not
+``importlib.metadata.version``: that import and lookup cost both processes ~50 ms of start-up."""

@@ -78,6 +78,8 @@ class ControlLoop:
         self._on_event: Callable[[list[Any]], None] = lambda _event: None
         self._on_exit: Callable[[int], None] = lambda _status: None
         self._clock: Callable[[], float] = time.monotonic
+        self._buffer = bytearray(MAX_RECORD_BYTES)  # one receive buffer, no allocation per read
+        self._view = memoryview(self._buffer)
         self.process: subprocess.Popen[bytes] | None = None
         self._sock: socket.socket | None = None
         self._waiter: asyncio.Task[None] | None = None
@@ -185,16 +187,16 @@ class ControlLoop:
         on_tick, on_event = self._on_tick, self._on_event
         for _ in range(RECORDS_PER_CALLBACK):  # the rest at the next turn of the event loop
             try:
-                data = sock.recv(MAX_RECORD_BYTES)
+                size = sock.recv_into(self._buffer)
             except BlockingIOError:
                 break
             except OSError:
-                data = b""
-            if not data:
+                size = 0
+            if not size:
                 self._close_channel()
                 return
             try:
-                records = decode_all(data)
+                records = decode_all(self._view[:size])
             except RecordError as exc:
                 self.bad_records += 1
                 log.error("control loop sent a bad record: %s", exc)

@@ -290,7 +290,11 @@ def _loop(
     epoll.register(sock_fd, select.EPOLLIN | select.EPOLLRDHUP)
     epoll.register(timer_fd, select.EPOLLIN)
     epoll.register(wake_r, select.EPOLLIN)
-    recv, read = sock.recv, os.read
+    # One receive buffer for the life of the process: a receive allocates nothing (with
+    # mlockall, every heap page a 256 KiB temporary touched stayed resident and locked).
+    buffer = bytearray(MAX_RECORD_BYTES)
+    view = memoryview(buffer)
+    recv_into, read = sock.recv_into, os.read
     monotonic, perf_ns = time.monotonic, time.perf_counter_ns
     handle, tick = core.handle, core.tick
     hup = select.EPOLLHUP | select.EPOLLERR | select.EPOLLRDHUP
@@ -313,14 +317,14 @@ def _loop(
             if fd == sock_fd:
                 while True:
                     try:
-                        data = recv(MAX_RECORD_BYTES)
+                        size = recv_into(buffer)
                     except BlockingIOError:
                         break
-                    if not data:
+                    if not size:
                         mask |= select.EPOLLHUP
                         break
                     try:
-                        message = decode(data)
+                        message = decode(view[:size])  # copies out what it keeps
                     except RecordError as exc:
                         core.events.append(["bad_message", monotonic(), str(exc)])
                         continue

@@ -169,9 +169,10 @@ def message(name: str, *fields: Any) -> list[Any]:
     return [name, *fields]
 
 
-def decode(datagram: bytes) -> TickRecord | list[Any]:
+def decode(datagram: bytes | memoryview) -> TickRecord | list[Any]:
     """A datagram back into a :class:`TickRecord` or a message list; RecordError if it is
-    neither (an unknown kind, a truncated tick, bad msgpack, an unnamed message)."""
+    neither (an unknown kind, a truncated tick, bad msgpack, an unnamed message). A
+    memoryview of a receive buffer will do: nothing returned refers to it."""
     kind = datagram[:1]
     if kind == b"T":
         if len(datagram) != TICK.size:
@@ -199,7 +200,7 @@ def decode(datagram: bytes) -> TickRecord | list[Any]:
     raise RecordError(f"unknown record kind {kind!r}")
 
 
-def decode_all(datagram: bytes) -> list[TickRecord | list[Any]]:
+def decode_all(datagram: bytes | memoryview) -> list[TickRecord | list[Any]]:
     """Every record of a datagram: several tick records back to back, or one message;
     RecordError as :func:`decode`."""
     size = TICK.size
