@@ -166,7 +166,7 @@ def run_bench(
     quick: bool = False, progress: Callable[[str], None] | None = None, smoke: bool = False
 ) -> dict[str, object]:
     """Every figure of ``racbot-sim bench`` in one run (``quick``: shorter, ~100 s;
-    ``smoke``: the fewest repetitions, ~35 s, to check that the bench works: its figures
+    ``smoke``: the fewest repetitions, ~30 s, to check that the bench works: its figures
     are too few to report)."""
     from racbotd.estimation._timing import measure_estimator_us
     from sim.bench_live import measure_live
@@ -199,8 +199,8 @@ def run_bench(
     if smoke:
         live = measure_live(
             quick=True,
-            phase_s=2.0,
-            cpu_s=2.0,
+            phase_s=1.0,
+            cpu_s=1.0,
             halts=10,
             step_s=1.0,
             rates=(500, 2000),
