@@ -22,7 +22,8 @@ it runs; logs on stderr; SIGTERM/SIGINT: state 2 (stopped), truth feed closed, f
 (only if it is still this card's), a summary line in the log (steps, late steps, watchdog
 trips, step duration percentiles), exit 0; 1 if a step failed. It asks for SCHED_FIFO at
 ``scheduler.realtime_priority`` (0: not; no permission: one log line, runs on): the card is
-hardware and must not fall behind when the machine is busy.
+hardware and must not fall behind when the machine is busy; and it keeps off the CPUs the
+control loop is pinned to (``scheduler.cpu_affinity``), as an FPGA costs them nothing.
 
 Clock: a step every 1/``sim.card_rate_hz`` s (default 2 kHz) on absolute CLOCK_MONOTONIC
 deadlines, read from a blocking timerfd by a thread of its own (an asyncio timer cost ~50 us
@@ -151,6 +152,7 @@ from racbotd.fpga.simcard import (
     SimCardError,
     SimCardFile,
 )
+from racbotd.realtime.process import affinity_cpus
 
 if TYPE_CHECKING:
     from racbotd.config import RacbotdConfig
@@ -749,6 +751,23 @@ class SharedCard:
 # --- the process ----------------------------------------------------------------------------
 
 
+def _away_from_the_control_loop(cpu_affinity: Sequence[int]) -> None:
+    """Keep the card off the CPUs the control loop is pinned to (``scheduler.cpu_affinity``,
+    read as the loop reads it): on the robot the card is an FPGA and costs the loop's CPU
+    nothing; here a SCHED_FIFO Python process at 2 kHz on the loop's CPU would evict its
+    caches between ticks. Nothing changes where the loop is not pinned or no CPU is left."""
+    allowed = os.sched_getaffinity(0)
+    rest = allowed - affinity_cpus(cpu_affinity, allowed)
+    if rest == allowed or not rest:
+        return
+    try:
+        os.sched_setaffinity(0, rest)
+    except OSError as exc:
+        log.warning("CPU affinity %s refused (%s): the card runs anywhere", sorted(rest), exc)
+    else:
+        log.info("CPU affinity %s (away from the control loop's)", sorted(rest))
+
+
 def _realtime(priority: int) -> None:
     if priority <= 0:
         return
@@ -981,6 +1000,7 @@ def card_command(args: argparse.Namespace) -> int:
         print(f"racbot-sim card: error: {CardBusyError(path, pid)}", file=sys.stderr)
         return 2
     setup_logging(args.log_level)
+    _away_from_the_control_loop(config.scheduler.cpu_affinity)
     _realtime(config.scheduler.realtime_priority)
     factory, _name = loop_factory()
     try:

@@ -257,6 +257,20 @@ async def test_mailbox_glitches_and_freezes_a_counter(tmp_path):
 
 
 @pytest.mark.asyncio
+@pytest.mark.parametrize("loop_cpus", [[-1], []], ids=["loop-pinned", "loop-free"])
+async def test_the_card_keeps_off_the_control_loops_cpus(tmp_path, loop_cpus):
+    """An FPGA costs the control loop's CPU nothing: the simulated card stays off it."""
+    allowed = os.sched_getaffinity(0)
+    config_path = write_config(tmp_path, scheduler={"cpu_affinity": loop_cpus})
+    async with running_card(config_path, str(tmp_path / "card"), tmp_path / "card.log") as card:
+        card_cpus = os.sched_getaffinity(card.pid)
+    if loop_cpus and len(allowed) > 1:
+        assert card_cpus == allowed - {max(allowed)}
+    else:  # nothing to keep off (or one CPU only)
+        assert card_cpus == allowed
+
+
+@pytest.mark.asyncio
 async def test_one_card_per_path_stale_files_replaced_sigterm_cleans_up(tmp_path):
     config_path = write_config(tmp_path)
     card_path = tmp_path / "card"
