@@ -786,10 +786,10 @@ class _StartError(Exception):
 
 
 async def _start_truth(
-    robot: SimulatedRobot, robot_id: int, url: str, rate_hz: float, clock: Callable[[], float]
+    robot: SimulatedRobot, robot_id: int, url: str, rate_hz: float
 ) -> TruthPublisher:
-    """The ground-truth feed of ``robot``'s plant on ``url``, published by the owner,
-    stamped with ``clock`` (the card's time of the step the poses belong to)."""
+    """The ground-truth feed of ``robot``'s plant on ``url``, published by the owner (the
+    card's step hands each frame over stamped with its own time: ``publish_sampled``)."""
     import protocol
     from sim.truth import TruthPublisher, parse_truth_url
 
@@ -802,7 +802,7 @@ async def _start_truth(
         return [protocol.Observation(robot_id=robot_id, x_m=x, y_m=y, heading_rad=h)]
 
     publisher = TruthPublisher(
-        poses_at, host=host, port=port, rate_hz=rate_hz, clock=clock, self_clocked=False
+        poses_at, host=host, port=port, rate_hz=rate_hz, clock=time.monotonic, self_clocked=False
     )
     try:
         bound = await publisher.start()
@@ -895,18 +895,11 @@ async def _serve(config: RacbotdConfig, path: str) -> int:
         failure.append(exc)
         loop.call_soon_threadsafe(stop.set)
 
-    truth_frame: list[object] = [time.monotonic()]  # the time of the step being published
-
-    def card_clock() -> float:
-        return truth_frame[0]  # type: ignore[return-value]
-
     steps = _Steps(simcfg.card_rate_hz, on_step, on_error, config.scheduler.stats_window_ticks)
     robot = build_robot(config)
     truth = None
     if simcfg.truth_url:
-        truth = await _start_truth(
-            robot, robot_id, simcfg.truth_url, simcfg.truth_rate_hz, card_clock
-        )
+        truth = await _start_truth(robot, robot_id, simcfg.truth_url, simcfg.truth_rate_hz)
     # The step thread must get the interpreter at once when its timer fires: the loop
     # thread's work (a truth frame) gives it back within 0.2 ms, not the default 5 ms.
     sys.setswitchinterval(0.0002)

@@ -869,7 +869,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument(
         "--smoke",
         action="store_true",
-        help="the fewest repetitions (~40 s): checks that the bench runs, figures not for reports",
+        help="the fewest repetitions (~30 s): checks that the bench runs, figures not for reports",
     )
     bench.add_argument("--json", action="store_true", help="one JSON object on stdout")
     bench.add_argument(

@@ -49,9 +49,8 @@ soft side may fall behind by this many tick records' bytes before records are dr
 STOP_TIMEOUT_S = 3.0
 RECORDS_PER_CALLBACK = 2
 """Datagrams handled per readiness callback (8 tick records, ~0.3 ms of work at most): after
-a stall of this
-side a backlog of tick records is worked off between other callbacks (a Halt arriving on a
-link meanwhile is read at the next turn, not behind the whole backlog)."""
+a stall of this side a backlog of tick records is worked off between other callbacks (a
+Halt arriving on a link meanwhile is read at the next turn, not behind the whole backlog)."""
 
 
 class ControlLoopError(RuntimeError):

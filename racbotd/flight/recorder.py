@@ -44,6 +44,9 @@ DEFAULT_CHUNK_BYTES = 64 << 10
 """Bytes gathered before a chunk goes to the sink (~0.2 s of ticks at 1 kHz)."""
 _PAYLOADS = frozenset({"plan", "correction", "kick"})
 """Messages carried into the next file (``P`` records) when sent after the snapshot request."""
+_PACKED_COMMAND_BYTES = 64
+_PACKED_WAYPOINT_BYTES = 40
+"""About what a command record and each of its waypoints pack to [bytes]."""
 MAX_CARRIED = 1024
 """Messages kept for the next file's ``P`` records (the snapshot's answer takes a few ms)."""
 
@@ -205,8 +208,9 @@ class FlightRecorder:
             wire = message.model_dump(exclude_none=True)
             return pack(("X", time_s, source, wire, may_release_halt))
 
+        # Counted at an estimate of its packed size (the chunk's size is only a flush hint).
         waypoints = getattr(message, "waypoints", None)
-        self._append(packed, 64 + 40 * (len(waypoints) if waypoints else 0))
+        self._append(packed, _PACKED_COMMAND_BYTES + _PACKED_WAYPOINT_BYTES * len(waypoints or ()))
 
     def command(self, time_s: float, source: str, message: Any, result: Any) -> None:
         """One command and its answer (``result``: Accepted, KickPulse or Refused)."""

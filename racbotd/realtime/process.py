@@ -181,7 +181,7 @@ class _Channel:
 
     def events(self, events: list[list[Any]]) -> None:
         """Queue events behind the ticks before them (sent by :meth:`flush`)."""
-        self.send_ticks()
+        self.send_ticks(events[0][1] if events else math.nan)
         for event in events:
             if len(self.pending) < MAX_PENDING_EVENTS:
                 self.pending.append(encode_message(*event))
