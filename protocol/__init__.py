@@ -13,6 +13,7 @@ Public names::
     session    Session (Hello exchange, seq, authentication) SubscriptionTable (UDP vision)
                error_for
     auth       AuthRequired AuthFailed (fatal) load_key_file KeyFileError: PROTOCOL.md §9
+    urls       LinkUrl parse_link_url (tcp://HOST:PORT, udp://HOST:PORT; names resolved later)
 """
 
 from protocol._auth import (
@@ -91,6 +92,7 @@ from protocol._messages import (
 )
 from protocol._session import (
     HELLO_EXPECTED,
+    HELLO_TIMEOUT_S,
     SESSION_ERROR_CODES,
     UDP_SUBSCRIPTION_TIMEOUT_S,
     UNEXPECTED_ROLE,
@@ -98,6 +100,7 @@ from protocol._session import (
     SubscriptionTable,
     error_for,
 )
+from protocol._url import LinkUrl, parse_link_url
 
 __all__ = [
     "ALL_ERROR_CLASSES",
@@ -110,6 +113,7 @@ __all__ = [
     "DEFAULT_MAX_WAYPOINTS",
     "HEADER_BYTES",
     "HELLO_EXPECTED",
+    "HELLO_TIMEOUT_S",
     "KEY_MIN_BYTES",
     "MESSAGE_CLASSES",
     "NONCE_BYTES",
@@ -134,6 +138,7 @@ __all__ = [
     "KeyFileError",
     "Kick",
     "LinkState",
+    "LinkUrl",
     "LoopStats",
     "MalformedPayload",
     "Message",
@@ -172,5 +177,6 @@ __all__ = [
     "encode_payload",
     "error_for",
     "load_key_file",
+    "parse_link_url",
     "write_key_file",
 ]

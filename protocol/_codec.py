@@ -47,12 +47,12 @@ from protocol._errors import (
     WrongType,
 )
 from protocol._messages import (
+    MAX_COUNTERS,
     MAX_LIST_ITEMS,
     MAX_SEQ,
     MAX_WAYPOINTS_HARD,
     MESSAGE_ADAPTER,
     PROTOCOL_VERSION,
-    Hello,
     Message,
     _Wire,
 )
@@ -69,9 +69,10 @@ _MAX_ECHO_CHARS = 60
 """How much of an offending value an error message repeats back."""
 _IDENTIFY_PREFIX_BYTES = 512
 """How much of a refused payload is searched for its ``type`` and ``seq``."""
-MAX_MAP_ITEMS = MAX_LIST_ITEMS
-"""Longest msgpack map of any message (Status ``links``/``counters``: 64; a message itself
-has at most 18 fields). msgpack refuses a longer map header before building anything."""
+MAX_MAP_ITEMS = MAX_COUNTERS
+"""Longest msgpack map of any message (Status ``counters``: 256, PROTOCOL.md §4; a message
+itself has at most 24 fields, and a newer report's extra keys, ignored, must fit too). msgpack
+refuses a longer map header before building anything."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -197,10 +198,26 @@ def _identify_prefix(payload: bytes | bytearray) -> tuple[str | None, int | None
     return _identify(found)
 
 
+def _precedence(kind: str) -> int:
+    """Rank of a pydantic problem in PROTOCOL.md §7's order (lower wins): the ``type`` key,
+    then an unknown key, then a missing one, then any other (wire order among those)."""
+    if kind in ("union_tag_not_found", "union_tag_invalid"):
+        return 0
+    if kind == "extra_forbidden":
+        return 1
+    if kind == "missing":
+        return 2
+    return 3
+
+
 def _translate(exc: ValidationError, message_type: str | None, seq: int | None) -> ProtocolError:
-    """Turn pydantic's report into the one ProtocolError subclass of its first problem."""
+    """Turn pydantic's report into the one ProtocolError subclass its problems map to.
+
+    Several problems: the first of the highest precedence (PROTOCOL.md §7), so that a typo
+    (``speed`` for ``speed_mps``: one unknown key and one missing) is ``unknown_field``.
+    """
     problems = exc.errors(include_url=False)
-    first = problems[0]
+    first = min(problems, key=lambda problem: _precedence(problem["type"]))  # stable: first
     kind = first["type"]
     error_class = _PYDANTIC_ERROR_CLASSES.get(kind, WrongType)
     location = first["loc"]
@@ -211,7 +228,7 @@ def _translate(exc: ValidationError, message_type: str | None, seq: int | None) 
         field = ".".join(str(part) for part in location[1:]) or None
     reason = first["msg"]
     if kind == "union_tag_invalid":
-        reason = f"unknown message type {_echo(first['input'])}"
+        reason = f"unknown message type {_echo(message_type)}"
     elif kind not in ("missing", "union_tag_not_found"):
         reason = f"{reason}, got {_echo(first['input'])}"
     if len(problems) > 1:
@@ -248,6 +265,7 @@ def decode_payload(payload: bytes | bytearray, limits: CodecLimits = DEFAULT_LIM
     if not isinstance(obj, dict):
         raise NotAMap(f"top-level msgpack object is a {type(obj).__name__}, not a map")
     message_type, seq = _identify(obj)
+    _check_type_and_version(obj, message_type, seq)
     if message_type == "SetTrajectory":
         waypoints = obj.get("waypoints")
         if isinstance(waypoints, list) and len(waypoints) > limits.max_waypoints:
@@ -258,17 +276,34 @@ def decode_payload(payload: bytes | bytearray, limits: CodecLimits = DEFAULT_LIM
                 field="waypoints",
             )
     try:
-        message = MESSAGE_ADAPTER.validate_python(obj)
+        return MESSAGE_ADAPTER.validate_python(obj)
     except ValidationError as exc:
         raise _translate(exc, message_type, seq) from None
-    if type(message) is Hello and message.version != PROTOCOL_VERSION:
-        raise UnsupportedVersion(
-            f"peer speaks protocol version {message.version}, this side speaks {PROTOCOL_VERSION}",
+
+
+def _check_type_and_version(obj: dict[Any, Any], message_type: str | None, seq: int | None) -> None:
+    """The checks that come before the schema's (PROTOCOL.md §7, order of problems): a
+    ``type`` that is not a string is ``wrong_type`` (not an unknown name); a Hello whose
+    ``version`` is an integer other than ours is ``unsupported_version`` whatever else it
+    holds (a newer version's Hello may have other fields: its peer must still learn why)."""
+    raw_type = obj.get("type")
+    if "type" in obj and not isinstance(raw_type, str):  # nil too: ``type`` is required
+        raise WrongType(
+            f"type must be a string naming the message, got {type(raw_type).__name__} "
+            f"{_echo(raw_type)}",
             seq=seq,
-            message_type="Hello",
-            field="version",
+            field="type",
         )
-    return message
+    if message_type == "Hello":
+        version = obj.get("version")
+        if type(version) is int and version != PROTOCOL_VERSION:
+            raise UnsupportedVersion(
+                f"peer speaks protocol version {_echo(version)}, this side speaks "
+                f"{PROTOCOL_VERSION}",
+                seq=seq,
+                message_type="Hello",
+                field="version",
+            )
 
 
 def decode_datagram(datagram: bytes, limits: CodecLimits = DEFAULT_LIMITS) -> Message:
@@ -276,6 +311,15 @@ def decode_datagram(datagram: bytes, limits: CodecLimits = DEFAULT_LIMITS) -> Me
 
     The prefix lets a receiver tell a datagram the kernel truncated (TruncatedFrame) from a
     whole one. No error here is fatal to the socket: drop the datagram and count it.
+    """
+    return decode_payload(datagram_payload(datagram, limits), limits)
+
+
+def datagram_payload(datagram: bytes, limits: CodecLimits = DEFAULT_LIMITS) -> memoryview:
+    """The payload of one UDP datagram's frame (tag included), after the prefix checks.
+
+    Raises TruncatedFrame, FrameTooLarge or MalformedPayload (trailing bytes), as
+    :func:`decode_datagram`; an authenticated receiver verifies the payload before decoding it.
     """
     if len(datagram) < HEADER_BYTES:
         raise TruncatedFrame(f"datagram of {len(datagram)} bytes has no complete length prefix")
@@ -289,7 +333,7 @@ def decode_datagram(datagram: bytes, limits: CodecLimits = DEFAULT_LIMITS) -> Me
         raise MalformedPayload(
             f"datagram holds {available - length} bytes after its {length}-byte frame"
         )
-    return decode_payload(memoryview(datagram)[HEADER_BYTES:], limits)
+    return memoryview(datagram)[HEADER_BYTES:]
 
 
 # --- decoding a stream ----------------------------------------------------------------------

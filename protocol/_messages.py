@@ -2,9 +2,15 @@
 
 Field order here is wire order (the encoder writes map keys in declaration order, so the
 byte-exact test vectors in PROTOCOL.md stay stable). Models are strict: a string is never
-coerced into a number, ``true`` is not 1, NaN and infinities are refused, unknown keys are
-refused. Ranges are sanity bounds of the protocol (they catch degrees-for-radians and
-millimetres-for-metres mistakes); the daemon applies its own, tighter, configured limits.
+coerced into a number, ``true`` is not 1, NaN and infinities are refused. Ranges are sanity
+bounds of the protocol (they catch degrees-for-radians and millimetres-for-metres mistakes);
+the daemon applies its own, tighter, configured limits.
+
+Unknown keys (PROTOCOL.md §3, §6): refused in what asks for something (commands,
+StatusRequest, Hello: :class:`_Wire`), so a typo never goes unnoticed where it would change
+what the robot does; ignored in what reports (VisionFrame, Status, Telemetry, Ack, Error and
+the maps inside them: :class:`_Report`), so a peer built earlier still reads the report of a
+newer one that added an optional field.
 """
 
 from __future__ import annotations
@@ -32,11 +38,11 @@ MAX_ANGLE_RAD = 2.0 * math.pi
 MAX_TEXT_CHARS = 1024
 """Bound on free-text fields (reasons, fault names, link names)."""
 MAX_LIST_ITEMS = 64
+"""Bound on small lists and maps in Status/Telemetry (faults, links, virtual points)."""
 MAX_COUNTERS = 256
 """Bound on Status.counters: the daemon reports ~45 today (core, loop, links, limits,
-authentication, recorder); room to grow without a protocol change."""
-"""Bound on small lists and maps in Status/Telemetry (faults, links, counters, virtual
-points)."""
+authentication, recorder); room to grow without a protocol change (and the longest map a
+receiver unpacks)."""
 
 Seq = Annotated[
     int,
@@ -59,9 +65,18 @@ LinkState = Literal["down", "connecting", "handshake", "up"]
 
 
 class _Wire(BaseModel):
-    """Shared strictness of every model on the wire (nested ones included)."""
+    """Shared strictness of every model on the wire (nested ones included); unknown keys are
+    refused (``unknown_field``): the base of commands, StatusRequest and Hello."""
 
     model_config = ConfigDict(strict=True, extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class _Report(_Wire):
+    """A message that reports (or a map inside one): as strict as :class:`_Wire`, except
+    that unknown keys are ignored, so that adding an optional field keeps the version
+    (PROTOCOL.md §6, versioning rule)."""
+
+    model_config = ConfigDict(strict=True, extra="ignore", frozen=True, allow_inf_nan=False)
 
 
 # --- nested value types ---------------------------------------------------------------------
@@ -76,7 +91,7 @@ class Waypoint(_Wire):
     vy_mps: SignedSpeedMps = Field(description="world-frame y velocity at the point [m/s]")
 
 
-class Observation(_Wire):
+class Observation(_Report):
     """One robot seen by the overhead camera, in world coordinates."""
 
     robot_id: RobotId
@@ -86,7 +101,7 @@ class Observation(_Wire):
     confidence: float | None = Field(default=None, ge=0.0, le=1.0)
 
 
-class Pose(_Wire):
+class Pose(_Report):
     """A planar pose in the world frame; heading counter-clockwise from +x."""
 
     x_m: CoordM
@@ -94,14 +109,14 @@ class Pose(_Wire):
     heading_rad: AngleRad
 
 
-class Point(_Wire):
+class Point(_Report):
     """A planar point in the world frame (a virtual point of the reference)."""
 
     x_m: CoordM
     y_m: CoordM
 
 
-class TrackingError(_Wire):
+class TrackingError(_Report):
     """Reference pose in the robot frame, eq. (10): x forward, y left."""
 
     x_m: float
@@ -109,7 +124,7 @@ class TrackingError(_Wire):
     heading_rad: AngleRad
 
 
-class LoopStats(_Wire):
+class LoopStats(_Report):
     """Control-loop timing as measured by the daemon."""
 
     rate_hz: float = Field(ge=0.0)
@@ -186,7 +201,7 @@ class Kick(_Wire):
     power: float = Field(ge=0.0, le=1.0, description="fraction of full kick strength")
 
 
-class VisionFrame(_Wire):
+class VisionFrame(_Report):
     """One camera frame's observations, stamped with the vision host's capture time."""
 
     type: Literal["VisionFrame"] = "VisionFrame"
@@ -203,7 +218,7 @@ class StatusRequest(_Wire):
     seq: Seq
 
 
-class Status(_Wire):
+class Status(_Report):
     """The daemon's state, in answer to a StatusRequest."""
 
     type: Literal["Status"] = "Status"
@@ -223,7 +238,7 @@ class Status(_Wire):
     )
 
 
-class Telemetry(_Wire):
+class Telemetry(_Report):
     """Periodic snapshot of what the controller believes and does."""
 
     type: Literal["Telemetry"] = "Telemetry"
@@ -272,7 +287,7 @@ class Telemetry(_Wire):
     )
 
 
-class Ack(_Wire):
+class Ack(_Report):
     """A command was accepted."""
 
     type: Literal["Ack"] = "Ack"
@@ -280,7 +295,7 @@ class Ack(_Wire):
     in_reply_to: Seq
 
 
-class Error(_Wire):
+class Error(_Report):
     """A message was refused; ``code`` is one of the stable codes of PROTOCOL.md."""
 
     type: Literal["Error"] = "Error"

@@ -37,6 +37,9 @@ HELLO_EXPECTED = "hello_expected"
 UNEXPECTED_ROLE = "unexpected_role"
 SESSION_ERROR_CODES = (HELLO_EXPECTED, UNEXPECTED_ROLE)
 """Codes a session (not the codec) sends; listed in PROTOCOL.md section 6."""
+HELLO_TIMEOUT_S = 5.0
+"""A connection whose peer sends no Hello this long after it opened gets ``hello_expected``
+and is closed (PROTOCOL.md section 6; the daemon's ``links.hello_timeout_s`` default)."""
 UDP_SUBSCRIPTION_TIMEOUT_S = 3.0
 """A UDP subscriber silent this long is forgotten (PROTOCOL.md section 6)."""
 
@@ -48,8 +51,9 @@ class Session:
     """One connection's Hello exchange and outgoing seq counter (PROTOCOL.md §5, §6).
 
     ``hello()`` builds this side's Hello (send it first, without waiting); ``check_hello``
-    judges the peer's first message and returns None when the link is up, else the ``Error``
-    to send before closing. ``next_seq()`` numbers every message this side sends: from 0, +1
+    judges the peer's first message (version, role, and ``robot_id``: see
+    :meth:`expected_robot_id`) and returns None when the link is up, else the ``Error`` to
+    send before closing. ``next_seq()`` numbers every message this side sends: from 0, +1
     each, wrapping after 2^32 - 1.
 
     ``key`` (a pre-shared key, PROTOCOL.md §9) makes the connection authenticated: ``hello()``
@@ -162,6 +166,19 @@ class Session:
             reason=reason[:MAX_TEXT_CHARS],
         )
 
+    def expected_robot_id(self, peer_role: str) -> int | None:
+        """The ``robot_id`` a peer of ``peer_role`` must announce (None: not checked).
+
+        ``accept_robot_id`` when given; else a robot (role ``robot``) requires its own id
+        from a brain or control peer, so a brain for robot 4 cannot drive robot 3, while a
+        vision service (which serves every robot) is not checked (PROTOCOL.md §6).
+        """
+        if self.accept_robot_id is not None:
+            return self.accept_robot_id
+        if self.role == "robot" and peer_role in ("brain", "control"):
+            return self.robot_id
+        return None
+
     def check_hello(self, message: Message) -> Error | None:
         """Judge the peer's first message: None (link up) or the Error to send, then close."""
         if not isinstance(message, Hello):
@@ -177,10 +194,12 @@ class Session:
                 f"role {message.role!r} is not accepted on this link (expected {expected})",
                 in_reply_to=message.seq,
             )
-        if self.accept_robot_id is not None and message.robot_id != self.accept_robot_id:
+        expected = self.expected_robot_id(message.role)
+        if expected is not None and message.robot_id != expected:
             return self.error(
                 "out_of_range",
-                f"robot_id {message.robot_id} does not match {self.accept_robot_id}",
+                f"robot_id {message.robot_id} does not match {expected}: this connection is "
+                f"about robot {expected} (PROTOCOL.md §6)",
                 in_reply_to=message.seq,
             )
         auth = self._auth

@@ -16,8 +16,9 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from protocol import DEFAULT_MAX_FRAME_BYTES, DEFAULT_MAX_WAYPOINTS, CodecLimits
+from protocol import DEFAULT_MAX_FRAME_BYTES, DEFAULT_MAX_WAYPOINTS, CodecLimits, parse_link_url
 from protocol._messages import MAX_WAYPOINTS_HARD
+from protocol._url import Scheme
 
 __all__ = [
     "HOSTMOT4_WINDOW_MIN_BYTES",
@@ -978,12 +979,8 @@ DEFAULT_TRUTH_URL = "tcp://127.0.0.1:7412"
 and UDP), the simulator's ground-truth feed 7412."""
 
 
-def _check_url(value: str, schemes: tuple[str, ...], what: str) -> str:
-    from racbotd.daemon.links import parse_link_url
-
-    url = parse_link_url(value)
-    if url.scheme not in schemes:
-        raise ValueError(f"{what} must use {' or '.join(schemes)}, not {url.scheme}")
+def _check_url(value: str, schemes: tuple[Scheme, ...], what: str) -> str:
+    parse_link_url(value, schemes=schemes, field=what)
     return value
 
 
@@ -997,6 +994,12 @@ class RobotConfig(_Frozen):
         description="robot_id sent in Hello and looked up in VisionFrame observations [-]. "
         "Source: the team's numbering of its robots.",
     )
+    team_color: Literal["yellow", "blue"] = Field(
+        "yellow",
+        description="The team's colour in SSL-Vision detections: with links.vision_format = "
+        "'ssl_vision' the robot takes the robot of its id among that colour's [-]. Source: "
+        "the RoboCup SSL rules (each team plays yellow or blue).",
+    )
 
 
 class LinksConfig(_Frozen):
@@ -1004,14 +1007,48 @@ class LinksConfig(_Frozen):
 
     brain_url: str = Field(
         DEFAULT_BRAIN_URL,
-        description="The brain's command server, tcp://HOST:PORT [url]. HOST must be a "
-        "loopback address here (the project never talks to another address). Source: "
-        "PROTOCOL.md section 1.",
+        description="The brain's command server, tcp://HOST:PORT [url]. HOST: an IPv4 "
+        "address, an IPv6 address in brackets, or a host name (resolved at every connection "
+        "attempt). Off this machine the link must be authenticated (auth.brain), unless "
+        "auth.allow_plaintext_network. Source: PROTOCOL.md section 1.",
     )
     vision_url: str = Field(
         DEFAULT_VISION_URL,
-        description="The vision service, tcp://HOST:PORT or udp://HOST:PORT [url]. Source: "
-        "PROTOCOL.md section 1.",
+        description="The vision service, tcp://HOST:PORT or udp://HOST:PORT [url]; "
+        "udp://GROUP:PORT with a multicast group (e.g. 239.255.74.11) joins it. Off this "
+        "machine the link must be authenticated (auth.vision), unless "
+        "auth.allow_plaintext_network. Source: PROTOCOL.md section 1.",
+    )
+    vision_format: Literal["racbot", "ssl_vision"] = Field(
+        "racbot",
+        description="What the vision link carries [-]: 'racbot' (VisionFrame, PROTOCOL.md), "
+        "or 'ssl_vision' (RoboCup SSL-Vision SSL_WrapperPacket protobuf datagrams; needs a "
+        "udp:// vision_url, usually the group udp://224.5.23.2:10006, and robot.team_color). "
+        "Source: PROTOCOL.md section 10.",
+    )
+    vision_multicast_interface: str = Field(
+        "",
+        max_length=64,
+        description="The network interface (name such as wlan0, or its IPv4 address) on "
+        "which a multicast vision_url is joined [-]; empty: the one the routing table picks. "
+        "Source: assumption (a robot has one radio).",
+    )
+    connect_timeout_s: float = Field(
+        3.0,
+        gt=0.0,
+        le=60.0,
+        description="Bound on one TCP connection attempt to the brain or the vision, name "
+        "resolution included [s]. Source: assumption: a DNS answer and a handshake over "
+        "Wi-Fi take tens of milliseconds; a second is a dead access point.",
+    )
+    peer_timeout_s: float = Field(
+        3.0,
+        ge=1.0,
+        le=600.0,
+        description="A brain or vision peer that stops answering at the TCP level (gone off "
+        "the network: no FIN, no RST) is noticed within about this time by keepalive probes "
+        "and TCP_USER_TIMEOUT, and the link reconnects [s]. The safety deadman stops the "
+        "robot sooner. Source: assumption: three Wi-Fi beacons lost is a lost link.",
     )
     control_socket_path: str = Field(
         "",
@@ -1030,11 +1067,12 @@ class LinksConfig(_Frozen):
         4, ge=1, le=64, description="racbotctl connections served at once [-]. Source: assumption."
     )
     hello_timeout_s: float = Field(
-        2.0,
+        5.0,
         gt=0.0,
         le=60.0,
         description="Wait for the peer's Hello before the connection is dropped [s]. Source: "
-        "assumption: far above a loopback or LAN round trip.",
+        "PROTOCOL.md section 6 (5 s: room for a radio link's retransmissions, far above a "
+        "loopback or LAN round trip).",
     )
     reconnect_initial_s: float = Field(
         0.1,
@@ -1145,10 +1183,27 @@ class AuthConfig(_Frozen):
         "socket's file mode, not instead of it. Source: issue 10; off by default.",
     )
 
+    vision: bool = Field(
+        False,
+        description="Authenticate the vision link: over TCP as the brain's; over UDP every "
+        "datagram of the vision's stream carries a tag and a replay window drops repeats "
+        "(PROTOCOL.md section 9) [-]. Needs key_file, and the vision service the same key. "
+        "Source: a forged camera frame misleads the pose estimate; off by default.",
+    )
+    allow_plaintext_network: bool = Field(
+        False,
+        description="Allow a brain or vision link off this machine without authentication "
+        "[-]: anyone on that network could then drive the robot or mislead its estimate. "
+        "Logged as a warning at every start. Source: a bench without keys; never on a "
+        "shared venue network.",
+    )
+
     @model_validator(mode="after")
     def _key_given(self) -> AuthConfig:
-        if (self.brain or self.control) and not self.key_file:
-            raise ValueError("auth.brain or auth.control needs auth.key_file (the key's file)")
+        if (self.brain or self.control or self.vision) and not self.key_file:
+            raise ValueError(
+                "auth.brain, auth.vision or auth.control needs auth.key_file (the key's file)"
+            )
         return self
 
 
@@ -1397,3 +1452,33 @@ class RacbotdConfig(_Frozen):
     motion: MotionConfig = Field(default_factory=MotionConfig)
     kicker: KickerConfig = Field(default_factory=KickerConfig)
     sim: SimBackendConfig = Field(default_factory=SimBackendConfig)
+
+    @model_validator(mode="after")
+    def _network_links_authenticated(self) -> RacbotdConfig:
+        """Off-host brain and vision links must be authenticated (or plaintext allowed)."""
+        links, auth = self.links, self.auth
+        vision = parse_link_url(links.vision_url)
+        if links.vision_format == "ssl_vision":
+            if vision.scheme != "udp":
+                raise ValueError(
+                    f"links.vision_url {links.vision_url}: SSL-Vision is published over udp "
+                    "(e.g. udp://224.5.23.2:10006), not tcp"
+                )
+            if auth.vision:
+                raise ValueError(
+                    "auth.vision: SSL-Vision datagrams carry no authentication; set auth.vision "
+                    "= false (and auth.allow_plaintext_network = true off this machine)"
+                )
+        if auth.allow_plaintext_network:
+            return self
+        for field, url_text, authenticated, flag in (
+            ("links.brain_url", links.brain_url, auth.brain, "auth.brain"),
+            ("links.vision_url", links.vision_url, auth.vision, "auth.vision"),
+        ):
+            if not authenticated and not parse_link_url(url_text).is_loopback:
+                raise ValueError(
+                    f"{field} = {url_text!r} is off this machine and not authenticated: anyone "
+                    f"on that network could pose as the peer; set {flag} = true (with "
+                    "auth.key_file), or auth.allow_plaintext_network = true to accept the risk"
+                )
+        return self

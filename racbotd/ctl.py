@@ -294,7 +294,8 @@ class Target:
 
     path: str
     timeout_s: float
-    robot_id: int = 0
+    robot_id: int | None = None
+    """The robot (from --config); None: learnt from the daemon's Hello (--socket only)."""
     config_source: str | None = None
     """The configuration the path came from (None: --socket only)."""
     command_timeout_s: float | None = None

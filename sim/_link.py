@@ -1,7 +1,7 @@
 """Pieces shared by the fake services' links: the server side of the handshake and serving.
 
 The generic asyncio helpers (:class:`StreamMessages`, :class:`LatestQueue`,
-:func:`close_writer`, :func:`first_completed`, :func:`peer_name`, :func:`require_loopback`)
+:func:`close_writer`, :func:`first_completed`, :func:`peer_name`)
 live in :mod:`racbotd.daemon.streams`, shared with the daemon's outgoing links, and are
 re-exported here so the services' imports stay short. This module adds the server-side
 pieces: :func:`server_handshake` runs the Hello exchange of a server, :class:`StreamServer`
@@ -28,7 +28,6 @@ from racbotd.daemon.streams import (
     close_writer,
     first_completed,
     peer_name,
-    require_loopback,
 )
 from racbotd.daemon.streams import (
     READ_CHUNK_BYTES as READ_CHUNK_BYTES,  # re-exported for old importers
@@ -43,7 +42,6 @@ __all__ = [
     "drain_input",
     "first_completed",
     "peer_name",
-    "require_loopback",
     "server_handshake",
 ]
 
@@ -120,7 +118,7 @@ class StreamServer:
         write_buffer_bytes: int | None = None,
     ) -> None:
         self.name = name
-        self.host = require_loopback(host)
+        self.host = host
         self.port = port
         self.max_connections = max_connections
         self.send_buffer_bytes = send_buffer_bytes

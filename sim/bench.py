@@ -171,6 +171,7 @@ def run_bench(
     from racbotd.estimation._timing import measure_estimator_us
     from sim.bench_live import measure_live
     from sim.lockstep import measure_sim_speed_x
+    from sim.netns import measure_network
 
     say = progress or (lambda _text: None)
 
@@ -210,6 +211,7 @@ def run_bench(
     else:
         live = measure_live(quick=quick, progress=say)
     results.update(live)
+    results.update(measure_network((10.0, 4.0, 1.0)[size], progress=say))
     results["bench_s"] = round(time.monotonic() - started, 1)
     results["targets"] = check_targets(results)
     return results
@@ -278,7 +280,15 @@ def check_targets(r: dict[str, object]) -> dict[str, dict[str, object]]:
         met = value >= limit if higher_is_better else value <= limit
         return {"value": round(value, 3), "limit": round(limit, 3), "rule": rule, "met": met}
 
+    network: dict[str, dict[str, object]] = {}
+    if "command_ack_netns_ms" in r:
+        network["command_ack_netns_p99"] = target(
+            p99("command_ack_netns_ms"),
+            2.0 * p99("command_ack_loopback_ms"),
+            "command -> Ack across two network namespaces <= 2 x the same on loopback (p99)",
+        )
     return {
+        **network,
         "jitter_p99": target(
             p99("jitter_us"),
             1.5 * p99("timer_floor_us"),
@@ -396,6 +406,10 @@ FIGURE_NOTES: dict[str, str] = {
     "soft_cpu_percent": "soft process CPU, no peers [% of a core]",
     "card_cpu_percent": "simulated card process CPU at 2 kHz [% of a core]",
     "startup_s": "Popen -> READY=1, card running, median of the run's starts [s]",
+    "command_ack_loopback_ms": "brain's setVelocity -> the daemon's Ack, 50 Hz, authenticated, "
+    "card, vision, racbotd and brain on loopback [ms]",
+    "command_ack_netns_ms": "the same exchange with the brain and vision in one network "
+    "namespace, racbotd and its card in another, over a veth pair (multicast vision) [ms]",
 }
 """What each figure of the Markdown table is (BENCHMARKS.md)."""
 

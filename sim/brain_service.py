@@ -59,6 +59,7 @@ from sim._link import (
     peer_name,
     server_handshake,
 )
+from sim.floor import percentile
 from sim.scenario import Scenario, ScenarioCommand, ScenarioError, parse_operator_line
 
 __all__ = [
@@ -75,6 +76,8 @@ DEFAULT_BRAIN_PORT = 7410
 """Fixed default port of the brain (vision 7411, truth feed 7412)."""
 MAX_PENDING = 1024
 """Commands awaiting a reply per connection; beyond it the oldest counts as unanswered."""
+MAX_REPLY_SAMPLES = 10_000
+"""Command round trips kept for the summary's percentiles (the newest)."""
 MAX_INJECTED = 64
 """Operator commands queued per connection before they are sent."""
 RESEND_PERIOD_S = 0.5
@@ -112,10 +115,26 @@ class BrainSummary:
     """Commands in force re-sent because Telemetry showed a fault."""
     faults_seen: int = 0
     """Telemetry messages that showed mode ``fault``."""
+    reply_samples_ms: collections.deque[float] = field(
+        default_factory=lambda: collections.deque(maxlen=MAX_REPLY_SAMPLES), repr=False
+    )
+    """Command sent -> its Ack or Error [ms], the newest MAX_REPLY_SAMPLES."""
+
+    def reply_ms(self) -> dict[str, float]:
+        """{count, p50, p99, max} of the command round trips [ms] (NaN when none)."""
+        ordered = sorted(self.reply_samples_ms)
+        return {
+            "count": len(ordered),
+            "p50": percentile(ordered, 50.0),
+            "p99": percentile(ordered, 99.0),
+            "max": ordered[-1] if ordered else math.nan,
+        }
 
     def as_dict(self) -> dict[str, Any]:
-        """Plain dict (for ``--json``)."""
-        return asdict(self)
+        """Plain dict (for ``--json``): the counters and ``reply_ms``, not the samples."""
+        out = {k: v for k, v in asdict(self).items() if k != "reply_samples_ms"}
+        out["reply_ms"] = self.reply_ms()
+        return out
 
 
 @dataclass
@@ -314,6 +333,8 @@ class BrainSession:
                     "(no command awaiting it: late or unknown)"
                 )
             after_ms = (now_s - pending.sent_s) * 1000.0
+            if not isinstance(message, Status):
+                summary.reply_samples_ms.append(after_ms)
             if isinstance(message, Ack):
                 summary.acked += 1
                 return f"ack {pending.command_type} seq={reply_to} after {after_ms:.1f} ms"
@@ -414,6 +435,9 @@ class BrainService:
     def summary(self) -> BrainSummary:
         """A copy of the counters, with ``pending`` filled in."""
         copy = BrainSummary(**asdict(self._summary))
+        copy.reply_samples_ms = collections.deque(
+            self._summary.reply_samples_ms, maxlen=MAX_REPLY_SAMPLES
+        )
         copy.pending = sum(c.session.pending for c in self._connections)
         return copy
 

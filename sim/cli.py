@@ -66,6 +66,12 @@ def _soak(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
+    if args.lockstep and args.network != "none":
+        print(
+            "racbot-sim demo: error: --network needs the live demo, not --lockstep",
+            file=sys.stderr,
+        )
+        return 2
     if args.lockstep:
         return _lockstep_demo(args)
     from dataclasses import asdict
@@ -79,6 +85,7 @@ def _demo(args: argparse.Namespace) -> int:
             "racbot-sim demo: the simulated card, fake vision, racbotd and the fake brain as "
             "separate processes on loopback; the brain plays the built-in scenario"
             + (f"; {repeat} runs" if repeat > 1 else "")
+            + (f"; network {args.network} (sim/impair.py)" if args.network != "none" else "")
         )
     runs = []
     for index in range(repeat):
@@ -90,6 +97,7 @@ def _demo(args: argparse.Namespace) -> int:
                 args.duration,
                 on_progress=None if args.json or repeat > 1 else print,
                 keep_logs=keep,
+                network=args.network,
             )
         except LiveDemoError as exc:
             print(f"racbot-sim demo: error: {exc}", file=sys.stderr)
@@ -129,9 +137,11 @@ def _demo_run_line(index: int, s: LiveDemoSummary) -> str:
     verdict = "ok" if not s.failures else "FAILED: " + "; ".join(s.failures)
     if s.logs_dir:
         verdict += f" (logs and recording kept in {s.logs_dir})"
+    vision = s.network_counters.get("vision_udp", {}).get("down")
+    link = f", vision lost {vision['lost']}/{vision['received']}" if vision else ""
     return (
         f"run {index}: setPoint error {error}, acked {s.commands_acked}/{s.commands_sent}, "
-        f"missed ticks {missed}, faults {len(s.faults)}, re-sent {s.resent}: {verdict}"
+        f"missed ticks {missed}, faults {len(s.faults)}, re-sent {s.resent}{link}: {verdict}"
     )
 
 
@@ -147,6 +157,10 @@ def _print_demo(s: LiveDemoSummary) -> None:
             f"final setPoint error (true robot): {s.final_pose_error_m * 100:.2f} cm"
             + (f", heading {heading:.3f} rad" if heading is not None else "")
         )
+    from sim.live_demo import format_network
+
+    for line in format_network(s):
+        print(line)
     for fault in s.faults:
         print(f"daemon fault: {fault}")
     if s.resent:
@@ -330,13 +344,37 @@ def _one_line_errors(parser: argparse.ArgumentParser) -> argparse.ArgumentParser
     return parser
 
 
-def _loopback_host(text: str) -> str:
-    from sim._link import require_loopback
+def _bind_host(text: str) -> str:
+    """An address to listen on: an IP literal (0.0.0.0 and :: included) or a host name."""
+    import ipaddress
+
+    from protocol import parse_link_url
 
     try:
-        return require_loopback(text)
+        ipaddress.ip_address(text)
+        return text
+    except ValueError:
+        if ":" in text:
+            raise argparse.ArgumentTypeError(f"--host {text!r} is not an IP address") from None
+    try:
+        return parse_link_url(f"tcp://{text}:1", field="--host").host
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _multicast_group(text: str) -> str:
+    from protocol import parse_link_url
+
+    host = f"[{text}]" if ":" in text else text
+    try:
+        url = parse_link_url(f"udp://{host}:1", field="--multicast")
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    if not url.is_multicast:
+        raise argparse.ArgumentTypeError(
+            f"--multicast {text!r} is not a multicast group (224.0.0.0/4 or ff00::/8)"
+        )
+    return url.host
 
 
 def _port(text: str) -> int:
@@ -452,6 +490,21 @@ def _vision(args: argparse.Namespace) -> int:
     )
     from sim.vision_service import VisionService, VisionSettings
 
+    key = _service_key(args, "vision")
+    if key is False:
+        return 2
+    if args.format == "ssl_vision" and (args.multicast is None or args.key_file is not None):
+        print(
+            "racbot-sim vision: error: --format ssl_vision needs --multicast GROUP and no "
+            "--key-file (SSL-Vision datagrams carry no authentication)",
+            file=sys.stderr,
+        )
+        return 2
+    if args.multicast is not None and (args.no_udp or args.udp_port == 0):
+        print(
+            "racbot-sim vision: error: --multicast needs UDP on a fixed --udp-port", file=sys.stderr
+        )
+        return 2
     try:
         settings = VisionSettings(
             rate_hz=args.rate_hz,
@@ -492,6 +545,11 @@ def _vision(args: argparse.Namespace) -> int:
             host=args.host,
             tcp_port=None if args.no_tcp else args.tcp_port,
             udp_port=None if args.no_udp else args.udp_port,
+            key=key if isinstance(key, bytes) else None,
+            multicast_group=args.multicast,
+            multicast_interface=args.multicast_interface,
+            output_format=args.format,
+            ssl_team_color=args.team_color,
         )
         try:
             await service.start()
@@ -520,6 +578,19 @@ def _vision(args: argparse.Namespace) -> int:
         return 1
 
 
+def _service_key(args: argparse.Namespace, service: str) -> bytes | bool | None:
+    """The ``--key-file`` key (None: none given); False after printing why it is unusable."""
+    if args.key_file is None:
+        return None
+    from protocol import KeyFileError, load_key_file
+
+    try:
+        return load_key_file(args.key_file)
+    except KeyFileError as exc:
+        print(f"racbot-sim {service}: error: {exc}", file=sys.stderr)
+        return False
+
+
 def _brain(args: argparse.Namespace) -> int:
     from sim.brain_service import BrainService, start_stdin_reader
     from sim.scenario import ScenarioError, demo_scenario_path, load_scenario
@@ -529,15 +600,9 @@ def _brain(args: argparse.Namespace) -> int:
     except ScenarioError as exc:
         print(f"racbot-sim brain: error: {exc}", file=sys.stderr)
         return 2
-    key = None
-    if args.key_file is not None:
-        from protocol import KeyFileError, load_key_file
-
-        try:
-            key = load_key_file(args.key_file)
-        except KeyFileError as exc:
-            print(f"racbot-sim brain: error: {exc}", file=sys.stderr)
-            return 2
+    key = _service_key(args, "brain")
+    if key is False:
+        return 2
     logging.basicConfig(level=logging.INFO, format=SERVICE_LOG_FORMAT, stream=sys.stderr)
 
     async def body(stop: asyncio.Event) -> int:
@@ -595,10 +660,16 @@ def _add_service_parsers(commands: argparse._SubParsersAction) -> None:
             help="fake vision service: noisy, late, lossy VisionFrames over TCP and UDP",
             description="Photographs a truth source (scripted robots, or the plant's truth "
             f"feed at tcp://127.0.0.1:{DEFAULT_TRUTH_PORT}) and serves VisionFrames over TCP "
-            "and UDP (PROTOCOL.md §6). Loopback addresses only.",
+            "and UDP (PROTOCOL.md §6), optionally to a multicast group and authenticated.",
         )
     )
-    vision.add_argument("--host", type=_loopback_host, default="127.0.0.1", help="loopback IP")
+    vision.add_argument(
+        "--host",
+        type=_bind_host,
+        default="127.0.0.1",
+        help="address to listen on (default 127.0.0.1; 0.0.0.0 or an interface's address to "
+        "serve robots on the network)",
+    )
     vision.add_argument(
         "--tcp-port",
         type=_port,
@@ -610,6 +681,40 @@ def _add_service_parsers(commands: argparse._SubParsersAction) -> None:
         type=_port,
         default=DEFAULT_VISION_PORT,
         help=f"default {DEFAULT_VISION_PORT}; 0: any free port",
+    )
+    vision.add_argument(
+        "--multicast",
+        type=_multicast_group,
+        default=None,
+        metavar="GROUP",
+        help="publish UDP frames to this multicast group at --udp-port, for the whole team "
+        "(robots' vision_url udp://GROUP:PORT); robots' Hellos to the group are answered",
+    )
+    vision.add_argument(
+        "--multicast-interface",
+        default="",
+        metavar="IF",
+        help="interface (name or IPv4 address) to publish the group on (default: routing)",
+    )
+    vision.add_argument(
+        "--key-file",
+        default=None,
+        metavar="FILE",
+        help="pre-shared key (hex, mode 0600): TCP clients authenticate and UDP frames are "
+        "tagged, as racbotd's [auth] vision = true (PROTOCOL.md section 9)",
+    )
+    vision.add_argument(
+        "--format",
+        choices=("racbot", "ssl_vision"),
+        default="racbot",
+        help="UDP datagrams: racbot VisionFrames (default) or SSL-Vision SSL_WrapperPacket "
+        "detections (needs --multicast, e.g. 224.5.23.2 --udp-port 10006; no key)",
+    )
+    vision.add_argument(
+        "--team-color",
+        choices=("yellow", "blue"),
+        default="yellow",
+        help="--format ssl_vision: the colour the robots are reported in (default yellow)",
     )
     vision.add_argument("--no-tcp", action="store_true", help="serve UDP only")
     vision.add_argument("--no-udp", action="store_true", help="serve TCP only")
@@ -702,10 +807,16 @@ def _add_service_parsers(commands: argparse._SubParsersAction) -> None:
             help="fake brain service: plays a scenario of timed commands to a daemon",
             description="TCP server the daemon connects to; plays a scenario file (TOML, see "
             "SIMULATOR.md; default: the built-in demo) from the daemon's Hello on, logs every "
-            "reply, Status and Telemetry, prints a summary. Loopback addresses only.",
+            "reply, Status and Telemetry, prints a summary.",
         )
     )
-    brain.add_argument("--host", type=_loopback_host, default="127.0.0.1", help="loopback IP")
+    brain.add_argument(
+        "--host",
+        type=_bind_host,
+        default="127.0.0.1",
+        help="address to listen on (default 127.0.0.1; 0.0.0.0 or an interface's address to "
+        "serve robots on the network)",
+    )
     brain.add_argument(
         "--port",
         type=_port,
@@ -849,6 +960,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="run the live demo N times and summarise them (exit 1 unless all pass)",
     )
     demo.add_argument("--seed", type=int, default=1, help="--lockstep camera seed (default 1)")
+    from sim.impair import PROFILES as NETWORK_PROFILES
+
+    demo.add_argument(
+        "--network",
+        choices=tuple(NETWORK_PROFILES),
+        default="none",
+        help="radio conditions on the links (default none: direct TCP); e.g. wifi: vision over "
+        "UDP with 5 %% loss and 20 +- 10 ms, brain over TCP with 20 +- 10 ms (SIMULATOR.md)",
+    )
     demo.set_defaults(handler=_demo)
     robot = commands.add_parser(
         "robot",
@@ -864,6 +984,9 @@ def build_parser() -> argparse.ArgumentParser:
     from sim.card import add_parser as add_card_parser  # the handler lives in sim/card.py
 
     add_card_parser(commands)
+    from sim.impair import add_parser as add_impair_parser  # handler in sim/impair.py
+
+    add_impair_parser(commands)
     bench = commands.add_parser("bench", help="measure speed figures next to their floors")
     bench.add_argument("--quick", action="store_true", help="fewer repetitions (~100 s)")
     bench.add_argument(

@@ -19,6 +19,13 @@ must exit 0), reads the brain's JSON summary and judges the run (:func:`judge`):
 command answered, the Halt stopped the robot, the robot within :data:`GOAL_TOLERANCE_M` of
 the final setPoint, no fault still held, no refusal other than a Kick during a fault.
 ``--repeat N`` runs it N times and summarises all of them.
+
+``--network PROFILE`` (:data:`sim.impair.PROFILES`; default ``none``: the links as above,
+direct TCP) puts radio conditions between racbotd and the services: the vision serves UDP
+only and racbotd subscribes through a :class:`~sim.impair.UdpImpairProxy`, the brain link
+goes through a :class:`~sim.impair.TcpImpairProxy`; both proxies run in this process
+(:func:`demo_network`), the generated config points at them (:func:`demo_config`) and the
+summary carries their counters (``network_counters``). The judge is the same.
 """
 
 from __future__ import annotations
@@ -28,12 +35,14 @@ import contextlib
 import json
 import math
 import os
+import random
 import shutil
 import signal
+import socket
 import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -45,10 +54,19 @@ from racbotd.control_client import ControlClient, ControlSocketError
 from racbotd.fpga.simcard import SimCardError
 from sim._procs import free_port, stop_process
 from sim.card import spawn_card
+from sim.impair import NetworkProfile, TcpImpairProxy, UdpImpairProxy, get_profile
 from sim.scenario import Scenario, demo_scenario_path, load_scenario
 from sim.truth import TruthSubscriber
 
-__all__ = ["LiveDemoError", "LiveDemoSummary", "run_live_demo"]
+__all__ = [
+    "DemoNetwork",
+    "LiveDemoError",
+    "LiveDemoSummary",
+    "demo_config",
+    "demo_network",
+    "format_network",
+    "run_live_demo",
+]
 
 START_TIMEOUT_S = 20.0
 """Bound on each start-up wait (a process listening, the daemon localised)."""
@@ -109,6 +127,110 @@ class LiveDemoSummary:
     """Why the run failed (empty: it passed), from :func:`judge`."""
     logs_dir: str | None = None
     """Where a failed run's logs and flight recording were kept (without ``--keep-logs``)."""
+    network: str = "none"
+    """The radio-condition profile of the links (``--network``)."""
+    network_counters: dict[str, Any] = field(default_factory=dict)
+    """The impairment proxies' counters (``vision_udp``, ``brain_tcp``); empty for ``none``."""
+
+
+@dataclass
+class DemoNetwork:
+    """The demo's links: where racbotd connects, how the vision serves, the proxies if any."""
+
+    profile: NetworkProfile
+    brain_url: str
+    vision_url: str
+    vision_args: list[str]
+    """The vision service's transport options (``--tcp-port P --no-udp`` or the UDP pair)."""
+    udp: UdpImpairProxy | None = None
+    tcp: TcpImpairProxy | None = None
+
+    def counters(self) -> dict[str, Any]:
+        """The proxies' counters by link (empty without proxies)."""
+        out: dict[str, Any] = {}
+        if self.udp is not None:
+            out["vision_udp"] = self.udp.counters()
+        if self.tcp is not None:
+            out["brain_tcp"] = self.tcp.counters()
+        return out
+
+
+@contextlib.asynccontextmanager
+async def demo_network(
+    network: str, brain_port: int, vision_port: int, seed: int | None = None
+) -> AsyncIterator[DemoNetwork]:
+    """The links of a demo whose brain listens on ``brain_port`` (TCP) and whose vision
+    serves on ``vision_port``: direct TCP for ``none``; else the vision on UDP behind a UDP
+    proxy and the brain behind a TCP proxy, both with the profile's impairment, stopped on
+    exit. Raises ImpairmentError for an unknown profile."""
+    profile = get_profile(network)
+    if profile.name == "none":
+        yield DemoNetwork(
+            profile,
+            f"tcp://127.0.0.1:{brain_port}",
+            f"tcp://127.0.0.1:{vision_port}",
+            ["--tcp-port", str(vision_port), "--no-udp"],
+        )
+        return
+    rng = random.Random(seed)
+    udp = UdpImpairProxy(("127.0.0.1", vision_port), profile.datagram, seed=rng.getrandbits(64))
+    tcp = TcpImpairProxy(("127.0.0.1", brain_port), profile.stream, seed=rng.getrandbits(64))
+    async with udp, tcp:
+        assert udp.address is not None and tcp.address is not None
+        yield DemoNetwork(
+            profile,
+            f"tcp://{tcp.address[0]}:{tcp.address[1]}",
+            f"udp://{udp.address[0]}:{udp.address[1]}",
+            ["--udp-port", str(vision_port), "--no-tcp"],
+            udp,
+            tcp,
+        )
+
+
+def demo_config(tmp: Path, network: DemoNetwork, truth_port: int) -> dict[str, Any]:
+    """racbotd's configuration for a demo in ``tmp`` (links as ``network`` says)."""
+    return {
+        "links": {
+            "brain_url": network.brain_url,
+            "vision_url": network.vision_url,
+            "control_socket_path": str(tmp / "control.sock"),
+            "reconnect_max_s": 0.5,
+        },
+        "sim": {"truth_url": f"tcp://127.0.0.1:{truth_port}", "card_path": str(tmp / "card")},
+        "recorder": {"directory": str(tmp / "recordings")},
+    }
+
+
+def _free_udp_port(host: str = "127.0.0.1") -> int:
+    """A UDP port free on ``host`` now (the vision binds it next)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind((host, 0))
+        return int(probe.getsockname()[1])
+
+
+def format_network(summary: LiveDemoSummary) -> list[str]:
+    """Lines describing the proxies' counters (none for ``--network none``)."""
+    lines = []
+    udp = summary.network_counters.get("vision_udp")
+    if udp is not None:
+        for label, key in (("robot -> vision", "up"), ("vision -> robot", "down")):
+            c = udp[key]
+            share = c["lost"] / c["received"] if c["received"] else 0.0
+            lines.append(
+                f"network {summary.network}: vision (UDP) {label}: {c['received']} datagrams, "
+                f"{c['lost']} lost ({share:.1%}), {c['duplicated']} duplicated, "
+                f"{c['reordered']} reordered, {c['forwarded']} forwarded"
+            )
+    tcp = summary.network_counters.get("brain_tcp")
+    if tcp is not None:
+        up, down = tcp["up"], tcp["down"]
+        lines.append(
+            f"network {summary.network}: brain (TCP): {tcp['connections_total']} connection(s), "
+            f"robot -> brain {up['bytes_out']} B in {up['received']} chunks, brain -> robot "
+            f"{down['bytes_out']} B in {down['received']} chunks, "
+            f"{up['stalls'] + down['stalls']} stalls"
+        )
+    return lines
 
 
 @dataclass
@@ -173,30 +295,26 @@ async def _wait_for(predicate: Callable[[], bool], what: str, procs: list[_Proce
 
 
 async def _run(
-    duration_s: float | None, on_progress: Callable[[str], None], keep_logs: Path | None
+    duration_s: float | None,
+    on_progress: Callable[[str], None],
+    keep_logs: Path | None,
+    network: str = "none",
 ) -> LiveDemoSummary:
     scenario = load_scenario(demo_scenario_path())
     goal = _last_setpoint(scenario)
     fixed = duration_s is not None
     run_s = duration_s if duration_s is not None else scenario.duration_s + SETTLE_MAX_S
     settle_from_s = scenario.duration_s + SETTLE_MIN_S
+    impaired = get_profile(network).name != "none"
     tmp = Path(tempfile.mkdtemp(prefix="racbot-demo-"))
-    brain_port, vision_port, truth_port = free_port(), free_port(), free_port()
+    brain_port = free_port()
+    vision_port = _free_udp_port() if impaired else free_port()
+    truth_port = free_port()
     control_path = str(tmp / "control.sock")
     card_path = str(tmp / "card")
-    config: dict[str, Any] = {
-        "links": {
-            "brain_url": f"tcp://127.0.0.1:{brain_port}",
-            "vision_url": f"tcp://127.0.0.1:{vision_port}",
-            "control_socket_path": control_path,
-            "reconnect_max_s": 0.5,
-        },
-        "sim": {"truth_url": f"tcp://127.0.0.1:{truth_port}", "card_path": card_path},
-        "recorder": {"directory": str(tmp / "recordings")},
-    }
     config_path = tmp / "racbotd.toml"
-    config_path.write_text(tomli_w.dumps(config))
-    summary = LiveDemoSummary()
+    links = contextlib.AsyncExitStack()
+    summary = LiveDemoSummary(network=network)
     procs: list[_Process] = []
     truth = TruthSubscriber("127.0.0.1", truth_port, reconnect_s=0.1)
     control: ControlClient | None = None
@@ -204,7 +322,10 @@ async def _run(
     state: dict[str, Any] = {"mode": None, "localised": False, "halted_at": None}
     speeds: list[tuple[float, float]] = []  # (time, true speed)
     card: asyncio.subprocess.Process | None = None
+    net: DemoNetwork | None = None
     try:
+        net = await links.enter_async_context(demo_network(network, brain_port, vision_port))
+        config_path.write_text(tomli_w.dumps(demo_config(tmp, net, truth_port)))
         try:
             card = await spawn_card(
                 str(config_path), card_path, log_path=str(tmp / "card.log"), timeout_s=20.0
@@ -217,9 +338,7 @@ async def _run(
                 "-m",
                 "sim.cli",
                 "vision",
-                "--tcp-port",
-                str(vision_port),
-                "--no-udp",
+                *net.vision_args,
                 "--truth",
                 f"tcp://127.0.0.1:{truth_port}",
             ],
@@ -347,6 +466,9 @@ async def _run(
         if card is not None:
             code = await stop_process(card, STOP_TIMEOUT_S)
             summary.exit_codes["card"] = -signal.SIGKILL if code is None else code
+        if net is not None:
+            summary.network_counters = net.counters()
+        await links.aclose()  # the proxies (if any), after every process stopped
         if keep_logs is not None:
             keep_logs.mkdir(parents=True, exist_ok=True)
             for log in tmp.glob("*.log"):
@@ -442,10 +564,13 @@ def run_live_demo(
     duration_s: float | None = None,
     on_progress: Callable[[str], None] | None = None,
     keep_logs: Path | None = None,
+    network: str = "none",
 ) -> LiveDemoSummary:
-    """Run the demo (see the module docstring); raises LiveDemoError when a piece fails."""
+    """Run the demo (see the module docstring) with the links under ``network`` (a
+    :data:`sim.impair.PROFILES` name); raises LiveDemoError when a piece fails, ImpairmentError
+    for an unknown profile."""
     from racbotd.eventloop import loop_factory
 
     factory, _ = loop_factory()
     with asyncio.Runner(loop_factory=factory) as runner:
-        return runner.run(_run(duration_s, on_progress or (lambda _line: None), keep_logs))
+        return runner.run(_run(duration_s, on_progress or (lambda _line: None), keep_logs, network))

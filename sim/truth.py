@@ -32,7 +32,7 @@ from collections.abc import Callable, Sequence
 from typing import Protocol
 
 import protocol
-from protocol import Observation, ProtocolError, Session, VisionFrame
+from protocol import Observation, ProtocolError, Session, VisionFrame, parse_link_url
 from sim._link import (
     LatestQueue,
     StreamMessages,
@@ -41,7 +41,6 @@ from sim._link import (
     drain_input,
     first_completed,
     peer_name,
-    require_loopback,
     server_handshake,
 )
 
@@ -150,16 +149,11 @@ class ScriptedTruth:
 
 
 def parse_truth_url(url: str) -> tuple[str, int]:
-    """``tcp://HOST:PORT`` -> (host, port); the host must be a loopback IP literal."""
-    prefix = "tcp://"
-    if not url.startswith(prefix):
+    """``tcp://HOST:PORT`` -> (host, port), read by the project's one link-URL parser."""
+    if "://" not in url:
         raise ValueError(f"truth {url!r}: expected one of {', '.join(SCRIPTED_KINDS)} or tcp://")
-    rest = url[len(prefix) :]
-    host, sep, port_text = rest.rpartition(":")
-    host = host.removeprefix("[").removesuffix("]")
-    if not sep or not port_text.isdigit() or not 1 <= int(port_text) <= 65535:
-        raise ValueError(f"truth {url!r}: expected tcp://HOST:PORT with a port in 1..65535")
-    return require_loopback(host), int(port_text)
+    parsed = parse_link_url(url, schemes=("tcp",), field="truth")
+    return parsed.host, parsed.port
 
 
 # --- publisher --------------------------------------------------------------------------------
@@ -360,7 +354,7 @@ class TruthSubscriber:
         reconnect_s: float = 0.5,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
-        self.host = require_loopback(host)
+        self.host = host
         self.port = port
         self.stale_after_s = stale_after_s
         self.reconnect_s = reconnect_s

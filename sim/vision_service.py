@@ -34,9 +34,22 @@ import random
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
+from typing import Literal
 
 import protocol
-from protocol import Hello, Observation, ProtocolError, Session, SubscriptionTable, VisionFrame
+from protocol import (
+    Hello,
+    Observation,
+    ProtocolError,
+    Session,
+    SubscriptionTable,
+    VisionFrame,
+    parse_link_url,
+)
+from protocol._codec import datagram_payload, frame_of
+from protocol._messages import MAX_SEQ
+from protocol._stream_auth import StreamPublisher
+from racbotd.daemon.netopts import join_multicast_group, multicast_sender
 from sim._link import (
     LatestQueue,
     StreamMessages,
@@ -44,7 +57,6 @@ from sim._link import (
     drain_input,
     first_completed,
     peer_name,
-    require_loopback,
     server_handshake,
 )
 from sim.truth import TruthSource
@@ -326,8 +338,17 @@ class VisionService:
         truth: what the camera photographs (:class:`~sim.truth.ScriptedTruth` or
             :class:`~sim.truth.TruthSubscriber`); asked for poses at the service time.
         settings: the camera model.
-        host: loopback address for both sockets.
+        host: address to listen on, both sockets (default loopback; the network rule of the
+            project's tests: loopback, or a network namespace the test made).
         tcp_port, udp_port: 0 picks a free port; None disables that transport.
+        key: pre-shared key: TCP clients must authenticate (PROTOCOL.md §9), and UDP frames
+            are tagged with the stream key (answers to Hellos bound to the robot's nonce).
+        multicast_group: publish UDP frames to this group (at ``udp_port``) for the whole
+            team, whoever subscribed; robots' Hellos sent to the group are still answered.
+        multicast_interface: interface (name or IPv4 address) to join and send on.
+        output_format: ``racbot`` (VisionFrame) or ``ssl_vision`` (SSL_WrapperPacket
+            detection datagrams, as RoboCup's SSL-Vision publishes them: to a multicast group,
+            no Hello, no key; every robot reported in ``ssl_team_color``).
         hello_robot_id: ``robot_id`` of our TCP Hello (vision serves every robot; the id is
             nominal). Our UDP Hello echoes the subscriber's id.
         tcp_queue_frames: per TCP client queue bound (newest wins).
@@ -354,10 +375,31 @@ class VisionService:
         send_buffer_bytes: int | None = 32 * 1024,
         write_buffer_bytes: int = 16 * 1024,
         udp_buffer_limit_bytes: int = 64 * 1024,
+        key: bytes | None = None,
+        multicast_group: str | None = None,
+        multicast_interface: str = "",
+        output_format: Literal["racbot", "ssl_vision"] = "racbot",
+        ssl_team_color: Literal["yellow", "blue"] = "yellow",
     ) -> None:
+        if output_format == "ssl_vision" and (multicast_group is None or key is not None):
+            raise ValueError("ssl_vision output needs a multicast group and no key")
         self.settings = settings if settings is not None else VisionSettings()
         self.camera = Camera(self.settings)
-        self.host = require_loopback(host)
+        if (
+            multicast_group is not None
+            and not parse_link_url(f"udp://{_bracketed(multicast_group)}:1").is_multicast
+        ):
+            raise ValueError(f"multicast_group {multicast_group!r} is not a multicast address")
+        if multicast_group is not None and udp_port in (None, 0):
+            raise ValueError("a multicast group needs a fixed udp_port (the robots join it)")
+        self.host = host
+        self.key = key
+        self.multicast_group = multicast_group
+        self.multicast_interface = multicast_interface
+        self._publisher = StreamPublisher(key) if key is not None else None
+        self._udp_seq = 0
+        self.output_format = output_format
+        self.ssl_team_color = ssl_team_color
         self._truth = truth
         self._tcp_port = tcp_port
         self._udp_port = udp_port
@@ -376,6 +418,7 @@ class VisionService:
         self._tcp_clients: set[_TcpClient] = set()
         self._udp_table = SubscriptionTable(udp_timeout_s, max_udp_subscribers)
         self._udp: asyncio.DatagramTransport | None = None
+        self._udp_group: asyncio.DatagramTransport | None = None  # multicast: robots' Hellos
         self._task: asyncio.Task[None] | None = None
         self._stats = VisionStats()
         self._dropped_by_gone_clients = 0
@@ -404,15 +447,29 @@ class VisionService:
         if self._tcp_port is not None:
             self.tcp_address = await self._tcp.start()
         if self._udp_port is not None:
-            loop = asyncio.get_running_loop()
+            await self._start_udp(self._udp_port)
+        self._task = asyncio.create_task(self._camera_loop(), name="vision-camera")
+
+    async def _start_udp(self, port: int) -> None:
+        loop = asyncio.get_running_loop()
+        group = self.multicast_group
+        if group is None:
             transport, _ = await loop.create_datagram_endpoint(
-                lambda: _Datagrams(self), local_addr=(self.host, self._udp_port)
+                lambda: _Datagrams(self), local_addr=(self.host, port)
             )
             self._udp = transport
-            sockname = transport.get_extra_info("sockname")
-            self.udp_address = (self.host, sockname[1])
-            log.info("vision listening on udp://%s:%d", self.host, sockname[1])
-        self._task = asyncio.create_task(self._camera_loop(), name="vision-camera")
+            port = transport.get_extra_info("sockname")[1]
+            self.udp_address = (self.host, port)
+            log.info("vision listening on udp://%s:%d", _bracketed(self.host), port)
+            return
+        joined = join_multicast_group(group, port, self.multicast_interface)
+        self._udp_group, _ = await loop.create_datagram_endpoint(
+            lambda: _Datagrams(self), sock=joined
+        )
+        sender = multicast_sender(group, self.multicast_interface)
+        self._udp, _ = await loop.create_datagram_endpoint(lambda: _Datagrams(self), sock=sender)
+        self.udp_address = (group, port)
+        log.info("vision publishing to the group udp://%s:%d", _bracketed(group), port)
 
     async def stop(self) -> None:
         """Stop the camera, close every connection and both sockets."""
@@ -422,9 +479,10 @@ class VisionService:
             self._task = None
         if self._tcp_port is not None:
             await self._tcp.stop()
-        if self._udp is not None:
-            self._udp.close()
-            self._udp = None
+        for transport in (self._udp, self._udp_group):
+            if transport is not None:
+                transport.close()
+        self._udp = self._udp_group = None
 
     async def __aenter__(self) -> VisionService:
         await self.start()
@@ -474,13 +532,44 @@ class VisionService:
                 *address[:2],
                 self._udp_table.timeout_s,
             )
-        for address in self._udp_table.active():
-            if self._udp.get_write_buffer_size() > self.udp_buffer_limit_bytes:
-                self._stats.udp_frames_dropped += 1
-                continue
-            message = self._wire_frame(frame, self._udp_table.next_seq(address))
-            self._udp.sendto(protocol.encode_frame(message), address)
+        group = self.multicast_group
+        destinations = self._udp_table.active() if group is None else [self.udp_address]
+        if not destinations:
+            return
+        if self._udp.get_write_buffer_size() > self.udp_buffer_limit_bytes:
+            self._stats.udp_frames_dropped += len(destinations)
+            return
+        if self.output_format == "ssl_vision":
+            datagram = self._ssl_datagram(frame)
+        else:
+            datagram = self._udp_datagram(self._wire_frame(frame, self._next_udp_seq()))
+        for address in destinations:
+            self._udp.sendto(datagram, address)
             self._stats.udp_frames_sent += 1
+
+    def _next_udp_seq(self) -> int:
+        """The stream's seq: one count for every UDP subscriber (and the group) together."""
+        seq = self._udp_seq
+        self._udp_seq = (seq + 1) % (MAX_SEQ + 1)
+        return seq
+
+    def _ssl_datagram(self, frame: CameraFrame) -> bytes:
+        """The frame as an SSL-Vision detection packet (one camera, mm and rad)."""
+        from protocol.ssl_vision import encode_detection
+
+        return encode_detection(
+            frame.observations,
+            team_color=self.ssl_team_color,
+            camera_id=0,
+            frame_number=frame.frame,
+            t_capture=self.host_clock(frame.capture_s),
+        )
+
+    def _udp_datagram(self, message: VisionFrame) -> bytes:
+        """A frame of the stream, tagged with the stream key when authenticated."""
+        if self._publisher is None:
+            return protocol.encode_frame(message)
+        return frame_of(self._publisher.seal(protocol.encode_payload(message)))
 
     def _wire_frame(self, frame: CameraFrame, seq: int) -> VisionFrame:
         return VisionFrame(
@@ -493,8 +582,8 @@ class VisionService:
     # TCP
 
     async def _handle_tcp(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        session = Session("vision", self.hello_robot_id, accept_roles={"robot"})
-        messages = StreamMessages(reader)
+        session = Session("vision", self.hello_robot_id, accept_roles={"robot"}, key=self.key)
+        messages = StreamMessages(reader, session=session)
         if not await server_handshake(messages, writer, session):
             self._hello_refusals += 1
             return
@@ -520,7 +609,7 @@ class VisionService:
         while True:
             frame = await client.queue.get()
             message = self._wire_frame(frame, client.session.next_seq())
-            client.writer.write(protocol.encode_frame(message))
+            client.writer.write(client.session.frame(message))
             client.sent += 1
             self._stats.tcp_frames_sent += 1
             await client.writer.drain()
@@ -528,8 +617,12 @@ class VisionService:
     # UDP (sans-IO decisions in SubscriptionTable; this only decodes and answers)
 
     def _on_datagram(self, data: bytes, address: tuple[str, int]) -> None:
+        publisher = self._publisher
         try:
-            message = protocol.decode_datagram(data)
+            payload = datagram_payload(data)
+            if publisher is not None:
+                payload = memoryview(publisher.open_hello(payload))
+            message = protocol.decode_payload(payload)
         except ProtocolError as exc:  # PROTOCOL.md §7: on UDP nothing is answered
             self._stats.udp_bad_datagrams += 1
             log.debug("bad datagram from %s: %s", address, exc)
@@ -545,10 +638,30 @@ class VisionService:
             self._stats.udp_subscribed += 1
             log.info("udp subscriber %s:%d (robot %d)", address[0], address[1], message.robot_id)
         answer = Hello(
-            seq=self._udp_table.next_seq(address),
+            seq=self._next_udp_seq(),
             version=protocol.PROTOCOL_VERSION,
             role="vision",
             robot_id=message.robot_id,
+            auth=publisher.nonce if publisher is not None else None,
         )
         assert self._udp is not None
-        self._udp.sendto(protocol.encode_frame(answer), address)
+        if publisher is None:
+            datagram = protocol.encode_frame(answer)
+        elif message.auth is None:
+            self._stats.udp_bad_datagrams += 1
+            return
+        else:
+            try:
+                datagram = frame_of(
+                    publisher.seal_answer(protocol.encode_payload(answer), message.auth)
+                )
+            except ProtocolError as exc:  # a nonce of the wrong size
+                self._stats.udp_bad_datagrams += 1
+                log.debug("bad Hello from %s: %s", address, exc)
+                return
+        self._udp.sendto(datagram, address)
+
+
+def _bracketed(host: str) -> str:
+    """An IPv6 literal in brackets, as in a URL; other hosts as they are."""
+    return f"[{host}]" if ":" in host else host

@@ -19,20 +19,26 @@ forever: connect, Hello exchange (§6), read messages, and on any failure back o
   ``connecting`` after :data:`UDP_SILENCE_S` of silence (the service forgets a silent
   subscriber after that long, so the link is useless by then). Bad datagrams are counted
   and dropped, never answered (§7); ICMP errors (``error_received``: port unreachable while
-  the service is down) are counted and the Hellos simply go on.
+  the service is down) are counted and the Hellos simply go on. A multicast group
+  (``udp://GROUP:PORT``, §6.4): one socket joined to the group for the frames, one of our
+  own for the Hellos and their answers; teammates' Hellos looped back by the group are
+  ignored. With ``datagram_decoder`` (SSL-Vision) no Hello is sent at all.
 
-Authentication (PROTOCOL.md §9, TCP only): with ``auth_key`` every frame both ways carries
-an HMAC-SHA256 tag; the session (:class:`protocol.Session`) tags and verifies, and any
-failure (a peer without the key, a wrong key, a bad tag, a replayed seq) is counted in
+Authentication (PROTOCOL.md §9): with ``auth_key`` every TCP frame both ways carries an
+HMAC-SHA256 tag; the session (:class:`protocol.Session`) tags and verifies, and any failure
+(a peer without the key, a wrong key, a bad tag, a replayed seq) is counted in
 ``auth_failures`` and ends the connection; the back-off then retries as for any failure.
+On UDP our Hellos carry a nonce, the service's answer bound to it keys its stream, and each
+frame must verify under the stream key and pass the replay window
+(:class:`protocol._stream_auth.StreamSubscriber`); a failing datagram is dropped and counted.
 
 States (``LinkState``): ``down`` (not running, or waiting out a back-off), ``connecting``
 (TCP connect in progress; UDP: sending Hellos, nothing heard), ``handshake`` (TCP connected,
 waiting for the peer's Hello), ``up``. Every change goes through ``on_state``; every event
 is one log line on the logger ``racbotd.links``.
 
-:func:`parse_link_url` reads ``tcp://HOST:PORT`` / ``udp://HOST:PORT`` (loopback IP literals
-only: this project never talks to another address).
+Addresses are :class:`protocol.LinkUrl` (``tcp://HOST:PORT``, ``udp://HOST:PORT``; HOST an IP
+literal or a name, resolved again at every attempt so a changed address is picked up).
 """
 
 from __future__ import annotations
@@ -41,16 +47,14 @@ import asyncio
 import logging
 import math
 import random
-import re
-import socket
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from typing import Literal, cast
 
 from protocol import (
     DEFAULT_LIMITS,
     HELLO_EXPECTED,
+    TAG_BYTES,
     UDP_SUBSCRIPTION_TIMEOUT_S,
     AuthError,
     AuthFailed,
@@ -59,13 +63,19 @@ from protocol import (
     FrameTooLarge,
     Hello,
     LinkState,
+    LinkUrl,
     Message,
     ProtocolError,
     Session,
-    decode_datagram,
+    decode_payload,
     encode_frame,
+    encode_payload,
     error_for,
+    parse_link_url,
 )
+from protocol._codec import datagram_payload, frame_of
+from protocol._stream_auth import StreamSubscriber
+from racbotd.daemon.netopts import join_multicast_group, multicast_sender, tune_tcp_socket
 from racbotd.daemon.streams import (
     CLOSE_TIMEOUT_S,
     FrameTimeout,
@@ -73,7 +83,6 @@ from racbotd.daemon.streams import (
     StreamMessages,
     close_writer,
     first_completed,
-    require_loopback,
 )
 
 __all__ = [
@@ -89,88 +98,12 @@ __all__ = [
 
 log = logging.getLogger("racbotd.links")
 
-CONNECT_TIMEOUT_S = 2.0
-"""Bound on one TCP connect (loopback answers at once; this only guards a wedged stack)."""
+CONNECT_TIMEOUT_S = 3.0
+"""Default bound on one TCP connect, name resolution included (``links.connect_timeout_s``)."""
 UDP_HELLO_PERIOD_S = 1.0
 """Renewal period of the UDP vision subscription (PROTOCOL.md §6)."""
 UDP_SILENCE_S = UDP_SUBSCRIPTION_TIMEOUT_S
 """Silence after which a UDP link is no longer up: the service has forgotten us by then."""
-
-Scheme = Literal["tcp", "udp"]
-
-
-# --- URLs -------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True, slots=True)
-class LinkUrl:
-    """Where a link connects: ``scheme://host:port``, host a loopback IP literal."""
-
-    scheme: Scheme
-    host: str
-    """IP literal, IPv6 without brackets."""
-    port: int
-
-    def __str__(self) -> str:
-        host = f"[{self.host}]" if ":" in self.host else self.host
-        return f"{self.scheme}://{host}:{self.port}"
-
-
-_PORT_DIGITS = re.compile(r"[0-9]{1,5}")
-
-
-def parse_link_url(text: str) -> LinkUrl:
-    """Parse ``tcp://HOST:PORT`` or ``udp://HOST:PORT``; raise ValueError saying what and why.
-
-    HOST must be a loopback IP literal (``127.0.0.1``, any of 127.0.0.0/8, or ``[::1]`` in
-    brackets); names such as ``localhost`` are refused, since what they resolve to is not ours
-    to check. PORT is 1 .. 65535. Nothing else (path, query, user) is allowed.
-    """
-    url = text.strip()
-    form = "tcp://HOST:PORT or udp://HOST:PORT, e.g. tcp://127.0.0.1:7410"
-    scheme, separator, rest = url.partition("://")
-    if not separator:
-        raise ValueError(f"link URL {text!r} has no scheme: expected {form}")
-    scheme = scheme.lower()
-    if scheme not in ("tcp", "udp"):
-        raise ValueError(f"link URL {text!r}: scheme {scheme!r} is not supported: expected {form}")
-    if any(char in rest for char in "/?#@"):
-        raise ValueError(
-            f"link URL {text!r}: only {scheme}://HOST:PORT is allowed (no path, query or user)"
-        )
-    if rest.startswith("["):
-        end = rest.find("]")
-        if end < 0:
-            raise ValueError(f"link URL {text!r}: '[' without ']' around an IPv6 address")
-        host, after = rest[1:end], rest[end + 1 :]
-        if ":" not in host:
-            raise ValueError(f"link URL {text!r}: brackets are for IPv6 addresses only")
-    else:
-        colons = rest.count(":")
-        if colons > 1:
-            raise ValueError(
-                f"link URL {text!r}: an IPv6 address must be in brackets, e.g. {scheme}://[::1]:7410"
-            )
-        host, colon, port_text = rest.partition(":")
-        after = colon + port_text
-    if not host:
-        raise ValueError(f"link URL {text!r} has no host: expected {form}")
-    if not after.startswith(":") or after == ":":
-        raise ValueError(f"link URL {text!r} has no port: expected {scheme}://HOST:PORT")
-    port_text = after[1:]
-    if not _PORT_DIGITS.fullmatch(port_text):
-        raise ValueError(f"link URL {text!r}: port {port_text!r} is not a number in 1 .. 65535")
-    port = int(port_text)
-    if not 1 <= port <= 65535:
-        raise ValueError(f"link URL {text!r}: port {port} is not in 1 .. 65535")
-    try:
-        require_loopback(host)
-    except ValueError as exc:
-        raise ValueError(
-            f"link URL {text!r}: {exc}; racbotd only talks to peers on this machine"
-        ) from None
-    return LinkUrl(cast(Scheme, scheme), host, port)
-
 
 # --- back-off (sans-IO) -----------------------------------------------------------------------
 
@@ -296,14 +229,23 @@ class ClientLink:
             message after the peer's Hello, peer ``Error`` messages included.
         on_state: called with (name, new state) on every state change.
         limits: codec bounds for decoding and encoding.
-        hello_timeout_s: how long to wait for the peer's Hello (TCP).
+        hello_timeout_s: how long to wait for the peer's Hello (TCP; PROTOCOL.md §6: 5 s).
         backoff: delays between attempts.
         send_queue_frames: bound of the TCP send queue (drop-oldest).
         clock: monotonic seconds, for receipt stamps and the UDP timers.
         rng: for the back-off jitter (seed it for reproducible tests).
-        auth_key: pre-shared key: authenticate every frame (PROTOCOL.md §9; TCP only).
+        auth_key: pre-shared key: authenticate every frame (PROTOCOL.md §9): both
+            directions on TCP, the service's stream on UDP.
         frame_timeout_s: a frame begun must be complete this long after, else the
             connection is closed (``links.frame_timeout_s``; None: no limit).
+        connect_timeout_s: bound on one TCP connect, name resolution included.
+        peer_timeout_s: TCP: a peer that stops acknowledging (gone off the network) is
+            noticed within about this long, by keepalive probes and ``TCP_USER_TIMEOUT``
+            (None: the kernel's defaults, many minutes).
+        multicast_interface: UDP to a group: the interface (name or IPv4 address) to join
+            it on; empty: the one the routing table picks.
+        datagram_decoder: UDP only: datagrams of a foreign format (SSL-Vision) turned into
+            messages (None: nothing to act on; raises ProtocolError); no Hellos are sent.
     """
 
     def __init__(
@@ -316,20 +258,30 @@ class ClientLink:
         on_message: Callable[[Message, float], None],
         on_state: Callable[[str, LinkState], None] | None = None,
         limits: CodecLimits = DEFAULT_LIMITS,
-        hello_timeout_s: float = 2.0,
+        hello_timeout_s: float = 5.0,
         backoff: Backoff = Backoff(),  # frozen: a shared default is safe
         send_queue_frames: int = 64,
         clock: Callable[[], float] = time.monotonic,
         rng: random.Random | None = None,
         auth_key: bytes | None = None,
         frame_timeout_s: float | None = None,
+        connect_timeout_s: float = CONNECT_TIMEOUT_S,
+        peer_timeout_s: float | None = None,
+        multicast_interface: str = "",
+        datagram_decoder: Callable[[bytes], Message | None] | None = None,
     ) -> None:
         if accept_role not in ("brain", "vision"):
             raise ValueError(f"accept_role must be 'brain' or 'vision', got {accept_role!r}")
         if url.scheme == "udp" and accept_role != "vision":
             raise ValueError(f"{name}: only the vision link may use udp, got {url}")
-        if auth_key is not None and url.scheme != "tcp":
-            raise ValueError(f"{name}: authentication needs a tcp link, got {url}")
+        if datagram_decoder is not None and (url.scheme != "udp" or auth_key is not None):
+            raise ValueError(f"{name}: a foreign datagram format needs udp without a key")
+        if url.is_multicast and accept_role != "vision":
+            raise ValueError(f"{name}: only the vision link may join a multicast group")
+        if not connect_timeout_s > 0.0:
+            raise ValueError(f"connect_timeout_s must be > 0, got {connect_timeout_s}")
+        if peer_timeout_s is not None and not peer_timeout_s >= 1.0:
+            raise ValueError(f"peer_timeout_s must be >= 1 s, got {peer_timeout_s}")
         if not 0 <= robot_id <= 255:
             raise ValueError(f"robot_id must be in 0 .. 255, got {robot_id}")
         if not hello_timeout_s > 0.0:
@@ -346,6 +298,10 @@ class ClientLink:
         self.send_queue_frames = send_queue_frames
         self.auth_key = auth_key
         self.frame_timeout_s = frame_timeout_s
+        self.connect_timeout_s = connect_timeout_s
+        self.peer_timeout_s = peer_timeout_s
+        self.multicast_interface = multicast_interface
+        self._datagram_decoder = datagram_decoder
         self.state: LinkState = "down"
         self.stats = LinkStats()
         self._on_message = on_message
@@ -355,7 +311,8 @@ class ClientLink:
         self._running = False
         self._session: Session | None = None  # set while up (TCP) / while the socket is open (UDP)
         self._queue: LatestQueue[bytes] | None = None  # TCP, while up
-        self._udp: asyncio.DatagramTransport | None = None  # UDP, while the socket is open
+        self._udp: _UdpTransports | None = None  # UDP, while the sockets are open
+        self._stream: StreamSubscriber | None = None  # authenticated UDP, while open
         self._udp_last_s = 0.0
         self._udp_up_since_s: float | None = None
         self._udp_error_logged = False
@@ -376,37 +333,82 @@ class ClientLink:
         """Number ``message`` with this connection's next seq, encode it and enqueue it.
 
         Returns False (the message is dropped and counted in ``dropped_not_up``) when the link
-        is not up. When the send queue is full the *oldest* queued frame is dropped (counted
-        in ``dropped_out``; that leaves a gap in the seqs the peer sees). The caller's ``seq``
-        is replaced (seqs belong to the connection, PROTOCOL.md §5). Raises FrameTooLarge for
-        a message larger than ``limits`` allow (a bug of the caller).
+        is not up. When the send queue is full a frame is dropped (counted in ``dropped_out``;
+        that leaves a gap in the seqs the peer sees): the oldest Telemetry, and an answer
+        (Ack, Error, Status) only when the queue holds nothing but answers
+        (:meth:`queue_frame`, PROTOCOL.md §5). The caller's ``seq`` is replaced (seqs belong
+        to the connection, PROTOCOL.md §5). Raises FrameTooLarge for a message larger than
+        ``limits`` allow (a bug of the caller).
         """
         session = self._session
         if self.state != "up" or session is None:
             self.stats.dropped_not_up += 1
             return False
+        if self._udp is not None and self._stream is not None:  # only the service signs
+            self.stats.dropped_not_up += 1
+            return False
         frame = session.frame(message.model_copy(update={"seq": session.next_seq()}), self.limits)
         if self._udp is not None:
-            self._udp.sendto(frame)
+            self._udp.send(frame)
             self.stats.frames_out += 1
             return True
         if self._queue is None:  # pragma: no cover  (up implies one of the two)
             self.stats.dropped_not_up += 1
             return False
-        self._enqueue(self._queue, frame)
+        self._enqueue(self._queue, frame, report=message.type == "Telemetry")
         return True
 
-    def _enqueue(self, queue: LatestQueue[bytes], frame: bytes) -> None:
-        if len(queue) >= queue.maxlen:
-            self.stats.dropped_out += 1
-            if self.stats.dropped_out == 1 or self.stats.dropped_out % 1000 == 0:
-                log.warning(
-                    "%s: send queue full (%d frames): dropped the oldest (%d so far)",
-                    self.name,
-                    queue.maxlen,
-                    self.stats.dropped_out,
-                )
-        queue.put(frame)
+    def _enqueue(self, queue: LatestQueue[bytes], frame: bytes, *, report: bool = False) -> None:
+        """Queue one frame (``report``: a Telemetry); a drop is counted and logged (the
+        first, then every 1000th)."""
+        if self.queue_frame(queue, frame, report=report):
+            return
+        self.stats.dropped_out += 1
+        if self.stats.dropped_out == 1 or self.stats.dropped_out % 1000 == 0:
+            log.warning(
+                "%s: send queue full (%d frames): dropped the oldest Telemetry, or the "
+                "oldest answer if none is queued (%d so far)",
+                self.name,
+                queue.maxlen,
+                self.stats.dropped_out,
+            )
+
+    class _ReportFrame(bytes):
+        """A queued frame that only reports (Telemetry): the first to go from a full queue."""
+
+        __slots__ = ()
+
+    @staticmethod
+    def queue_frame(queue: LatestQueue[bytes], frame: bytes, *, report: bool) -> bool:
+        """Put ``frame`` in a connection's send queue without blocking; False if a frame
+        had to be dropped (the queue is full: the peer reads too slowly).
+
+        A full queue drops its oldest report (``report``: a Telemetry, which the next one
+        supersedes); only when it holds nothing but answers (Ack, Error, Status: each the one
+        answer to a request, PROTOCOL.md §5) does a new answer push out the oldest answer,
+        and a new report is dropped itself. The order of what stays is kept (the peer sees
+        seq gaps, never a reordering); memory stays at ``queue.maxlen`` frames, and the
+        O(maxlen) rebuild happens only when the queue is full.
+        """
+        if report:
+            frame = ClientLink._ReportFrame(frame)
+        if len(queue) < queue.maxlen:
+            queue.put(frame)
+            return True
+        items = queue.take_all()
+        oldest_report = next(
+            (i for i, item in enumerate(items) if isinstance(item, ClientLink._ReportFrame)),
+            None,
+        )
+        if oldest_report is not None:
+            del items[oldest_report]
+            items.append(frame)
+        elif not report:
+            del items[0]
+            items.append(frame)
+        for item in items:  # a report arriving at a queue full of answers is what goes
+            queue.put(item)
+        return False
 
     # --- the loop -----------------------------------------------------------------------------
 
@@ -484,13 +486,13 @@ class ClientLink:
         self._set_state("connecting")
         log.info("%s: connecting to %s", self.name, self.url)
         try:
-            async with asyncio.timeout(CONNECT_TIMEOUT_S):
+            async with asyncio.timeout(self.connect_timeout_s):
                 reader, writer = await asyncio.open_connection(self.url.host, self.url.port)
-        except OSError as exc:  # refused, unreachable, or TimeoutError (an OSError too)
+        except OSError as exc:  # refused, unreachable, unknown name, or TimeoutError
             self._went_down(f"connect failed: {_describe(exc)}", was_up=False)
             return None
         self.stats.connects += 1
-        _set_nodelay(writer)
+        tune_tcp_socket(writer.get_extra_info("socket"), self.peer_timeout_s)
         up_since_s: float | None = None
         try:
             reason, up_since_s = await self._tcp_session(reader, writer)
@@ -670,28 +672,27 @@ class ClientLink:
         loop = asyncio.get_running_loop()
         datagrams = _Datagrams(self, loop.create_future())
         try:
-            transport, _ = await loop.create_datagram_endpoint(
-                lambda: datagrams, remote_addr=(self.url.host, self.url.port)
-            )
+            transports = await _open_udp(loop, datagrams, self.url, self.multicast_interface)
         except OSError as exc:
             self._went_down(f"udp socket failed: {_describe(exc)}", was_up=False)
             return None
         self.stats.connects += 1
-        session = Session("robot", self.robot_id, accept_roles={"vision"})
-        self._session = session
-        self._udp = transport
+        self._session = Session("robot", self.robot_id, accept_roles={"vision"})
+        self._udp = transports
+        self._stream = StreamSubscriber(self.auth_key) if self.auth_key is not None else None
         self._udp_up_since_s = None
         self._udp_error_logged = False
         try:
             next_hello_s = self._clock()
             while True:
                 now_s = self._clock()
-                if now_s >= next_hello_s:
-                    transport.sendto(encode_frame(session.hello(), self.limits))
-                    self.stats.frames_out += 1
+                if now_s >= next_hello_s and self._datagram_decoder is None:
+                    self._send_udp_hello(transports)
                     next_hello_s += UDP_HELLO_PERIOD_S
                     if next_hello_s <= now_s:  # late by a whole period: no burst to catch up
                         next_hello_s = now_s + UDP_HELLO_PERIOD_S
+                elif self._datagram_decoder is not None:  # a foreign publisher: only listen
+                    next_hello_s = now_s + UDP_SILENCE_S
                 silent_s = now_s - self._udp_last_s
                 if self.state == "up" and silent_s >= UDP_SILENCE_S:
                     self.stats.disconnects += 1
@@ -716,7 +717,26 @@ class ClientLink:
         finally:
             self._udp = None
             self._session = None
-            transport.close()
+            self._stream = None
+            transports.close()
+
+    def _send_udp_hello(self, transports: _UdpTransports) -> None:
+        """Our Hello datagram (tagged, with our current nonce, when authenticated)."""
+        session = self._session
+        assert session is not None
+        stream = self._stream
+        hello = session.hello()
+        if stream is None:
+            frame = encode_frame(hello, self.limits)
+        else:
+            hello = hello.model_copy(update={"auth": stream.nonce})
+            frame = frame_of(stream.seal_hello(encode_payload(hello, self.limits)), self.limits)
+        try:
+            transports.send(frame)
+        except OSError as exc:  # no route yet (interface down): the next period tries again
+            self._on_udp_error(exc)
+            return
+        self.stats.frames_out += 1
 
     def _up_for_s(self) -> float | None:
         since = self._udp_up_since_s
@@ -727,13 +747,22 @@ class ClientLink:
         if session is None or self._udp is None:
             return
         try:
-            message = decode_datagram(data, self.limits)
+            message = self._read_datagram(data)
         except ProtocolError as exc:  # PROTOCOL.md §7: on UDP nothing is answered
             self.stats.bad_frame(exc)
-            log.debug("%s: bad datagram dropped: %s: %s", self.name, exc.code, exc)
+            if isinstance(exc, AuthError):
+                self.stats.auth_failures += 1
+                if self.stats.auth_failures <= 10 or self.stats.auth_failures % 1000 == 0:
+                    log.warning("%s: datagram failed authentication: %s", self.name, exc)
+            else:
+                log.debug("%s: bad datagram dropped: %s: %s", self.name, exc.code, exc)
+            return
+        if message is None:
             return
         now_s = self._clock()
         if isinstance(message, Hello):
+            if message.role == "robot" and self.url.is_multicast:
+                return  # a teammate's (or our own) subscription, looped back by the group
             refusal = session.check_hello(message)
             if refusal is not None:
                 self.stats.handshake_failures += 1
@@ -746,6 +775,43 @@ class ClientLink:
             return
         self._heard(now_s)
         self._deliver(message, now_s)
+
+    def _read_datagram(self, data: bytes) -> Message | None:
+        """One datagram as a message (None: nothing to act on); raises ProtocolError.
+
+        Authenticated (PROTOCOL.md §9, datagrams): a frame of the stream (stream-key tag and
+        replay window), or the service's Hello answering ours (it keys the stream).
+        """
+        if self._datagram_decoder is not None:
+            return self._datagram_decoder(data)
+        payload = datagram_payload(data, self.limits)
+        stream = self._stream
+        if stream is None:
+            return decode_payload(payload, self.limits)
+        try:
+            body = stream.open(payload)
+        except AuthFailed as not_a_frame:
+            return self._read_answer(stream, payload, not_a_frame)
+        message = decode_payload(body, self.limits)
+        stream.accept_seq(message.seq)
+        return message
+
+    def _read_answer(
+        self, stream: StreamSubscriber, payload: memoryview, not_a_frame: AuthFailed
+    ) -> Message | None:
+        """A datagram that is no frame of the stream: the service's answer to our Hello?"""
+        try:
+            body = stream.open_answer(payload)
+        except AuthFailed:
+            if self.url.is_multicast and _is_robot_hello(payload, self.limits):
+                return None  # a teammate's tagged subscription, looped back by the group
+            raise not_a_frame from None
+        answer = decode_payload(body, self.limits)
+        if not isinstance(answer, Hello):
+            raise AuthFailed(f"the answer is a {answer.type}, not a Hello", seq=answer.seq)
+        if stream.adopt(answer.auth):
+            log.info("%s: keyed to the vision's stream", self.name)
+        return answer
 
     def _heard(self, now_s: float) -> None:
         self._udp_last_s = now_s
@@ -782,20 +848,62 @@ class _Datagrams(asyncio.DatagramProtocol):
             self.lost.set_result(exc)
 
 
+@dataclass
+class _UdpTransports:
+    """The vision link's sockets: one connected socket (unicast), or for a multicast group
+    a socket bound to the group (frames) and an unbound one (our Hellos and their answers:
+    unicast replies must reach this robot, not every socket on the group's port)."""
+
+    receive: asyncio.DatagramTransport
+    hello: asyncio.DatagramTransport | None = None
+    group: tuple[str, int] | None = None
+
+    def send(self, frame: bytes) -> None:
+        if self.hello is None:
+            self.receive.sendto(frame)
+        else:
+            self.hello.sendto(frame, self.group)
+
+    def close(self) -> None:
+        self.receive.close()
+        if self.hello is not None:
+            self.hello.close()
+
+
+async def _open_udp(
+    loop: asyncio.AbstractEventLoop, datagrams: _Datagrams, url: LinkUrl, interface: str
+) -> _UdpTransports:
+    """Open the vision link's sockets for ``url`` (a name is resolved here, every attempt)."""
+    if not url.is_multicast:
+        transport, _ = await loop.create_datagram_endpoint(
+            lambda: datagrams, remote_addr=(url.host, url.port)
+        )
+        return _UdpTransports(transport)
+    receive_socket = join_multicast_group(url.host, url.port, interface)
+    receive, _ = await loop.create_datagram_endpoint(lambda: datagrams, sock=receive_socket)
+    try:
+        hello_socket = multicast_sender(url.host, interface)
+        hello, _ = await loop.create_datagram_endpoint(lambda: datagrams, sock=hello_socket)
+    except BaseException:
+        receive.close()
+        raise
+    return _UdpTransports(receive, hello, (url.host, url.port))
+
+
+def _is_robot_hello(payload: memoryview | bytes, limits: CodecLimits) -> bool:
+    """Whether a payload that failed verification is a tagged Hello of role robot."""
+    if len(payload) <= TAG_BYTES:
+        return False
+    try:
+        message = decode_payload(payload[:-TAG_BYTES], limits)
+    except ProtocolError:
+        return False
+    return isinstance(message, Hello) and message.role == "robot"
+
+
 def _peer_refusal(exc: ProtocolError) -> Error | None:
     """The peer's untagged Error behind an AuthFailed (its refusal of us), else None."""
     return exc.peer_error if isinstance(exc, AuthFailed) else None
-
-
-def _set_nodelay(writer: asyncio.StreamWriter) -> None:
-    """TCP_NODELAY: a Halt or an Ack must not wait for Nagle's algorithm."""
-    sock = writer.get_extra_info("socket")
-    if sock is None:
-        return
-    try:
-        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-    except OSError as exc:
-        log.debug("TCP_NODELAY not set: %s", exc)
 
 
 def _describe(exc: BaseException) -> str:

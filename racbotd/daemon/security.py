@@ -4,12 +4,12 @@ Each runs before the thing it guards is used, and says what is wrong and how to 
 
 - :func:`load_auth_key`: the ``[auth]`` key file (PROTOCOL.md §9), read once before anything
   starts; a missing, unreadable or too open file (``KeyFileError``) stops the start.
-- :func:`exposure_warnings`: which links anyone could reach without the key. Today every
-  link is loopback-only (``parse_link_url``), so the brain and vision links can only warn of
-  a non-loopback host once that rule is relaxed; meanwhile a loopback brain link without
-  authentication is noted (INFO), since any local process that gets the brain's port first
-  is obeyed. The control socket's configured mode is the real gate today: a mode that lets
-  other users connect, without ``auth.control``, is a WARNING.
+- :func:`exposure_warnings`: which links anyone could reach without the key. The
+  configuration refuses an off-host brain or vision link without authentication unless
+  ``auth.allow_plaintext_network`` is set; then each such link is a WARNING at every start.
+  A loopback brain link without authentication is noted (INFO), since any local process
+  that gets the brain's port first is obeyed. A control socket mode that lets other users
+  connect, without ``auth.control``, is a WARNING.
 - :func:`check_control_directory` (before binding) and :func:`check_control_socket` (after):
   the socket's directory must not let others replace the socket (world-writable without the
   sticky bit, or owned by another user: an error); the socket must have the configured mode
@@ -18,13 +18,11 @@ Each runs before the thing it guards is used, and says what is wrong and how to 
 
 from __future__ import annotations
 
-import ipaddress
 import logging
 import os
 import stat
-from urllib.parse import urlsplit
 
-from protocol import load_key_file
+from protocol import load_key_file, parse_link_url
 from racbotd.config import RacbotdConfig
 
 __all__ = [
@@ -43,49 +41,38 @@ class InsecureControlSocket(OSError):
 def load_auth_key(config: RacbotdConfig) -> bytes | None:
     """The pre-shared key when a link uses it (None: authentication off); KeyFileError."""
     auth = config.auth
-    if not (auth.brain or auth.control):
+    if not (auth.brain or auth.control or auth.vision):
         return None
     return load_key_file(auth.key_file)
-
-
-def _is_loopback(url: str) -> bool:
-    host = urlsplit(url).hostname or ""
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:  # a name: what it resolves to is not known here
-        return False
 
 
 def exposure_warnings(config: RacbotdConfig) -> list[tuple[int, str]]:
     """(log level, line) for each link reachable without the key; see the module docstring."""
     auth, links = config.auth, config.links
     lines: list[tuple[int, str]] = []
-    if not auth.brain:
-        if not _is_loopback(links.brain_url):
+    for name, url_text, authenticated, flag in (
+        ("brain", links.brain_url, auth.brain, "auth.brain"),
+        ("vision", links.vision_url, auth.vision, "auth.vision"),
+    ):
+        if authenticated:
+            continue
+        if not parse_link_url(url_text).is_loopback:  # the config allowed it explicitly
             lines.append(
                 (
                     logging.WARNING,
-                    f"brain link {links.brain_url} is not on loopback and not authenticated: "
-                    "anyone on that network who answers there drives the robot; set "
-                    "[auth] brain = true",
+                    f"{name} link {url_text} is off this machine and not authenticated "
+                    "(auth.allow_plaintext_network = true): anyone on that network can pose "
+                    f"as the {name}; set {flag} = true with a key",
                 )
             )
-        else:
+        elif name == "brain":
             lines.append(
                 (
                     logging.INFO,
-                    f"brain link {links.brain_url} is not authenticated: any local process "
+                    f"brain link {url_text} is not authenticated: any local process "
                     "listening there first is obeyed ([auth] brain = true to require the key)",
                 )
             )
-    if not _is_loopback(links.vision_url):
-        lines.append(
-            (
-                logging.WARNING,
-                f"vision link {links.vision_url} is not on loopback; it is never "
-                "authenticated: a forged camera frame misleads the pose estimate",
-            )
-        )
     mode = links.control_socket_mode
     if mode & stat.S_IRWXO and not auth.control:
         lines.append(

@@ -77,7 +77,8 @@ __all__ = ["Daemon", "control_socket_path"]
 log = logging.getLogger("racbotd")
 
 CONTROL_QUEUE_FRAMES = 64
-"""Frames queued towards one racbotctl client (newest wins beyond it)."""
+"""Frames queued towards one racbotctl client (beyond it Telemetry goes first, then the
+oldest answers: ClientLink.queue_frame)."""
 STATUS_PERIOD_S = 1.0
 """How often the systemd STATUS= line is refreshed [s]."""
 LOOP_STATS_MAX_AGE_S = 0.5
@@ -235,6 +236,8 @@ class Daemon:
             "send_queue_frames": links.send_queue_frames,
             "on_state": self._on_link_state,
             "frame_timeout_s": links.frame_timeout_s,
+            "connect_timeout_s": links.connect_timeout_s,
+            "peer_timeout_s": links.peer_timeout_s,
         }
         self.brain = ClientLink(
             "brain",
@@ -251,6 +254,9 @@ class Daemon:
             accept_role="vision",
             on_message=self._on_vision_message,
             rng=random.Random(),
+            auth_key=self._auth_key if config.auth.vision else None,
+            multicast_interface=links.vision_multicast_interface,
+            datagram_decoder=_foreign_vision_decoder(config),
             **common,  # type: ignore[arg-type]
         )
         for link in (self.brain, self.vision):
@@ -506,6 +512,11 @@ class Daemon:
         )
 
     def _on_vision_message(self, message: Message, receive_s: float) -> None:
+        """A message from the vision service: a VisionFrame is fused; anything else but an
+        answer (Ack, Error: never answered) is not taken on this link and, over TCP, gets
+        ``unexpected_message`` (a command here is never executed; over UDP nothing is
+        answered, PROTOCOL.md §7)."""
+        vision = self.vision
         if isinstance(message, protocol.VisionFrame):
             if self.recorder is not None:
                 self.recorder.vision(receive_s, self.core.frame_record(message))
@@ -513,6 +524,10 @@ class Daemon:
             self._flush_outbox()
         elif isinstance(message, protocol.Error):
             log.warning("vision says %s: %s", message.code, message.reason)
+        elif isinstance(message, protocol.Ack):
+            pass
+        elif vision is not None and vision.url.scheme == "tcp":
+            vision.send(_unexpected(message, "vision"))
 
     def _dispatch(
         self,
@@ -541,14 +556,8 @@ class Daemon:
             log.warning("%s says %s: %s", source, message.code, message.reason)
         elif isinstance(message, protocol.Ack):
             pass
-        else:
-            send(
-                session.error(
-                    UNEXPECTED_MESSAGE,
-                    f"{message.type} is not taken on the {source} link",
-                    in_reply_to=getattr(message, "seq", None),
-                )
-            )
+        else:  # a report (VisionFrame, Telemetry, Status) or a late Hello: not taken here
+            send(_unexpected(message, source, session.next_seq()))
 
     def _execute(self, pending: _Pending) -> Any:
         """Run one command through the soft core now: a result, or a PlanJob to run."""
@@ -654,9 +663,11 @@ class Daemon:
                 counters[f"{link.name}_connects"] = link.stats.connects
         counters.update(self._reliability_counters())
         brain_auth = self.brain.stats.auth_failures if self.brain is not None else 0
+        vision_auth = self.vision.stats.auth_failures if self.vision is not None else 0
         counters["brain_auth_failures"] = brain_auth
+        counters["vision_auth_failures"] = vision_auth
         counters["control_auth_failures"] = self.control_auth_failures
-        counters["auth_failures"] = brain_auth + self.control_auth_failures
+        counters["auth_failures"] = brain_auth + vision_auth + self.control_auth_failures
         if self.loop is not None:
             counters["loop_records_in"] = self.loop.records_in
             counters["loop_sends_dropped"] = self.loop.sends_dropped
@@ -722,7 +733,7 @@ class Daemon:
             brain.send(telemetry)
         for client in self._control_clients:
             message = telemetry.model_copy(update={"seq": client.session.next_seq()})
-            client.queue.put(client.session.frame(message))
+            ClientLink.queue_frame(client.queue, client.session.frame(message), report=True)
 
     def _on_link_state(self, name: str, state: protocol.LinkState) -> None:
         log.info("link %s %s", name, state)
@@ -808,7 +819,8 @@ class Daemon:
             writer_task = asyncio.create_task(self._control_writer(client))
 
             def send(message: Message) -> None:
-                client.queue.put(session.frame(message))
+                # An answer: a full queue drops Telemetry first (PROTOCOL.md §5).
+                ClientLink.queue_frame(client.queue, session.frame(message), report=False)
 
             while True:
                 try:
@@ -981,6 +993,29 @@ class _Commands:
         while self._waiting:
             pending = self._waiting.popleft()
             daemon._answer(pending, daemon.core.superseded(why))
+
+
+def _foreign_vision_decoder(config: RacbotdConfig) -> Callable[[bytes], Message | None] | None:
+    """The SSL-Vision datagram decoder when the vision link carries it (None: our format).
+
+    Imported only then: protobuf costs start-up time a robot on our own format never needs.
+    """
+    if config.links.vision_format != "ssl_vision":
+        return None
+    from protocol.ssl_vision import SslVisionDecoder
+
+    return SslVisionDecoder(config.robot.team_color).decode
+
+
+def _unexpected(message: Message, link: str, seq: int = 0) -> Error:
+    """The ``unexpected_message`` Error answering a well-formed message ``link`` does not take
+    (PROTOCOL.md §5, §7); ``seq`` is replaced by a ClientLink's send."""
+    return Error(
+        seq=seq,
+        in_reply_to=message.seq,
+        code=UNEXPECTED_MESSAGE,
+        reason=f"{message.type} is not taken on the {link} link; nothing happened",
+    )
 
 
 async def _flush_then_cancel(task: asyncio.Task[None], client: _ControlClient) -> None:

@@ -4,7 +4,6 @@
 ``FrameDecoder``; :class:`LatestQueue` is the bounded drop-oldest queue in front of a
 connection's writer task; :func:`close_writer` closes a stream within a bounded time;
 :func:`first_completed` runs a connection's reader and writer until one ends;
-:func:`require_loopback` enforces that this project only talks to loopback addresses.
 
 Transports: asyncio *streams* for TCP. Each connection gets a reader and a writer task; the
 writer's ``drain()`` is the back-pressure that lets a slow peer stall only its own task, and
@@ -17,7 +16,6 @@ from __future__ import annotations
 
 import asyncio
 import collections
-import ipaddress
 import time
 from collections.abc import Coroutine
 from dataclasses import dataclass, field
@@ -36,7 +34,6 @@ __all__ = [
     "close_writer",
     "first_completed",
     "peer_name",
-    "require_loopback",
 ]
 
 READ_CHUNK_BYTES = 64 * 1024
@@ -48,24 +45,6 @@ YIELD_AFTER_S = 0.0002
 without a suspension [s]: a flooding peer delays the 1 ms control tick by about this plus
 one frame's decode (at most ~1 ms: a 64 KiB frame of invalid waypoints), not by a whole
 64 KiB read of small frames (thousands of them, tens of milliseconds)."""
-
-
-def require_loopback(host: str) -> str:
-    """Return ``host`` if it is a loopback IP literal (127.0.0.0/8 or ::1), else raise ValueError.
-
-    This project never binds to nor sends to another address: a fake service on a real
-    network could drive a real robot. Names (``localhost``) are refused too, since what they
-    resolve to is not ours to check.
-    """
-    try:
-        address = ipaddress.ip_address(host)
-    except ValueError:
-        raise ValueError(
-            f"host {host!r} is not an IP address; use a loopback address such as 127.0.0.1"
-        ) from None
-    if not address.is_loopback:
-        raise ValueError(f"host {host} is not a loopback address (127.0.0.0/8 or ::1)")
-    return host
 
 
 # --- bounded queue where the newest item wins -------------------------------------------------

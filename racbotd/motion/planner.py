@@ -53,7 +53,8 @@ _atan2 = math.atan2
 
 _SAME_POINT_M = 1e-6
 """Waypoints closer than this (and with equal velocities) are one point: the segment is
-dropped (a brain repeating the robot's position as the first waypoint)."""
+dropped (a brain repeating the robot's position as the first waypoint). Two waypoints this
+close with different velocities are refused ``infeasible_trajectory``."""
 
 
 class MotionPlanner:
@@ -279,6 +280,10 @@ class MotionPlanner:
                 return refused, None
             points.append((wp.x_m, wp.y_m))
             vels.append((wp.vx_mps, wp.vy_mps) if speed >= v_min else (0.0, 0.0))
+            if i > 0 and vels[-1] != vels[-2]:
+                (xa, ya), (xb, yb) = points[-2], points[-1]
+                if _hypot(xb - xa, yb - ya) < _SAME_POINT_M:
+                    return self._same_point_refusal(i, points[-1], vels[-2], vels[-1]), None
 
         phases: list[tuple[float, Phase]] = []
         t = time_s
@@ -401,6 +406,22 @@ class MotionPlanner:
         self.install(decode_plan(state))
 
     # --- internals --------------------------------------------------------------------------
+    @staticmethod
+    def _same_point_refusal(
+        i: int, p1: tuple[float, float], w0: tuple[float, float], w1: tuple[float, float]
+    ) -> Refused:
+        """A waypoint on top of the previous one with another velocity (PROTOCOL.md §7): the
+        velocity would have to change over no distance. A Hermite segment between them is a
+        loop (or a cusp) through points the brain never asked for, so it is refused, not
+        driven; equal velocities are one point (the segment is dropped)."""
+        return Refused(
+            INFEASIBLE_TRAJECTORY,
+            f"segment {i} (waypoint {i - 1} -> waypoint {i} at ({p1[0]:g}, {p1[1]:g})): "
+            f"waypoint {i} is on top of waypoint {i - 1} (< {_SAME_POINT_M:g} m) with another "
+            f"velocity ({w0[0]:g}, {w0[1]:g}) -> ({w1[0]:g}, {w1[1]:g}) m/s: a velocity "
+            "cannot change over no distance (merge them, or move one)",
+        )
+
     def _handover_gap_m(
         self,
         seg: HermiteSegment,

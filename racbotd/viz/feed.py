@@ -34,7 +34,7 @@ async def collect_telemetry(
     path: str,
     duration_s: float,
     connect_timeout_s: float = 5.0,
-    robot_id: int = 0,
+    robot_id: int | None = None,
     key_file: str | None = None,
 ) -> list[protocol.Telemetry]:
     """The Telemetry messages received during ``duration_s`` after connecting to ``path``.
@@ -74,7 +74,7 @@ class TelemetryFeed:
         self,
         path: str,
         connect_timeout_s: float = 5.0,
-        robot_id: int = 0,
+        robot_id: int | None = None,
         key_file: str | None = None,
     ) -> None:
         self.path = path

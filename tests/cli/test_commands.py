@@ -108,6 +108,7 @@ BENCH_FIGURES = (
     "load_floor_us",
     "halt_ms",
     "loopback_ms",
+    "command_ack_loopback_ms",
 )
 """Percentile figures of ``racbot-sim bench``: {p50, p99, max} each."""
 BENCH_TARGETS = {
@@ -159,5 +160,13 @@ def test_bench_json_emits_every_figure_and_target():
     assert all(step["rate"] > 0 for step in figures["ingest_steps"])
     for gone in ("jitter_500_us", "overruns_500", "step_no_ekf_us", "snapshot_us"):
         assert gone not in figures, gone
-    assert set(figures["targets"]) == BENCH_TARGETS
+    # Across two network namespaces where they can be made (root), else the reason.
+    if "network_skipped" in figures:
+        assert set(figures["targets"]) == BENCH_TARGETS
+    else:
+        assert set(figures["targets"]) == BENCH_TARGETS | {"command_ack_netns_p99"}
+        netns = figures["command_ack_netns_ms"]
+        assert 0 < netns["p50"] <= netns["p99"] <= netns["max"]
+        assert figures["command_ack_netns_unanswered"] == 0
+    assert figures["command_ack_loopback_samples"] >= 20
     assert all(isinstance(t["met"], bool) for t in figures["targets"].values())

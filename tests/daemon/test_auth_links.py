@@ -17,7 +17,7 @@ from typing import Any
 import pytest
 
 import protocol as p
-from racbotd.config import LinksConfig, RacbotdConfig
+from racbotd.config import RacbotdConfig
 from racbotd.config_file import ConfigError, check_files, load_config, parse_config
 from racbotd.control_client import ControlClient, ControlSocketError
 from racbotd.daemon.notify import Notifier
@@ -321,18 +321,27 @@ async def test_a_sticky_directory_and_an_open_socket_mode_are_warned_about(tmp_p
     assert any("brain link" in line and "not authenticated" in line for line in infos)
 
 
-def test_a_link_off_loopback_without_auth_is_warned_about():
-    # Today parse_link_url refuses such URLs; the warning is for when that is relaxed.
-    links = LinksConfig.model_construct(
-        **{**LinksConfig().model_dump(), "brain_url": "tcp://10.0.0.5:7410"}
+def test_an_off_host_link_without_auth_is_refused_or_warned_about_when_allowed():
+    with pytest.raises(ValueError, match=r"links\.brain_url .* off this machine"):
+        RacbotdConfig.model_validate({"links": {"brain_url": "tcp://10.0.0.5:7410"}})
+    with pytest.raises(ValueError, match=r"links\.vision_url .* set auth\.vision = true"):
+        RacbotdConfig.model_validate({"links": {"vision_url": "udp://brain.lan:7411"}})
+    config = RacbotdConfig.model_validate(
+        {
+            "links": {"brain_url": "tcp://10.0.0.5:7410", "vision_url": "udp://239.1.2.3:7411"},
+            "auth": {"allow_plaintext_network": True},
+        }
     )
-    config = RacbotdConfig().model_copy(update={"links": links})
     lines = exposure_warnings(config)
-    assert any(
-        level == logging.WARNING and "10.0.0.5" in line and "[auth] brain" in line
-        for level, line in lines
+    for what in ("10.0.0.5", "239.1.2.3"):
+        assert any(
+            level == logging.WARNING and what in line and "allow_plaintext_network" in line
+            for level, line in lines
+        ), lines
+    keyed = RacbotdConfig.model_validate(
+        {
+            "links": {"brain_url": "tcp://10.0.0.5:7410", "vision_url": "udp://239.1.2.3:7411"},
+            "auth": {"brain": True, "vision": True, "key_file": "k"},
+        }
     )
-    keyed = config.model_copy(
-        update={"auth": config.auth.model_copy(update={"brain": True, "key_file": "k"})}
-    )
-    assert not [line for level, line in exposure_warnings(keyed) if "brain" in line]
+    assert not [line for _, line in exposure_warnings(keyed) if "link" in line]

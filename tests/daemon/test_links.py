@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 import protocol
 from protocol import Session
 from racbotd.daemon import links
-from racbotd.daemon.links import Backoff, ClientLink, LinkUrl, parse_link_url
+from racbotd.daemon.links import Backoff, ClientLink, parse_link_url
 from racbotd.daemon.streams import StreamMessages
 from sim.brain_service import BrainService
 from sim.scenario import parse_scenario
@@ -150,7 +150,7 @@ class RawServer:
 
 async def accept_robot(reader, writer, role: str = "brain"):
     """The peer's half of the Hello exchange: send ours, read and check the robot's."""
-    session = Session(role, 0, accept_roles={"robot"})
+    session = Session(role, 3, accept_roles={"robot"})  # the link's robot (§6)
     writer.write(protocol.encode_frame(session.hello()))
     messages = StreamMessages(reader)
     async with asyncio.timeout(WAIT_S):
@@ -167,52 +167,6 @@ async def next_message(messages: StreamMessages):
 
 def raw_frame(payload: bytes) -> bytes:
     return struct.pack(">I", len(payload)) + payload
-
-
-# --- URLs -------------------------------------------------------------------------------------
-
-
-@pytest.mark.parametrize(
-    ("text", "expected"),
-    [
-        ("tcp://127.0.0.1:7410", LinkUrl("tcp", "127.0.0.1", 7410)),
-        ("udp://127.0.0.1:7411", LinkUrl("udp", "127.0.0.1", 7411)),
-        ("tcp://[::1]:7410", LinkUrl("tcp", "::1", 7410)),
-        (" TCP://127.0.0.2:1 ", LinkUrl("tcp", "127.0.0.2", 1)),
-    ],
-)
-def test_parse_link_url_accepts_loopback_literals(text, expected):
-    url = parse_link_url(text)
-    assert url == expected
-    assert parse_link_url(str(url)) == url
-
-
-@pytest.mark.parametrize(
-    ("text", "reason"),
-    [
-        ("tcp://10.0.0.1:7410", "10.0.0.1 is not a loopback address"),
-        ("tcp://localhost:7410", "'localhost' is not an IP address"),
-        ("udp://[fe80::1]:7411", "not a loopback address"),
-        ("http://127.0.0.1:7410", "scheme 'http' is not supported"),
-        ("127.0.0.1:7410", "has no scheme"),
-        ("tcp://127.0.0.1", "has no port"),
-        ("tcp://127.0.0.1:", "has no port"),
-        ("udp://[::1]", "has no port"),
-        ("tcp://:7410", "has no host"),
-        ("tcp://127.0.0.1:http", "'http' is not a number"),
-        ("tcp://127.0.0.1:70000", "70000 is not in 1 .. 65535"),
-        ("tcp://127.0.0.1:0", "0 is not in 1 .. 65535"),
-        ("tcp://::1:7410", "IPv6 address must be in brackets"),
-        ("tcp://[127.0.0.1]:7410", "brackets are for IPv6"),
-        ("tcp://[::1:7410", "without ']'"),
-        ("tcp://127.0.0.1:7410/brain", "no path"),
-        ("tcp://user@127.0.0.1:7410", "no path, query or user"),
-    ],
-)
-def test_parse_link_url_refuses_with_what_and_why(text, reason):
-    with pytest.raises(ValueError, match="link URL") as info:
-        parse_link_url(text)
-    assert reason in str(info.value)
 
 
 def test_link_refuses_udp_for_the_brain_and_bad_arguments():
@@ -296,14 +250,13 @@ def test_backoff_refuses_bad_parameters(kwargs):
 @pytest.mark.asyncio
 async def test_brain_link_comes_up_gets_the_commands_and_its_acks_reach_the_brain(monkeypatch):
     nodelay = []
-    original = links._set_nodelay
+    original = links.tune_tcp_socket
 
-    def record_nodelay(writer):
-        original(writer)
-        sock = writer.get_extra_info("socket")
+    def record_nodelay(sock, peer_timeout_s):
+        original(sock, peer_timeout_s)
         nodelay.append(sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY))
 
-    monkeypatch.setattr(links, "_set_nodelay", record_nodelay)
+    monkeypatch.setattr(links, "tune_tcp_socket", record_nodelay)
     recorder = Recorder()
     link: ClientLink | None = None
 
@@ -312,7 +265,7 @@ async def test_brain_link_comes_up_gets_the_commands_and_its_acks_reach_the_brai
         assert link is not None
         assert link.send(protocol.Ack(seq=0, in_reply_to=message.seq))
 
-    async with BrainService(parse_scenario(PLAN, "plan.toml"), port=0) as brain:
+    async with BrainService(parse_scenario(PLAN, "plan.toml"), port=0, robot_id=3) as brain:
         link = make_link(f"tcp://127.0.0.1:{brain.address[1]}", recorder, on_message=on_message)
         async with running(link):
             await wait_until(lambda: brain.summary().acked == 2)
@@ -337,7 +290,7 @@ async def test_brain_restart_on_the_same_port_brings_the_link_back_up(caplog):
     caplog.set_level(logging.INFO, logger="racbotd.links")
     recorder = Recorder()
     scenario = parse_scenario(PLAN, "plan.toml")
-    brain = BrainService(scenario, port=0)
+    brain = BrainService(scenario, port=0, robot_id=3)
     await brain.start()
     port = brain.address[1]
     link = make_link(f"tcp://127.0.0.1:{port}", recorder)
@@ -348,7 +301,7 @@ async def test_brain_restart_on_the_same_port_brings_the_link_back_up(caplog):
             await wait_until(lambda: not link.up)
             await wait_until(lambda: link.stats.attempts >= 3)  # refused while the brain is away
             assert not link.up
-            brain = BrainService(scenario, port=port)
+            brain = BrainService(scenario, port=port, robot_id=3)
             await brain.start()
             await wait_until(lambda: link.up and link.stats.ups == 2)
             await wait_until(lambda: len(recorder.of_type(protocol.Halt)) == 2)  # replayed
@@ -367,7 +320,7 @@ async def test_brain_restart_on_the_same_port_brings_the_link_back_up(caplog):
 async def test_brain_refusing_our_robot_id_is_logged_and_retried_with_growing_back_off(caplog):
     caplog.set_level(logging.INFO, logger="racbotd.links")
     recorder = Recorder()
-    async with BrainService(parse_scenario(PLAN), port=0, accept_robot_id=5) as brain:
+    async with BrainService(parse_scenario(PLAN), port=0, robot_id=3, accept_robot_id=5) as brain:
         link = make_link(f"tcp://127.0.0.1:{brain.address[1]}", recorder)
         async with running(link):
             await wait_until(lambda: link.stats.handshake_failures >= 3)
@@ -653,7 +606,7 @@ def test_links_work_on_uvloop():
 
     async def scenario() -> tuple[int, int]:
         acked = 0
-        async with BrainService(parse_scenario(PLAN), port=0) as brain:
+        async with BrainService(parse_scenario(PLAN), port=0, robot_id=3) as brain:
             link: ClientLink | None = None
 
             def ack(message, _received_s):

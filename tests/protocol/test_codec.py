@@ -73,7 +73,7 @@ def test_nil_optional_field_is_the_same_as_absent():
         (with_fields(seq=True), p.WrongType, "seq"),
         (with_fields(seq=7.0), p.WrongType, "seq"),
         (with_fields(type="Teleport"), p.UnknownMessageType, "type"),
-        (with_fields(type=3), p.UnknownMessageType, "type"),
+        (with_fields(type=3), p.WrongType, "type"),  # not a string: wrong_type (§7)
         (
             {k: v for k, v in VALID_VELOCITY.items() if k != "speed_mps"},
             p.MissingField,

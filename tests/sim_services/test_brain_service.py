@@ -95,7 +95,7 @@ def reply_to(daemon: RobotClient, command) -> None:
 @pytest.mark.asyncio
 async def test_daemon_gets_the_scenario_in_order_on_time_and_the_summary_counts_replies(caplog):
     caplog.set_level(logging.INFO, logger="sim.brain")
-    brain = BrainService(parse_scenario(PLAN, "plan.toml"), port=0, reply_timeout_s=0.5)
+    brain = BrainService(parse_scenario(PLAN, "plan.toml"), port=0, robot_id=3, reply_timeout_s=0.5)
     daemon = None
     try:
         address = await brain.start()
@@ -143,7 +143,7 @@ async def test_daemon_gets_the_scenario_in_order_on_time_and_the_summary_counts_
 
 @pytest.mark.asyncio
 async def test_operator_injection_goes_out_at_once_and_bad_frames_get_an_error():
-    brain = BrainService(parse_scenario("", "empty.toml"), port=0)
+    brain = BrainService(parse_scenario("", "empty.toml"), port=0, robot_id=3)  # the robot's
     daemon = None
     try:
         address = await brain.start()

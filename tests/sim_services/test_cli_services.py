@@ -102,7 +102,8 @@ async def test_brain_process_sends_an_operator_stdin_command_and_exits_0_on_sigi
             "brain", "--json", "--port", "0", "--scenario", str(empty), "--stdin"
         )
         listening = await service.event()
-        daemon = await RobotClient.connect(tuple(listening["tcp"]))
+        # The brain process's robot_id (0 by default) is the one the robot requires (§6).
+        daemon = await RobotClient.connect(tuple(listening["tcp"]), robot_id=0)
         await asyncio.sleep(0.2)  # let the brain register the connection
         service.process.stdin.write(b'type = "Kick", power = 9\ntype = "Halt"\n')
         await service.process.stdin.drain()
@@ -140,15 +141,16 @@ BAD_SCENARIO = '[[command]]\nat_s = 1\ntype = "SetVelocity"\nangle_rad = 0.0\nsp
 @pytest.mark.parametrize(
     ("args", "needle"),
     [
-        (["vision", "--host", "192.168.1.10"], "not a loopback address"),
-        (["vision", "--host", "localhost"], "not an IP address"),
-        (["vision", "--truth", "tcp://10.0.0.2:7412"], "not a loopback address"),
+        (["vision", "--host", "bad_host"], "nor a valid host name"),
+        (["vision", "--multicast", "10.0.0.1"], "is not a multicast group"),
+        (["vision", "--multicast", "239.1.1.1", "--udp-port", "0"], "fixed --udp-port"),
+        (["vision", "--truth", "tcp://10.0.0.2"], "has no port"),
         (["vision", "--truth", "spiral"], "expected one of circle, line, static or tcp://"),
         (["vision", "--rate-hz", "0"], "--rate-hz: must be in [1, 1000] Hz"),
         (["vision", "--blackout", "3:1"], "START:END"),
         (["vision", "--robots", "1,1"], "distinct"),
         (["vision", "--tcp-port", "70000"], "0..65535"),
-        (["brain", "--host", "::2"], "not a loopback address"),
+        (["brain", "--host", "::1:x"], "is not an IP address"),
         (["brain", "--duration", "-1"], "--duration"),
         (["brain", "--scenario", "BAD"], "bad.toml:5: command 1 (SetVelocity): field 'speed_mps'"),
         (["brain", "--scenario", "MISSING"], "missing.toml:0: cannot read"),

@@ -9,7 +9,7 @@ import pytest
 
 import protocol
 from protocol import Session, SubscriptionTable
-from sim._link import LatestQueue, require_loopback
+from sim._link import LatestQueue
 from sim.vision_service import Camera, VisionSettings
 
 
@@ -57,17 +57,6 @@ async def test_latest_queue_keeps_the_newest_and_counts_drops():
         queue.put(item)
     assert len(queue) == 3 and queue.dropped == 7
     assert [await queue.get() for _ in range(3)] == [7, 8, 9]
-
-
-@pytest.mark.parametrize("host", ["127.0.0.1", "127.5.6.7", "::1"])
-def test_loopback_hosts_are_accepted(host):
-    assert require_loopback(host) == host
-
-
-@pytest.mark.parametrize("host", ["0.0.0.0", "192.168.1.2", "::", "localhost", "10.0.0.1"])
-def test_other_hosts_are_refused(host):
-    with pytest.raises(ValueError, match=r"loopback|not an IP"):
-        require_loopback(host)
 
 
 STILL = [protocol.Observation(robot_id=i, x_m=0.5 * i, y_m=-0.2, heading_rad=0.3) for i in (1, 2)]

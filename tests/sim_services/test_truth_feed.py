@@ -76,10 +76,11 @@ async def test_slow_subscriber_loses_old_frames_and_does_not_slow_the_publisher(
     assert latest is not None and len(latest) == 64
 
 
-def test_truth_urls_must_be_loopback_tcp():
+def test_truth_urls_are_tcp_read_by_the_one_parser():
     assert parse_truth_url("tcp://127.0.0.1:7412") == ("127.0.0.1", 7412)
     assert parse_truth_url("tcp://[::1]:9") == ("::1", 9)
-    for bad in ("udp://127.0.0.1:1", "tcp://127.0.0.1", "tcp://10.0.0.1:5", "tcp://127.0.0.1:0"):
+    assert parse_truth_url("tcp://Plant.lan:7412") == ("plant.lan", 7412)
+    for bad in ("udp://127.0.0.1:1", "tcp://127.0.0.1", "127.0.0.1:5", "tcp://127.0.0.1:0"):
         with pytest.raises(ValueError):
             parse_truth_url(bad)
 

@@ -1,0 +1,98 @@
+"""The robot and the team's services on different hosts: two network namespaces and a veth.
+
+The field namespace runs the brain and the vision, the robot namespace runs racbotd and its
+simulated card (sim/netns.py); they talk over private addresses (10.233.N.0/24) and a
+multicast group that exist only inside the pair. Authenticated both ways (the brain over
+TCP, the vision as an authenticated multicast stream); a plaintext off-host configuration is
+refused. Skipped, with the reason, where namespaces cannot be created (not root).
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import tomli_w
+
+from sim.netns import Hosts, namespace_pair, namespaces_available, run_team_stack, stack_config
+
+BIN = Path(sys.executable).parent
+SCENARIO = """\
+description = "the demo's command kinds, short: streamed setVelocity, Kick, Halt, setPoint"
+
+[[command]]
+at_s = 0.3
+every_s = 0.1
+until_s = 1.5
+type = "SetVelocity"
+angle_rad = 0.0
+speed_mps = 0.3
+
+[[command]]
+at_s = 1.5
+type = "Kick"
+power = 0.5
+
+[[command]]
+at_s = 1.8
+type = "Halt"
+
+[[command]]
+at_s = 2.5
+type = "SetPoint"
+x_m = 0.2
+y_m = 0.1
+heading_rad = 0.0
+"""
+
+_reason = namespaces_available()
+pytestmark = pytest.mark.skipif(_reason is not None, reason=_reason or "")
+
+
+def test_a_plaintext_off_host_config_is_refused_naming_the_field(tmp_path):
+    with namespace_pair("plain") as pair:
+        config = tmp_path / "plaintext.toml"
+        config.write_text(
+            tomli_w.dumps(stack_config(tmp_path, Hosts.of(pair), authenticated=False))
+        )
+        result = subprocess.run(
+            pair.command(pair.robot, str(BIN / "racbotd"), "--config", str(config), "run"),
+            capture_output=True,
+            text=True,
+            timeout=60.0,
+        )
+    assert result.returncode == 2
+    assert "links.brain_url" in result.stderr and "not authenticated" in result.stderr
+    assert "auth.allow_plaintext_network" in result.stderr
+
+
+def test_the_demo_commands_run_across_hosts_authenticated(tmp_path):
+    with namespace_pair("demo") as pair:
+        run = run_team_stack(tmp_path, Hosts.of(pair), SCENARIO, brain_duration_s=9.0)
+    summary, status = run["brain"], run["status"]
+    assert summary["connections"] >= 1 and summary["scenarios_completed"] >= 1
+    assert summary["commands_sent"] >= 10
+    assert summary["acked"] + sum(summary["errors"].values()) == summary["commands_sent"]
+    assert summary["unanswered"] == 0 and summary["auth_failures"] == 0
+    assert set(summary["errors"]) <= {"kicker_recharging"}, summary["errors"]
+    assert summary["reply_ms"]["count"] == summary["commands_sent"]
+    assert status is not None
+    assert status["status"]["counters"]["auth_failures"] == 0
+    assert status["status"]["links"]["vision"] == "up"  # the brain has ended by now
+    pose = status["telemetry"]["pose"]
+    assert abs(pose["x_m"] - 0.2) < 0.05 and abs(pose["y_m"] - 0.1) < 0.05, pose
+    assert run["exit_codes"] == {"racbotd": 0, "vision": 0, "card": 0}
+
+
+def test_ssl_vision_multicast_localises_the_robot_and_it_reaches_its_set_point(tmp_path):
+    """SSL-Vision's own packets (blue team, mm, its group 224.5.23.2:10006) drive the EKF."""
+    with namespace_pair("ssl") as pair:
+        run = run_team_stack(tmp_path, Hosts.of(pair), SCENARIO, 9.0, ssl_vision=True)
+    status = run["status"]
+    assert status is not None and status["status"]["links"]["vision"] == "up"
+    assert status["telemetry"]["estimator"] == "fused"
+    pose = status["telemetry"]["pose"]
+    assert abs(pose["x_m"] - 0.2) < 0.05 and abs(pose["y_m"] - 0.1) < 0.05, pose
+    assert run["brain"]["unanswered"] == 0
