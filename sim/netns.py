@@ -23,7 +23,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -274,19 +274,50 @@ def _localised(socket_path: Path) -> bool:
     return bool(((status or {}).get("telemetry") or {}).get("localised"))
 
 
-def run_team_stack(
-    tmp: Path,
-    hosts: Hosts,
-    scenario_text: str,
-    brain_duration_s: float,
-    *,
-    ssl_vision: bool = False,
-) -> dict[str, Any]:
-    """Card, vision, racbotd, then the brain playing ``scenario_text`` for the duration;
-    authenticated (a fresh key in ``tmp``; ``ssl_vision``: the vision publishes SSL-Vision
-    packets, blue team, to SSL-Vision's group, unauthenticated). Returns ``brain`` (its
-    summary), ``status`` (the daemon's, after the brain ended) and ``exit_codes``; raises
-    StackError."""
+@dataclass
+class TeamStack:
+    """A running stack (:func:`team_stack`): its processes, files and the brain's command."""
+
+    tmp: Path
+    hosts: Hosts
+    procs: _Processes
+    brain_argv: list[str]
+    exit_codes: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def control_socket(self) -> Path:
+        return self.tmp / "control.sock"
+
+    def status(self) -> dict[str, Any] | None:
+        """The daemon's ``racbotctl status --json`` (None: no answer)."""
+        return daemon_status(self.control_socket)
+
+    def start_brain(self, duration_s: float) -> subprocess.Popen[str]:
+        """The brain, playing the stack's scenario for ``duration_s`` then printing its JSON."""
+        return self.procs.start("brain", [*self.brain_argv, "--duration", f"{duration_s:g}"])
+
+    def brain_summary(self, timeout_s: float) -> dict[str, Any]:
+        """Wait for the brain to end; its JSON summary (StackError if none)."""
+        brain = self.procs.started["brain"]
+        try:
+            out, _ = brain.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            raise StackError(f"the brain did not end:\n{self.procs.log('brain')}") from None
+        self.procs.started.pop("brain")
+        summaries = [json.loads(line) for line in out.splitlines() if '"summary"' in line]
+        if not summaries:
+            raise StackError(f"the brain printed no summary:\n{self.procs.log('brain')}")
+        return summaries[-1]
+
+
+@contextlib.contextmanager
+def team_stack(
+    tmp: Path, hosts: Hosts, scenario_text: str, *, ssl_vision: bool = False
+) -> Iterator[TeamStack]:
+    """Card, vision and racbotd running and localised (the brain is the caller's to start);
+    authenticated with a fresh key in ``tmp`` (``ssl_vision``: the vision publishes
+    SSL-Vision packets, blue team, to SSL-Vision's group, unauthenticated). Every process is
+    stopped on exit; ``exit_codes`` of the stack's processes are then in ``stack.exit_codes``."""
     from protocol import write_key_file
 
     key = tmp / "team.key"
@@ -308,7 +339,12 @@ def run_team_stack(
         ]  # fmt: skip
     elif hosts.vision_interface is not None:
         vision_args += ["--multicast", GROUP, "--multicast-interface", hosts.vision_interface[0]]
+    brain_argv = hosts.field(
+        sim, "brain", "--host", hosts.field_address, "--port", str(BRAIN_PORT),
+        "--key-file", str(key), "--scenario", str(scenario), "--json",
+    )  # fmt: skip
     procs = _Processes(tmp)
+    stack = TeamStack(tmp, hosts, procs, brain_argv)
     try:
         procs.start("card", hosts.robot(sim, "card", "--config", str(config)))
         procs.wait(lambda: "card running" in procs.log("card"), "running card")
@@ -320,27 +356,28 @@ def run_team_stack(
             ),
         )  # fmt: skip
         procs.start("racbotd", hosts.robot(str(_BIN / "racbotd"), "--config", str(config)))
-        procs.wait(lambda: _localised(tmp / "control.sock"), "localised daemon")
-        brain = procs.start(
-            "brain",
-            hosts.field(
-                sim, "brain", "--host", hosts.field_address, "--port", str(BRAIN_PORT),
-                "--key-file", str(key), "--scenario", str(scenario),
-                "--duration", f"{brain_duration_s:g}", "--json",
-            ),
-        )  # fmt: skip
-        try:
-            out, _ = brain.communicate(timeout=brain_duration_s + START_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            raise StackError(f"the brain did not end:\n{procs.log('brain')}") from None
-        procs.started.pop("brain")
-        status = daemon_status(tmp / "control.sock")
+        procs.wait(lambda: _localised(stack.control_socket), "localised daemon")
+        yield stack
     finally:
-        exit_codes = procs.stop_all()
-    summaries = [json.loads(line) for line in out.splitlines() if '"summary"' in line]
-    if not summaries:
-        raise StackError(f"the brain printed no summary:\n{(tmp / 'brain.log').read_text()}")
-    return {"brain": summaries[-1], "status": status, "exit_codes": exit_codes}
+        stack.exit_codes = procs.stop_all()
+
+
+def run_team_stack(
+    tmp: Path,
+    hosts: Hosts,
+    scenario_text: str,
+    brain_duration_s: float,
+    *,
+    ssl_vision: bool = False,
+) -> dict[str, Any]:
+    """The stack of :func:`team_stack` with the brain playing ``scenario_text`` for the
+    duration. Returns ``brain`` (its summary), ``status`` (the daemon's, after the brain
+    ended) and ``exit_codes``; raises StackError."""
+    with team_stack(tmp, hosts, scenario_text, ssl_vision=ssl_vision) as stack:
+        stack.start_brain(brain_duration_s)
+        brain = stack.brain_summary(brain_duration_s + START_TIMEOUT_S)
+        status = stack.status()
+    return {"brain": brain, "status": status, "exit_codes": stack.exit_codes}
 
 
 # --- the benchmark's network phase ------------------------------------------------------------

@@ -11,12 +11,20 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
 import tomli_w
 
-from sim.netns import Hosts, namespace_pair, namespaces_available, run_team_stack, stack_config
+from sim.netns import (
+    Hosts,
+    namespace_pair,
+    namespaces_available,
+    run_team_stack,
+    stack_config,
+    team_stack,
+)
 
 BIN = Path(sys.executable).parent
 SCENARIO = """\
@@ -96,3 +104,50 @@ def test_ssl_vision_multicast_localises_the_robot_and_it_reaches_its_set_point(t
     pose = status["telemetry"]["pose"]
     assert abs(pose["x_m"] - 0.2) < 0.05 and abs(pose["y_m"] - 0.1) < 0.05, pose
     assert run["brain"]["unanswered"] == 0
+
+
+STREAM = """\
+description = "setVelocity streamed for half a minute"
+
+[[command]]
+at_s = 0.3
+every_s = 0.1
+until_s = 30.0
+type = "SetVelocity"
+angle_rad = 1.57
+speed_mps = 0.05
+"""
+
+
+def _poll(stack, predicate, timeout_s: float) -> tuple[float, dict]:
+    """Seconds until ``predicate(status)`` holds (polling racbotctl), and that status."""
+    start = time.monotonic()
+    while time.monotonic() - start < timeout_s:
+        status = stack.status()
+        if status is not None and predicate(status):
+            return time.monotonic() - start, status
+        time.sleep(0.2)
+    pytest.fail(f"not within {timeout_s:g} s; last status: {status}")
+
+
+def test_a_brain_that_vanishes_from_the_network_is_noticed_the_robot_stops_and_it_comes_back(
+    tmp_path,
+):
+    """The field's side of the veth goes down (no FIN, no RST: a brain out of radio range)."""
+    with namespace_pair("gone") as pair, team_stack(tmp_path, Hosts.of(pair), STREAM) as stack:
+        stack.start_brain(60.0)
+        _poll(stack, lambda s: s["status"]["links"]["brain"] == "up" and
+              s["telemetry"]["mode"] == "velocity", 30.0)  # fmt: skip
+        subprocess.run(["ip", "-n", pair.field, "link", "set", "vfield", "down"], check=True,
+                       timeout=10.0)  # fmt: skip
+        stopped_s, _ = _poll(stack, lambda s: s["telemetry"]["mode"] != "velocity", 10.0)
+        gone_s, _ = _poll(stack, lambda s: s["status"]["links"]["brain"] != "up", 20.0)
+        subprocess.run(["ip", "-n", pair.field, "link", "set", "vfield", "up"], check=True,
+                       timeout=10.0)  # fmt: skip
+        back_s, _ = _poll(stack, lambda s: s["status"]["links"]["brain"] == "up", 30.0)
+    # The deadman stops the robot first (0.5 s without a command); the link is given up
+    # within links.peer_timeout_s (3 s) of the last acknowledged byte, not the kernel's
+    # ~15 minutes of retransmissions; then it reconnects once the network is back.
+    assert stopped_s < 3.0
+    assert stopped_s + gone_s < 3.0 + 4.0  # both counted from the cut (polled in turn)
+    assert back_s < 20.0
