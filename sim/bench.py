@@ -211,7 +211,8 @@ def run_bench(
     else:
         live = measure_live(quick=quick, progress=say)
     results.update(live)
-    results.update(measure_network((10.0, 4.0, 1.0)[size], progress=say))
+    network_s, network_rounds = ((8.0, 3), (4.0, 1), (1.0, 1))[size]
+    results.update(measure_network(network_s, network_rounds, progress=say))
     results["bench_s"] = round(time.monotonic() - started, 1)
     results["targets"] = check_targets(results)
     return results
@@ -325,6 +326,7 @@ _NOT_IN_TABLE = frozenset(
         "machine",
         "live_parts_s",
         "startup_parts_s",
+        "command_ack_runs",
     }
 )
 

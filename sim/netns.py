@@ -400,33 +400,47 @@ type = "Halt"
 
 
 def measure_network(
-    seconds: float = 6.0, progress: Callable[[str], None] | None = None
+    seconds: float = 6.0, rounds: int = 1, progress: Callable[[str], None] | None = None
 ) -> dict[str, Any]:
     """Command -> Ack round trips seen by the brain [ms], the whole daemon in between,
-    authenticated: all on loopback, then across the namespace pair (``racbot-sim bench``,
-    phase ``network``). Without namespaces, only loopback and ``network_skipped`` saying why."""
+    authenticated: on loopback and across the namespace pair, ``rounds`` times each,
+    alternating, so both see the same machine (``racbot-sim bench``, phase ``network``).
+    Each figure is the median over the rounds of each run's percentile (``max``: the largest);
+    ``command_ack_runs`` has every run. Without namespaces: loopback only, and
+    ``network_skipped`` says why."""
+    import statistics
     import tempfile
 
     say = progress or (lambda _text: None)
     scenario = _ACK_SCENARIO.format(until_s=0.3 + seconds)
     out: dict[str, Any] = {}
-    runs: list[tuple[str, Hosts | None]] = [("loopback", Hosts.loopback())]
+    names = ["loopback"]
     reason = namespaces_available()
     if reason is None:
-        runs.append(("netns", None))
+        names.append("netns")
     else:
         out["network_skipped"] = reason
-    for name, hosts in runs:
-        say(f"network: command -> Ack, {name}, {seconds:g} s of setVelocity at 50 Hz ...")
-        with tempfile.TemporaryDirectory(prefix=f"racbot-net-{name}-") as tmp:
-            if hosts is None:
-                with namespace_pair("bench") as pair:
-                    run = run_team_stack(Path(tmp), Hosts.of(pair), scenario, seconds + 1.5)
-            else:
-                run = run_team_stack(Path(tmp), hosts, scenario, seconds + 1.5)
-        brain = run["brain"]
-        reply = brain["reply_ms"]
-        out[f"command_ack_{name}_ms"] = {k: reply[k] for k in ("p50", "p99", "max")}
-        out[f"command_ack_{name}_samples"] = reply["count"]
-        out[f"command_ack_{name}_unanswered"] = brain["unanswered"]
+    runs: list[dict[str, Any]] = []
+    for round_index in range(rounds):
+        for name in names:
+            say(f"network: command -> Ack, {name} (round {round_index + 1} of {rounds}), "
+                f"{seconds:g} s of setVelocity at 50 Hz ...")  # fmt: skip
+            with tempfile.TemporaryDirectory(prefix=f"racbot-net-{name}-") as tmp:
+                if name == "netns":
+                    with namespace_pair("bench") as pair:
+                        run = run_team_stack(Path(tmp), Hosts.of(pair), scenario, seconds + 1.5)
+                else:
+                    run = run_team_stack(Path(tmp), Hosts.loopback(), scenario, seconds + 1.5)
+            brain = run["brain"]
+            runs.append({"hosts": name, **brain["reply_ms"], "unanswered": brain["unanswered"]})
+    for name in names:
+        mine = [run for run in runs if run["hosts"] == name]
+        out[f"command_ack_{name}_ms"] = {
+            "p50": statistics.median(run["p50"] for run in mine),
+            "p99": statistics.median(run["p99"] for run in mine),
+            "max": max(run["max"] for run in mine),
+        }
+        out[f"command_ack_{name}_samples"] = sum(run["count"] for run in mine)
+        out[f"command_ack_{name}_unanswered"] = sum(run["unanswered"] for run in mine)
+    out["command_ack_runs"] = runs
     return out
