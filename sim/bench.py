@@ -516,54 +516,48 @@ ANALYSIS = """## What holds the missed targets back
 
 Read with the JSON of the same run (`racbot-sim bench --json`): `phase_health` (CPU of each
 process, hypervisor steal, faults per phase), `floor_runs`, `startup_parts_s`,
-`halt_samples` / `halt_soft_ms` / `halt_loop_ms`, `command_delay_ms`, `daemon_log_events`.
-Figures in brackets: a full `racbot-sim bench --json` of 2026-12-17 on this VM, the one
-above.
+`halt_samples` / `halt_soft_ms` / `halt_loop_ms`, `command_delay_ms`, `command_ack_runs`.
+Figures in brackets: the `racbot-sim bench --json` of 2026-12-17 19:30 UTC on this VM, the
+one above.
 
 - **This machine.** A shared 2-vCPU VM: its kernel runs with preemption model `none` (a
   SCHED_FIFO task that wakes waits until a busy kernel path of another task ends), the
-  hypervisor steals CPU time (`steal_ms`, 100-280 ms per 30 s phase in this run), other
+  hypervisor steals CPU time (`steal_ms`: 60-580 ms per 30 s phase in this run), other
   people's processes run on it, and the simulated card is a process here (~30 % of a core
   at 2 kHz, SCHED_FIFO like the control loop; on the robot it is the FPGA). The bare floor
-  at the control loop's priority missed 97-109 ticks of 30 000 alone and 116-259 beside a
-  CPU-bound process (`floor_runs`: before and after the daemon's phases).
-- **`hard_cpu_percent`** [15.0 % vs 8 %]: the tick is `HardCore.tick` in CPython: 99 us
-  p50 live from wake-up to record sent (`hard_tick_us`) against 61 us warm in process
-  (`step_us`); right after a sleep the same tick takes 67 us p50, 66 us with the PM QoS
-  request the loop holds (`tick_after_sleep_us`), and the epoll wake-up, the timer read
-  and the send come on top. About 60 % of a tick is `ControlStep.step` (the paper's
-  blocks: ~110 Python calls per tick in all, a profile shows no single hot spot), the rest
-  the driver's six register accesses, the plan sample, odometry and the record. 8 % needs
-  the whole period's work under ~80 us on this machine; lever: a leaner step (fewer calls
-  and tuples per tick) or a compiled one.
-- **`startup_s`** [1.69 s vs 1.5 s; runs 1.44-1.93 s]: `startup_parts_s`: 0.71 s to the
-  first log line (the interpreter, pydantic, the protocol's and the configuration's
-  models), then 0.98 s to the control loop's scheduling event: the soft side's imports
-  (numpy ~0.2 s; `scipy.linalg`, which filterpy's EKF needs, ~0.3 s with SciPy's array-API
-  layer) and its start; the control loop, spawned first, waits for its init record.
-  Already done: filterpy's EKF module loaded without the rest of filterpy, `scipy.stats`
-  deferred, the chi-square gate without `scipy.special`, the version a constant (together
-  -0.3 s: 1.89 s in the run before them). What is left is NumPy, SciPy and pydantic's
-  model building.
-- **`halt_p99`** [13.4 ms vs 2 x 0.65 ms; p50 0.87 ms]: a Halt wakes two processes (the soft
-  side: p50 0.53 ms from the brain's stamp to executing it; then the control loop: p50
-  0.22 ms, p99 0.98 ms to the PWM clear) where the loopback floor wakes one. The p99 is the
-  soft side's: 2 of the 40 Halts waited 12-14 ms for it (`halt_samples`), a stall of the
-  soft process at normal priority on this VM (the run before had 2.79 ms). Levers: the soft
-  side at a low SCHED_FIFO priority or a higher CFS weight; a preemptible kernel on the
-  robot.
-- **`load_overruns`** [179 vs 1.5 x 259, met]: beside one CPU-bound process the control loop
-  missed 0.6 % of its ticks; the floor's own count moved between 116 and 259 from its run
-  before the daemon's phases to its run after (1 and 26 in the run before), so this target
-  flips with the minute.
+  at the control loop's priority missed 24 ticks of 30 000 before the daemon's phases and
+  237 after them, with a p99 of 216 and 322 us (`floor_runs`): the machine slowed during
+  this run, which is why the daemon's own tick p99 missed its 250 us here.
+- **`hard_tick_p99`** [376 us vs 250 us]: `hard_tick_us` is the control loop's own work
+  from wake-up to record sent; its p50 is 109 us, and the p99
+  follows the machine: the floor's p99 rose by half between its runs before and after, and
+  the same tick beside a CPU-bound process, a few minutes apart, had a p99 of
+  236 us (`load_hard_tick_us`).
+- **`hard_cpu_percent`** [13.5 % vs 8 %]: the tick is `HardCore.tick` in CPython: 60 us
+  p50 warm in process (`step_us`), 100 us right after a sleep (`tick_after_sleep_us`), and
+  the epoll wake-up, the timer read and the send come on top. About 60 % of a tick is
+  `ControlStep.step` (the paper's blocks: ~110 Python calls per tick in all, a profile shows
+  no single hot spot), the rest the driver's six register accesses, the plan sample,
+  odometry and the record. 8 % needs the whole period's work under ~80 us on this machine;
+  lever: a leaner step (fewer calls and tuples per tick) or a compiled one.
+- **`halt_p99`** [14.4 ms vs 2 x 2.56 ms; p50 1.23 ms]: a Halt wakes two processes (the
+  soft side: p50 0.94 ms from the brain's stamp to executing it; then the control loop:
+  p50 0.20 ms, p99 1.49 ms to the PWM clear) where the loopback floor wakes one. The p99 is
+  the soft side's: 1 of the 40 Halts waited 18 ms and 2 more 7-8 ms for it
+  (`halt_samples`), stalls of the soft process at normal priority on this VM. Levers: the
+  soft side at a low SCHED_FIFO priority or a higher CFS weight; a preemptible kernel on
+  the robot.
+- **`command_ack_netns_p99`** [8.9 ms vs 2 x 9.8 ms, met]: a setVelocity from the brain to
+  its Ack through the whole daemon, authenticated, 50 Hz, in three alternating rounds each
+  (`command_ack_runs`): across the namespace pair the p50 is 2.48 ms against 2.34 ms on
+  loopback; the veth and the multicast vision add nothing that the machine's noise does not
+  hide (per-round p99s 8.0-12.2 ms on loopback, 8.4-15.9 ms across).
 - **The soft side under load.** It handles every tick record (`soft_tick_us`,
   `recorder_tick_us`), vision, commands (~70 us each in process for a setVelocity) and
-  Telemetry; short of CPU it falls behind: the channel's records come first and brain
-  commands wait (`load_command_delay_ms`; seconds when other people's tests also ran),
-  replies are dropped when its brain send queue fills (log `send queue full`), and the
-  control loop's soft-side timeout stops the robot (log `heard nothing from this side`).
-  The same limits `ingest_msgs_per_s`.
-- **`sim_speed_x`** [9.6 vs 20]: mostly the machine (the pre-split runner made 10-12x on
+  Telemetry; short of CPU it falls behind: brain commands wait (`load_command_delay_ms`, p99
+  23 ms here), and at 2000 commands a second it acked 1358 of them a second
+  (`ingest_steps`). The same limits `ingest_msgs_per_s`.
+- **`sim_speed_x`** [9.5 vs 20]: mostly the machine (the pre-split runner made 10-12x on
   it); the split costs ~20 % (both cores, plans and corrections as records). The lock-step
   run is the hard tick (~60 % of it), the plant (~25 %), the soft side (~10 %).
 """

@@ -35,8 +35,8 @@ def tune_tcp_socket(sock: socket.socket | None, peer_timeout_s: float | None) ->
 
     An idle connection is probed after half the timeout of silence, then up to 3 times in the
     other half (whole seconds, the kernel's unit; at least 1 s each); data left
-    unacknowledged for ``peer_timeout_s`` ends the connection (``TCP_USER_TIMEOUT``). Either way the reader sees an error and the link
-    reconnects with back-off.
+    unacknowledged for ``peer_timeout_s`` ends the connection (``TCP_USER_TIMEOUT``). Either
+    way the reader sees an error and the link reconnects with back-off.
     """
     if sock is None:
         return

@@ -148,6 +148,8 @@ def test_a_brain_that_vanishes_from_the_network_is_noticed_the_robot_stops_and_i
     # The deadman stops the robot first (0.5 s without a command); the link is given up
     # within links.peer_timeout_s (3 s) of the last acknowledged byte, not the kernel's
     # ~15 minutes of retransmissions; then it reconnects once the network is back.
+    print(f"robot stopped {stopped_s:.1f} s, link given up {stopped_s + gone_s:.1f} s after "
+          f"the cut, back {back_s:.1f} s after the network")  # fmt: skip
     assert stopped_s < 3.0
     assert stopped_s + gone_s < 3.0 + 4.0  # both counted from the cut (polled in turn)
     assert back_s < 20.0
