@@ -9,6 +9,7 @@ refused. Skipped, with the reason, where namespaces cannot be created (not root)
 
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 import time
@@ -25,6 +26,7 @@ from sim.netns import (
     stack_config,
     team_stack,
 )
+from sim.scenario import demo_scenario_path
 
 BIN = Path(sys.executable).parent
 SCENARIO = """\
@@ -77,33 +79,26 @@ def test_a_plaintext_off_host_config_is_refused_naming_the_field(tmp_path):
 
 
 def test_the_demo_commands_run_across_hosts_authenticated(tmp_path):
+    """The demo's own scenario (setVelocity streamed, setTrajectory, Kick, Halt,
+    StatusRequest, setPoint home) from a brain on the field's host."""
     with namespace_pair("demo") as pair:
-        run = run_team_stack(tmp_path, Hosts.of(pair), SCENARIO, brain_duration_s=9.0)
+        run = run_team_stack(
+            tmp_path, Hosts.of(pair), demo_scenario_path().read_text(), brain_duration_s=16.0
+        )
     summary, status = run["brain"], run["status"]
     assert summary["connections"] >= 1 and summary["scenarios_completed"] >= 1
-    assert summary["commands_sent"] >= 10
-    assert summary["acked"] + sum(summary["errors"].values()) == summary["commands_sent"]
+    assert summary["commands_sent"] >= 20 and summary["status_replies"] >= 1
+    answered = summary["acked"] + sum(summary["errors"].values()) + summary["status_replies"]
+    assert answered == summary["commands_sent"]
     assert summary["unanswered"] == 0 and summary["auth_failures"] == 0
-    assert set(summary["errors"]) <= {"kicker_recharging"}, summary["errors"]
-    assert summary["reply_ms"]["count"] == summary["commands_sent"]
+    assert set(summary["errors"]) <= {"kicker_recharging", "fault_active"}, summary["errors"]
+    assert summary["reply_ms"]["count"] == summary["commands_sent"] - summary["status_replies"]
     assert status is not None
     assert status["status"]["counters"]["auth_failures"] == 0
     assert status["status"]["links"]["vision"] == "up"  # the brain has ended by now
     pose = status["telemetry"]["pose"]
-    assert abs(pose["x_m"] - 0.2) < 0.05 and abs(pose["y_m"] - 0.1) < 0.05, pose
+    assert math.hypot(pose["x_m"], pose["y_m"]) < 0.02, pose  # the final setPoint: home
     assert run["exit_codes"] == {"racbotd": 0, "vision": 0, "card": 0}
-
-
-def test_ssl_vision_multicast_localises_the_robot_and_it_reaches_its_set_point(tmp_path):
-    """SSL-Vision's own packets (blue team, mm, its group 224.5.23.2:10006) drive the EKF."""
-    with namespace_pair("ssl") as pair:
-        run = run_team_stack(tmp_path, Hosts.of(pair), SCENARIO, 9.0, ssl_vision=True)
-    status = run["status"]
-    assert status is not None and status["status"]["links"]["vision"] == "up"
-    assert status["telemetry"]["estimator"] == "fused"
-    pose = status["telemetry"]["pose"]
-    assert abs(pose["x_m"] - 0.2) < 0.05 and abs(pose["y_m"] - 0.1) < 0.05, pose
-    assert run["brain"]["unanswered"] == 0
 
 
 STREAM = """\
@@ -130,11 +125,19 @@ def _poll(stack, predicate, timeout_s: float) -> tuple[float, dict]:
     pytest.fail(f"not within {timeout_s:g} s; last status: {status}")
 
 
-def test_a_brain_that_vanishes_from_the_network_is_noticed_the_robot_stops_and_it_comes_back(
+def test_ssl_vision_localises_and_a_brain_that_vanishes_is_noticed_the_robot_stops_it_comes_back(
     tmp_path,
 ):
-    """The field's side of the veth goes down (no FIN, no RST: a brain out of radio range)."""
-    with namespace_pair("gone") as pair, team_stack(tmp_path, Hosts.of(pair), STREAM) as stack:
+    """The field's side of the veth goes down (no FIN, no RST: a brain out of radio range).
+
+    The vision here is SSL-Vision's own multicast (blue team, mm, 224.5.23.2:10006): the
+    robot localised on it is the first check."""
+    with (
+        namespace_pair("gone") as pair,
+        team_stack(tmp_path, Hosts.of(pair), STREAM, ssl_vision=True) as stack,
+    ):
+        status = stack.status()
+        assert status is not None and status["telemetry"]["estimator"] == "fused", status
         stack.start_brain(60.0)
         _poll(stack, lambda s: s["status"]["links"]["brain"] == "up" and
               s["telemetry"]["mode"] == "velocity", 30.0)  # fmt: skip
