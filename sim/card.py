@@ -657,9 +657,10 @@ class SharedCard:
         duty_l, duty_r, bridges = self._bridges
         seq = self._seq + 1
         self._seq_view[0] = seq
-        INFO.pack_into(
-            self._map,
-            INFO_OFFSET,
+        # Packed aside, then copied in one slice: struct.pack_into would first zero the page
+        # in place (CPython clears its target before packing), so a reader could meet a zero
+        # magic, or a zero (even) seq around a torn page and take it as consistent.
+        page = INFO.pack(
             CARD_MAGIC,
             LAYOUT_VERSION,
             self.pid,
@@ -686,6 +687,7 @@ class SharedCard:
             len(robot.kicker_pulses),
             self.last_pwm_zero_s,
         )
+        self._map[INFO_OFFSET : INFO_OFFSET + INFO.size] = page
         self._seq = seq + 1
         self._seq_view[0] = seq + 1
 
