@@ -100,7 +100,7 @@ from protocol._session import (
     SubscriptionTable,
     error_for,
 )
-from protocol._url import LinkUrl, parse_link_url
+from protocol._url import LinkUrl, multicast_group, parse_link_url
 
 __all__ = [
     "ALL_ERROR_CLASSES",
@@ -177,6 +177,7 @@ __all__ = [
     "encode_payload",
     "error_for",
     "load_key_file",
+    "multicast_group",
     "parse_link_url",
     "write_key_file",
 ]

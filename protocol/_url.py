@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from typing import Literal, cast
 from urllib.parse import urlsplit
 
-__all__ = ["LinkUrl", "Scheme", "parse_link_url"]
+__all__ = ["LinkUrl", "Scheme", "multicast_group", "parse_link_url"]
 
 Scheme = Literal["tcp", "udp"]
 
@@ -144,3 +144,14 @@ def _check_host(host: str, bracketed: bool, where: str) -> str:
     if labels[-1].isdigit():
         raise ValueError(f"{where}: {host!r} is not a valid IPv4 address")
     return name
+
+
+def multicast_group(text: str, *, field: str = "multicast group") -> str:
+    """``text`` as a canonical multicast group literal (224.0.0.0/4, ff00::/8); ValueError."""
+    try:
+        address = ipaddress.ip_address(text.strip())
+    except ValueError:
+        raise ValueError(f"{field} {text!r} is not an IP address") from None
+    if not address.is_multicast:
+        raise ValueError(f"{field} {text!r} is not a multicast group (224.0.0.0/4 or ff00::/8)")
+    return str(address)

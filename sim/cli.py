@@ -363,18 +363,12 @@ def _bind_host(text: str) -> str:
 
 
 def _multicast_group(text: str) -> str:
-    from protocol import parse_link_url
+    from protocol import multicast_group
 
-    host = f"[{text}]" if ":" in text else text
     try:
-        url = parse_link_url(f"udp://{host}:1", field="--multicast")
+        return multicast_group(text, field="--multicast")
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
-    if not url.is_multicast:
-        raise argparse.ArgumentTypeError(
-            f"--multicast {text!r} is not a multicast group (224.0.0.0/4 or ff00::/8)"
-        )
-    return url.host
 
 
 def _port(text: str) -> int:

@@ -54,6 +54,8 @@ import sys
 from dataclasses import dataclass
 from typing import Any, Generic, Literal, TypeVar
 
+from racbotd.daemon.streams import first_completed
+
 __all__ = [
     "PROFILES",
     "DatagramChannel",
@@ -88,6 +90,19 @@ class ImpairmentError(ValueError):
 # --- parameters ---------------------------------------------------------------------------------
 
 
+def _check_delay_and_jitter(where: str, delay_s: float, jitter_s: float, what: str) -> None:
+    """A delay in [0, MAX_DELAY_S] and a jitter in [0, delay]: nothing arrives before it left."""
+    delay = _number(where, "delay_s", delay_s, 0.0, MAX_DELAY_S, "a delay in seconds")
+    _number(
+        where,
+        "jitter_s",
+        jitter_s,
+        0.0,
+        delay,
+        f"jitter is +- around delay_s = {delay:g} s and {what} cannot arrive before it was sent",
+    )
+
+
 def _number(where: str, name: str, value: object, low: float, high: float, why: str) -> float:
     """``value`` as a float in [low, high], else ImpairmentError naming ``where.name``."""
     if isinstance(value, bool) or not isinstance(value, int | float):
@@ -117,16 +132,7 @@ class DatagramImpairment:
 
     def __post_init__(self) -> None:
         where = "datagram impairment"
-        delay = _number(where, "delay_s", self.delay_s, 0.0, MAX_DELAY_S, "a delay in seconds")
-        _number(
-            where,
-            "jitter_s",
-            self.jitter_s,
-            0.0,
-            delay,
-            f"jitter is +- around delay_s = {delay:g} s and a datagram cannot arrive before "
-            "it was sent",
-        )
+        _check_delay_and_jitter(where, self.delay_s, self.jitter_s, "a datagram")
         for name in ("loss_probability", "duplicate_probability", "reorder_probability"):
             _number(where, name, getattr(self, name), 0.0, 1.0, "a probability")
         _number(
@@ -156,16 +162,7 @@ class StreamImpairment:
 
     def __post_init__(self) -> None:
         where = "stream impairment"
-        delay = _number(where, "delay_s", self.delay_s, 0.0, MAX_DELAY_S, "a delay in seconds")
-        _number(
-            where,
-            "jitter_s",
-            self.jitter_s,
-            0.0,
-            delay,
-            f"jitter is +- around delay_s = {delay:g} s and bytes cannot arrive before they "
-            "were sent",
-        )
+        _check_delay_and_jitter(where, self.delay_s, self.jitter_s, "a chunk of bytes")
         _number(
             where,
             "stall_rate_hz",
@@ -896,20 +893,13 @@ class TcpImpairProxy:
             down = StreamChannel(
                 self.impairment, random.Random(self._rng.getrandbits(64)), self.down
             )
-            pipes = [
-                asyncio.create_task(self._pipe(client_reader, upstream_writer, up)),
-                asyncio.create_task(self._pipe(upstream_reader, client_writer, down)),
-            ]
             try:
-                done, _ = await asyncio.wait(pipes, return_when=asyncio.FIRST_COMPLETED)
-            finally:
-                for pipe in pipes:
-                    pipe.cancel()
-                await asyncio.gather(*pipes, return_exceptions=True)
-            for pipe in done:
-                exc = pipe.exception()
-                if exc is not None and not isinstance(exc, OSError):
-                    log.error("tcp proxy: %s: relay failed: %r", peer, exc)
+                await first_completed(
+                    self._pipe(client_reader, upstream_writer, up),
+                    self._pipe(upstream_reader, client_writer, down),
+                )
+            except Exception as exc:  # a bug of the relay, not the peers: log, close both
+                log.error("tcp proxy: %s: relay failed: %r", peer, exc)
             log.info("tcp proxy: %s closed", peer)
         finally:
             for writer in (client_writer, upstream_writer):

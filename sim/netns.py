@@ -144,10 +144,10 @@ class Hosts:
     def loopback(cls) -> Hosts:
         return cls("127.0.0.1", "127.0.0.1")
 
-    def field(self, *argv: str) -> list[str]:
+    def in_field(self, *argv: str) -> list[str]:
         return _inside(self.field_namespace, argv)
 
-    def robot(self, *argv: str) -> list[str]:
+    def in_robot(self, *argv: str) -> list[str]:
         return _inside(self.robot_namespace, argv)
 
 
@@ -339,23 +339,23 @@ def team_stack(
         ]  # fmt: skip
     elif hosts.vision_interface is not None:
         vision_args += ["--multicast", GROUP, "--multicast-interface", hosts.vision_interface[0]]
-    brain_argv = hosts.field(
+    brain_argv = hosts.in_field(
         sim, "brain", "--host", hosts.field_address, "--port", str(BRAIN_PORT),
         "--key-file", str(key), "--scenario", str(scenario), "--json",
     )  # fmt: skip
     procs = _Processes(tmp)
     stack = TeamStack(tmp, hosts, procs, brain_argv)
     try:
-        procs.start("card", hosts.robot(sim, "card", "--config", str(config)))
+        procs.start("card", hosts.in_robot(sim, "card", "--config", str(config)))
         procs.wait(lambda: "card running" in procs.log("card"), "running card")
         procs.start(
             "vision",
-            hosts.field(
+            hosts.in_field(
                 sim, "vision", "--host", hosts.field_address, *vision_args,
                 "--truth", f"tcp://{hosts.robot_address}:{TRUTH_PORT}", "--robots", "0",
             ),
         )  # fmt: skip
-        procs.start("racbotd", hosts.robot(str(_BIN / "racbotd"), "--config", str(config)))
+        procs.start("racbotd", hosts.in_robot(str(_BIN / "racbotd"), "--config", str(config)))
         procs.wait(lambda: _localised(stack.control_socket), "localised daemon")
         yield stack
     finally:

@@ -39,12 +39,12 @@ from typing import Literal
 import protocol
 from protocol import (
     Hello,
+    LinkUrl,
     Observation,
     ProtocolError,
     Session,
     SubscriptionTable,
     VisionFrame,
-    parse_link_url,
 )
 from protocol._codec import datagram_payload, frame_of
 from protocol._messages import MAX_SEQ
@@ -385,11 +385,8 @@ class VisionService:
             raise ValueError("ssl_vision output needs a multicast group and no key")
         self.settings = settings if settings is not None else VisionSettings()
         self.camera = Camera(self.settings)
-        if (
-            multicast_group is not None
-            and not parse_link_url(f"udp://{_bracketed(multicast_group)}:1").is_multicast
-        ):
-            raise ValueError(f"multicast_group {multicast_group!r} is not a multicast address")
+        if multicast_group is not None:
+            multicast_group = protocol.multicast_group(multicast_group, field="multicast_group")
         if multicast_group is not None and udp_port in (None, 0):
             raise ValueError("a multicast group needs a fixed udp_port (the robots join it)")
         self.host = host
@@ -460,7 +457,7 @@ class VisionService:
             self._udp = transport
             port = transport.get_extra_info("sockname")[1]
             self.udp_address = (self.host, port)
-            log.info("vision listening on udp://%s:%d", _bracketed(self.host), port)
+            log.info("vision listening on %s", LinkUrl("udp", self.host, port))
             return
         joined = join_multicast_group(group, port, self.multicast_interface)
         self._udp_group, _ = await loop.create_datagram_endpoint(
@@ -469,7 +466,7 @@ class VisionService:
         sender = multicast_sender(group, self.multicast_interface)
         self._udp, _ = await loop.create_datagram_endpoint(lambda: _Datagrams(self), sock=sender)
         self.udp_address = (group, port)
-        log.info("vision publishing to the group udp://%s:%d", _bracketed(group), port)
+        log.info("vision publishing to the group %s", LinkUrl("udp", group, port))
 
     async def stop(self) -> None:
         """Stop the camera, close every connection and both sockets."""
@@ -660,8 +657,3 @@ class VisionService:
                 log.debug("bad Hello from %s: %s", address, exc)
                 return
         self._udp.sendto(datagram, address)
-
-
-def _bracketed(host: str) -> str:
-    """An IPv6 literal in brackets, as in a URL; other hosts as they are."""
-    return f"[{host}]" if ":" in host else host

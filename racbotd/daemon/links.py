@@ -189,7 +189,8 @@ class LinkStats:
     auth_failures: int = 0
     """Frames (Hellos included) that failed authentication: no key, bad tag, replayed seq."""
     dropped_out: int = 0
-    """Outgoing frames dropped because the send queue was full (the oldest goes)."""
+    """Outgoing frames dropped because the send queue was full (the oldest Telemetry first,
+    an answer only when nothing else is queued; see ``queue_frame``)."""
     dropped_not_up: int = 0
     """Messages given to ``send`` while the link was not up."""
     transport_errors: int = 0

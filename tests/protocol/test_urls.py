@@ -95,3 +95,14 @@ def test_any_text_parses_or_raises_value_error(text):
         return
     assert 1 <= url.port <= 65535
     assert parse_link_url(str(url)) == url
+
+
+def test_a_multicast_group_is_a_group_literal_in_canonical_form():
+    from protocol import multicast_group
+
+    assert multicast_group(" 239.255.74.11 ") == "239.255.74.11"
+    assert multicast_group("FF02::74") == "ff02::74"
+    with pytest.raises(ValueError, match="not a multicast group"):
+        multicast_group("10.0.0.1", field="--multicast")
+    with pytest.raises(ValueError, match="not an IP address"):
+        multicast_group("vision.lan")
