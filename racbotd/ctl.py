@@ -966,8 +966,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--socket",
         metavar="PATH",
+        action=racbotd.viz.cli.SocketOption,
         help="racbotd's control socket (default: the one of --config, else of the embedded "
-        "default configuration, else the installed service's /run/racbotd/control.sock)",
+        "default configuration, else the installed service's /run/racbotd/control.sock); "
+        "repeated: viz shows every robot (the team view), other commands take the last",
     )
     parser.add_argument(
         "--config",

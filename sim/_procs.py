@@ -8,13 +8,18 @@ import os
 import random
 import signal
 import socket
+import sys
+from dataclasses import dataclass, field
 from pathlib import Path
 
 __all__ = [
+    "LoggedProcess",
     "child_env",
     "free_port",
     "rss_mb",
+    "spawn_logged",
     "stable_port",
+    "stop_logged",
     "stop_process",
 ]
 
@@ -87,3 +92,61 @@ def rss_mb(pid: int) -> float:
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024.0
     raise RuntimeError(f"no VmRSS line in /proc/{pid}/status")
+
+
+@dataclass
+class LoggedProcess:
+    """A child started by :func:`spawn_logged`: stderr to its log file, stdout lines kept."""
+
+    name: str
+    process: asyncio.subprocess.Process
+    log_path: Path
+    stdout_lines: list[str] = field(default_factory=list)
+    reader: asyncio.Task[None] | None = None
+
+    def log_tail(self, characters: int = 2000) -> str:
+        """The end of its log (empty when it cannot be read)."""
+        try:
+            return self.log_path.read_text(errors="replace")[-characters:]
+        except OSError:
+            return ""
+
+
+async def spawn_logged(
+    name: str, args: list[str], log_path: Path, *, prefix: list[str] | None = None
+) -> LoggedProcess:
+    """Start ``python ARGS`` (after ``prefix``, e.g. ``ip netns exec NS``) with stderr to
+    ``log_path`` and its stdout lines collected (a JSON summary, a ready line)."""
+    log_file = open(log_path, "wb")  # noqa: SIM115 (closed with the process)
+    try:
+        process = await asyncio.create_subprocess_exec(
+            *(prefix or []),
+            sys.executable,
+            *args,
+            stdin=asyncio.subprocess.DEVNULL,
+            stdout=asyncio.subprocess.PIPE,
+            stderr=log_file,
+            env=child_env(),
+        )
+    finally:
+        log_file.close()
+    proc = LoggedProcess(name, process, log_path)
+
+    async def read_stdout() -> None:
+        assert process.stdout is not None
+        while line := await process.stdout.readline():
+            proc.stdout_lines.append(line.decode(errors="replace").rstrip())
+
+    proc.reader = asyncio.create_task(read_stdout())
+    return proc
+
+
+async def stop_logged(proc: LoggedProcess, timeout_s: float) -> int:
+    """Stop the process (SIGTERM, then SIGKILL) and its stdout reader; the exit code
+    (-SIGKILL when even that did not end it in time)."""
+    code = await stop_process(proc.process, timeout_s)
+    if proc.reader is not None:
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(2.0):
+                await proc.reader
+    return -signal.SIGKILL if code is None else code

@@ -1,46 +1,45 @@
-"""Fake brain service: plays a scenario of timed commands to a connected daemon, logs replies.
+"""Fake brain service: plays a scenario of timed commands to every connected daemon, logs replies.
 
-The daemon connects out to the brain (PROTOCOL.md §1); the brain is a TCP server (default
-port :data:`DEFAULT_BRAIN_PORT`). Per connection:
+Built on the brain library (:class:`racbotd.brain.Brain`), which is the TCP server the
+daemons connect out to (PROTOCOL.md §1; default port :data:`DEFAULT_BRAIN_PORT`), runs the
+Hello exchange (waiting for the daemon's Hello and echoing its ``robot_id``; with
+``accept_robot_id`` another id is refused ``out_of_range``), numbers and stamps the commands
+(``seq`` per connection, Hello 0 and commands from 1; ``stamp_s`` the brain's clock) and
+matches each ``Ack``/``Error``/``Status`` to its command by ``in_reply_to`` (none within
+``reply_timeout_s``, or the connection gone first: *unanswered*). This module adds, per
+connected daemon:
 
-1. Hello exchange: we send ours (role ``brain``) at once; the peer's must be role ``robot``
-   (and its ``robot_id`` the configured one, when one is configured), else ``Error``
-   (``unexpected_role`` / ``out_of_range`` / ``unsupported_version`` / ``hello_expected``)
-   and close.
-2. The scenario plays from the moment the daemon's Hello was accepted: command ``at_s`` is
-   sent ``at_s`` seconds after that instant. (Relative to the connection, not to the start of
-   the service: a daemon that connects late or reconnects gets the whole scenario, in time
-   with its own start.) Each connection plays the scenario once, with its own seq counter
-   (Hello is seq 0, commands follow) and ``stamp_s`` = the brain's monotonic clock.
-3. Every ``Ack``/``Error`` is matched to its command by ``in_reply_to``; a command without a
-   reply after ``reply_timeout_s`` is *unanswered*. Every reply, ``Status`` and ``Telemetry``
-   is logged, one line per event (logger ``sim.brain``).
+1. a scenario player (:class:`ScenarioPlayer`, sans-IO), started when the daemon connects:
+   command ``at_s`` is sent ``at_s`` seconds after that instant (relative to the connection,
+   not to the start of the service: a daemon that connects late or reconnects gets the whole
+   scenario, in time with its own start). Each connection plays the scenario once;
+2. fault recovery, as a real brain does it: the daemon holds its outputs off after a fault
+   (a card watchdog trip, PROTOCOL.md §5) until a new motion command clears it, so when a
+   Telemetry shows mode ``fault`` the brain re-sends the motion command in force (the last
+   setVelocity, setTrajectory or setPoint it sent, unless a Halt came after it), at most once
+   every :data:`RESEND_PERIOD_S` while the fault lasts; counted in ``resent``. A
+   setTrajectory is not re-sent as it was: its first segment starts from wherever the robot
+   stopped, so the path it asks for is usually no longer feasible (``infeasible_trajectory``);
+   the brain sends a setPoint to its last waypoint instead (:func:`recovery_command`);
+3. one log line per event (logger ``sim.brain``): every command sent, its answer (or why it
+   got none), every Telemetry. The library logs connections, refusals, unmatched answers
+   and bad frames (logger ``racbotd.brain``).
 
-Authentication (PROTOCOL.md §9): with ``auth_key`` every frame both ways is tagged and
-verified by the connection's :class:`protocol.Session`; a daemon without the key (or with
-another) is refused at its Hello and counted in ``auth_failures``.
-
-Fault recovery, as a real brain does it: the daemon holds its outputs off after a fault (a
-card watchdog trip, PROTOCOL.md §5) until a new motion command clears it, so when a
-Telemetry shows mode ``fault`` the brain re-sends the motion command in force (the last
-setVelocity or setPoint it sent, unless a Halt came after it), at most once every
-:data:`RESEND_PERIOD_S` while the fault lasts; counted in ``resent``. A setTrajectory is
-not re-sent as it was: its first segment starts from wherever the robot stopped, so the
-path it asks for is usually no longer feasible (``infeasible_trajectory``); the brain
-sends a setPoint to its last waypoint instead (:func:`recovery_command`).
-
-Operator injection: :meth:`BrainService.inject` sends a command at once on every live
-connection; the CLI feeds it from stdin lines in the scenario syntax
+Operator injection: :meth:`BrainService.inject` sends a command at once to every connected
+daemon; the CLI feeds it from stdin lines in the scenario syntax
 (:func:`sim.scenario.parse_operator_line`, reader: :func:`start_stdin_reader`).
 
-The per-connection logic is :class:`BrainSession`, sans-IO (time as an argument, returns
-messages to send and log lines); :class:`BrainService` is the thin asyncio shell.
+Authentication (PROTOCOL.md §9): with ``auth_key`` every frame both ways is tagged and
+verified; a daemon without the key (or with another) is refused at its Hello and counted in
+``auth_failures``. :meth:`BrainService.summary` adds up the library's per-robot counters and
+this module's own (``injected``, ``resent``, ``faults_seen``, ``scenarios_completed``).
 """
 
 from __future__ import annotations
 
 import asyncio
 import collections
+import functools
 import logging
 import math
 import sys
@@ -51,35 +50,34 @@ from dataclasses import asdict, dataclass, field
 from typing import Any, TextIO
 
 import protocol
-from protocol import Ack, Error, Message, ProtocolError, Session, Status, Telemetry, error_for
-from sim._link import (
-    StreamMessages,
-    StreamServer,
-    first_completed,
-    peer_name,
-    server_handshake,
+from protocol import Status, Telemetry
+from racbotd.brain import (
+    DEFAULT_BRAIN_PORT,
+    MAX_REPLY_SAMPLES,
+    Brain,
+    BrainError,
+    CommandRefused,
+    ConnectionEvent,
+    NotConnected,
+    ReplyTimeout,
+    Request,
+    RobotHandle,
+    summarize_ms,
 )
-from sim.floor import percentile
 from sim.scenario import Scenario, ScenarioCommand, ScenarioError, parse_operator_line
 
 __all__ = [
     "DEFAULT_BRAIN_PORT",
+    "RESEND_PERIOD_S",
     "BrainService",
-    "BrainSession",
     "BrainSummary",
+    "ScenarioPlayer",
+    "recovery_command",
     "start_stdin_reader",
 ]
 
 log = logging.getLogger("sim.brain")
 
-DEFAULT_BRAIN_PORT = 7410
-"""Fixed default port of the brain (vision 7411, truth feed 7412)."""
-MAX_PENDING = 1024
-"""Commands awaiting a reply per connection; beyond it the oldest counts as unanswered."""
-MAX_REPLY_SAMPLES = 10_000
-"""Command round trips kept for the summary's percentiles (the newest)."""
-MAX_INJECTED = 64
-"""Operator commands queued per connection before they are sent."""
 RESEND_PERIOD_S = 0.5
 """While Telemetry shows a fault, the command in force is re-sent at most this often [s]."""
 MOTION_TYPES = ("SetVelocity", "SetTrajectory", "SetPoint")
@@ -118,29 +116,17 @@ class BrainSummary:
     reply_samples_ms: collections.deque[float] = field(
         default_factory=lambda: collections.deque(maxlen=MAX_REPLY_SAMPLES), repr=False
     )
-    """Command sent -> its Ack or Error [ms], the newest MAX_REPLY_SAMPLES."""
+    """Command sent -> its Ack or Error [ms] (each robot's newest MAX_REPLY_SAMPLES)."""
 
     def reply_ms(self) -> dict[str, float]:
         """{count, p50, p99, max} of the command round trips [ms] (NaN when none)."""
-        ordered = sorted(self.reply_samples_ms)
-        return {
-            "count": len(ordered),
-            "p50": percentile(ordered, 50.0),
-            "p99": percentile(ordered, 99.0),
-            "max": ordered[-1] if ordered else math.nan,
-        }
+        return summarize_ms(self.reply_samples_ms)
 
     def as_dict(self) -> dict[str, Any]:
         """Plain dict (for ``--json``): the counters and ``reply_ms``, not the samples."""
         out = {k: v for k, v in asdict(self).items() if k != "reply_samples_ms"}
         out["reply_ms"] = self.reply_ms()
         return out
-
-
-@dataclass
-class _Pending:
-    command_type: str
-    sent_s: float
 
 
 def recovery_command(command: ScenarioCommand) -> ScenarioCommand:
@@ -161,226 +147,83 @@ def recovery_command(command: ScenarioCommand) -> ScenarioCommand:
     return ScenarioCommand(command.at_s, point, command.line)
 
 
-class BrainSession:
-    """One daemon connection's brain logic, sans-IO.
+class ScenarioPlayer:
+    """One connection's scenario and fault-recovery rules, sans-IO.
 
-    Call :meth:`start` when the daemon's Hello was accepted, then :meth:`due` whenever
-    :meth:`next_wakeup_s` is reached (it returns the commands to send now), :meth:`receive`
-    with every message from the daemon (it returns the log line of the event), and
-    :meth:`close` at the end. Counts go into the shared ``summary``.
+    :meth:`start` at the connection's time 0; :meth:`due` returns the scenario commands to
+    send now (each once), :meth:`next_due_s` when the next one is; :meth:`sent` is told of
+    every command sent (scenario, operator or recovery: it decides the command in force);
+    :meth:`on_telemetry` returns the recovery command to send now when a Telemetry shows a
+    fault (or None).
     """
 
-    def __init__(
-        self,
-        scenario: Scenario,
-        summary: BrainSummary,
-        *,
-        robot_id: int = 0,
-        accept_robot_id: int | None = None,
-        reply_timeout_s: float = 2.0,
-        auth_key: bytes | None = None,
-    ) -> None:
-        self.link = Session(
-            "brain",
-            robot_id,
-            accept_roles={"robot"},
-            accept_robot_id=accept_robot_id,
-            key=auth_key,
-        )
+    def __init__(self, scenario: Scenario) -> None:
         self.scenario = scenario
-        self.summary = summary
-        self.reply_timeout_s = reply_timeout_s
         self._t0: float | None = None
         self._next = 0
-        self._pending: collections.OrderedDict[int, _Pending] = collections.OrderedDict()
-        self._injected: collections.deque[ScenarioCommand] = collections.deque(maxlen=MAX_INJECTED)
-        self._in_force: ScenarioCommand | None = None  # the motion command to re-send
-        self._resend_due = False
-        self._last_resend_s = -float("inf")
+        self._in_force: ScenarioCommand | None = None
+        self._last_resend_s = -math.inf
 
     @property
-    def started(self) -> bool:
-        """True after :meth:`start`."""
-        return self._t0 is not None
-
-    @property
-    def scenario_done(self) -> bool:
-        """Every scenario command was sent."""
+    def done(self) -> bool:
+        """Every scenario command was handed out."""
         return self._next >= len(self.scenario.commands)
 
-    @property
-    def pending(self) -> int:
-        """Commands awaiting a reply."""
-        return len(self._pending)
-
-    @property
-    def has_injected(self) -> bool:
-        """Operator commands are waiting to be sent."""
-        return bool(self._injected)
-
-    @property
-    def resend_due(self) -> bool:
-        """The command in force is to be re-sent (a Telemetry showed a fault)."""
-        return self._resend_due
-
     def start(self, now_s: float) -> None:
-        """The handshake is complete: the scenario's time 0 is ``now_s``."""
+        """The daemon connected: the scenario's time 0 is ``now_s``."""
         self._t0 = now_s
-        self.summary.connections += 1
-        if not self.scenario.commands:
-            self.summary.scenarios_completed += 1
 
-    def inject(self, command: ScenarioCommand) -> None:
-        """Queue an operator command, sent at the next :meth:`due`."""
-        self._injected.append(command)
-
-    def next_wakeup_s(self) -> float | None:
-        """When :meth:`due` has something to do: a command or a reply deadline (None: never)."""
-        if self._t0 is None:
+    def next_due_s(self) -> float | None:
+        """When the next scenario command is due (None: not started, or none left)."""
+        if self._t0 is None or self.done:
             return None
-        times = []
-        if self._injected or self._resend_due:
-            return self._t0  # now
-        if not self.scenario_done:
-            times.append(self._t0 + self.scenario.commands[self._next].at_s)
-        if self._pending:
-            oldest = next(iter(self._pending.values()))
-            times.append(oldest.sent_s + self.reply_timeout_s)
-        return min(times) if times else None
+        return self._t0 + self.scenario.commands[self._next].at_s
 
-    def due(self, now_s: float) -> tuple[list[Message], list[str]]:
-        """Commands to send now (numbered, stamped) and log lines (sends and timeouts)."""
-        if self._t0 is None:
-            return [], []
-        out: list[Message] = []
-        lines: list[str] = self._expire(now_s)
-        commands = self.scenario.commands
-        while self._injected:
-            command = self._injected.popleft()
-            self.summary.injected += 1
-            out.append(self._send(command, now_s, lines, "operator"))
-        if self._resend_due:
-            self._resend_due = False
-            if self._in_force is not None:
-                self.summary.resent += 1
-                self._last_resend_s = now_s
-                again = recovery_command(self._in_force)
-                out.append(self._send(again, now_s, lines, "re-sent after a fault"))
-        while self._next < len(commands) and self._t0 + commands[self._next].at_s <= now_s:
-            command = commands[self._next]
+    def due(self, now_s: float) -> list[ScenarioCommand]:
+        """The scenario commands due by ``now_s``, in order (each handed out once)."""
+        out: list[ScenarioCommand] = []
+        while (due_s := self.next_due_s()) is not None and due_s <= now_s:
+            out.append(self.scenario.commands[self._next])
             self._next += 1
-            out.append(self._send(command, now_s, lines, f"+{command.at_s:g} s"))
-            if self.scenario_done:
-                self.summary.scenarios_completed += 1
-        return out, lines
+        return out
 
-    def _send(self, command: ScenarioCommand, now_s: float, lines: list[str], when: str) -> Message:
-        message = command.build(self.link.next_seq(), now_s)
-        if message.type in MOTION_TYPES:
+    def sent(self, command: ScenarioCommand) -> None:
+        """``command`` went out: a motion command is now in force, a Halt ends it."""
+        if command.type in MOTION_TYPES:
             self._in_force = command  # a recovery setPoint replaces its trajectory
-        elif message.type == "Halt":
+        elif command.type == "Halt":
             self._in_force = None
-        if len(self._pending) >= MAX_PENDING:
-            seq, old = self._pending.popitem(last=False)
-            self.summary.unanswered += 1
-            lines.append(f"unanswered seq={seq} {old.command_type} (too many pending)")
-        self._pending[message.seq] = _Pending(message.type, now_s)
-        self.summary.commands_sent += 1
-        lines.append(
-            f"sent {message.type} seq={message.seq} ({when}) {command.describe()}".rstrip()
-        )
-        return message
 
-    def _expire(self, now_s: float) -> list[str]:
-        lines = []
-        while self._pending:
-            seq, oldest = next(iter(self._pending.items()))
-            if now_s - oldest.sent_s < self.reply_timeout_s:
-                break
-            del self._pending[seq]
-            self.summary.unanswered += 1
-            lines.append(
-                f"unanswered seq={seq} {oldest.command_type}: no reply within "
-                f"{self.reply_timeout_s:g} s"
-            )
-        return lines
-
-    def receive(self, message: Message, now_s: float) -> str:
-        """Account for one message from the daemon; returns its log line."""
-        summary = self.summary
-        if isinstance(message, Telemetry):
-            summary.telemetry += 1
-            if message.mode == "fault":
-                summary.faults_seen += 1
-                if self._in_force is not None and now_s - self._last_resend_s >= RESEND_PERIOD_S:
-                    self._resend_due = True
-            pose = message.pose
-            return (
-                f"telemetry seq={message.seq} mode={message.mode} localised={message.localised} "
-                f"pose=({pose.x_m:.3f}, {pose.y_m:.3f}, {pose.heading_rad:.3f}) "
-                f"v={message.v_mps:.3f} w={message.w_radps:.3f} faults={list(message.faults)}"
-            )
-        if isinstance(message, Ack | Error | Status):
-            reply_to = message.in_reply_to
-            pending = self._pending.pop(reply_to, None) if reply_to is not None else None
-            if pending is None:
-                if isinstance(message, Error) and reply_to is None:
-                    summary.peer_errors += 1
-                    return f"error from daemon seq={message.seq}: {message.code}: {message.reason}"
-                summary.unmatched_replies += 1
-                return (
-                    f"unmatched {message.type} seq={message.seq} in_reply_to={reply_to} "
-                    "(no command awaiting it: late or unknown)"
-                )
-            after_ms = (now_s - pending.sent_s) * 1000.0
-            if not isinstance(message, Status):
-                summary.reply_samples_ms.append(after_ms)
-            if isinstance(message, Ack):
-                summary.acked += 1
-                return f"ack {pending.command_type} seq={reply_to} after {after_ms:.1f} ms"
-            if isinstance(message, Status):
-                summary.status_replies += 1
-                return (
-                    f"status in_reply_to={reply_to} mode={message.mode} "
-                    f"localised={message.localised} faults={list(message.faults)} "
-                    f"after {after_ms:.1f} ms"
-                )
-            summary.errors[message.code] = summary.errors.get(message.code, 0) + 1
-            return (
-                f"error {pending.command_type} seq={reply_to}: {message.code}: {message.reason} "
-                f"after {after_ms:.1f} ms"
-            )
-        return f"ignored {message.type} seq={message.seq} from daemon"
-
-    def close(self) -> list[str]:
-        """The connection ended: every command still awaiting a reply is unanswered."""
-        lines = [
-            f"unanswered seq={seq} {p.command_type}: connection closed"
-            for seq, p in self._pending.items()
-        ]
-        self.summary.unanswered += len(self._pending)
-        self._pending.clear()
-        return lines
+    def on_telemetry(self, telemetry: Telemetry, now_s: float) -> ScenarioCommand | None:
+        """The command to re-send now because ``telemetry`` shows a fault (or None)."""
+        if telemetry.mode != "fault" or self._in_force is None:
+            return None
+        if now_s - self._last_resend_s < RESEND_PERIOD_S:
+            return None
+        self._last_resend_s = now_s
+        return recovery_command(self._in_force)
 
 
-class _Connection:
-    """A live connection: its session and the event that wakes its player."""
+@dataclass
+class _Robot:
+    """A connected daemon: its handle, scenario player and the task that plays it."""
 
-    def __init__(self, session: BrainSession, name: str) -> None:
-        self.session = session
-        self.name = name
-        self.wake = asyncio.Event()
+    handle: RobotHandle
+    player: ScenarioPlayer
+    name: str
+    task: asyncio.Task[None] | None = None
 
 
 class BrainService:
-    """The asyncio shell around :class:`BrainSession` (see module docstring).
+    """The fake brain (see module docstring) on a :class:`racbotd.brain.Brain`.
 
     Args:
         scenario: what every connection plays.
-        host, port: where to listen (loopback only; port 0 picks a free one).
-        robot_id: our Hello's ``robot_id``; accept_robot_id: the daemon's required id
-            (None: any).
+        host, port: where to listen (port 0 picks a free one).
+        robot_id: ignored, kept for old callers: the brain's Hello echoes the daemon's id.
+        accept_robot_id: the only robot id accepted (None: any).
         reply_timeout_s: after this a command without reply is unanswered.
+        max_connections: daemons connected at once.
         clock: the brain's clock [s] (``stamp_s`` and scenario timing).
         auth_key: pre-shared key: authenticate every connection (PROTOCOL.md §9).
     """
@@ -398,32 +241,50 @@ class BrainService:
         clock: Callable[[], float] = time.monotonic,
         auth_key: bytes | None = None,
     ) -> None:
+        del robot_id  # the Hello echoes the daemon's robot_id (PROTOCOL.md §6)
         self.scenario = scenario
         self.auth_key = auth_key
-        self.robot_id = robot_id
         self.accept_robot_id = accept_robot_id
         self.reply_timeout_s = reply_timeout_s
         self._clock = clock
-        self._summary = BrainSummary()
-        self._connections: set[_Connection] = set()
-        self._server = StreamServer(
-            "brain", self._handle, host, port, max_connections=max_connections
+        self.brain = Brain(
+            host,
+            port,
+            auth_key=auth_key,
+            robot_ids=None if accept_robot_id is None else (accept_robot_id,),
+            reply_timeout_s=reply_timeout_s,
+            max_robots=max_connections,
+            on_event=self._on_event,
+            on_telemetry=self._on_telemetry,
+            clock=clock,
         )
-        self.address: tuple[str, int] | None = None
+        """The brain library's server this service runs on."""
+        self._robots: dict[int, _Robot] = {}
+        self._tasks: set[asyncio.Task[None]] = set()
+        self._own = BrainSummary()  # injected, resent, faults_seen, scenarios_completed
+
+    @property
+    def address(self) -> tuple[str, int] | None:
+        """The bound (host, port) while serving."""
+        return self.brain.address
 
     @property
     def connections(self) -> int:
         """Daemons connected and past their handshake."""
-        return len(self._connections)
+        return len(self.brain.connected)
 
     async def start(self) -> tuple[str, int]:
         """Listen; returns the bound (host, port)."""
-        self.address = await self._server.start()
-        return self.address
+        return await self.brain.start()
 
     async def stop(self) -> None:
         """Close every connection (their pending commands become unanswered) and the socket."""
-        await self._server.stop()
+        await self.brain.stop()
+        tasks = list(self._tasks)
+        for task in tasks:
+            task.cancel()
+        if tasks:
+            await asyncio.gather(*tasks, return_exceptions=True)
 
     async def __aenter__(self) -> BrainService:
         await self.start()
@@ -433,103 +294,155 @@ class BrainService:
         await self.stop()
 
     def summary(self) -> BrainSummary:
-        """A copy of the counters, with ``pending`` filled in."""
-        copy = BrainSummary(**asdict(self._summary))
-        copy.reply_samples_ms = collections.deque(
-            self._summary.reply_samples_ms, maxlen=MAX_REPLY_SAMPLES
+        """The counters over every connection so far, ``pending`` as of now."""
+        own = self._own
+        out = BrainSummary(
+            connections=self.brain.stats.connections,
+            auth_failures=self.brain.stats.auth_failures,
+            injected=own.injected,
+            scenarios_completed=own.scenarios_completed,
+            resent=own.resent,
+            faults_seen=own.faults_seen,
         )
-        copy.pending = sum(c.session.pending for c in self._connections)
-        return copy
+        out.reply_samples_ms = collections.deque()
+        for handle in self.brain.robots.values():
+            stats = handle.stats
+            out.commands_sent += stats.commands_sent
+            out.acked += stats.acked
+            for code, count in stats.errors.items():
+                out.errors[code] = out.errors.get(code, 0) + count
+            out.unanswered += stats.unanswered
+            out.pending += handle.pending
+            out.status_replies += stats.status_replies
+            out.telemetry += stats.telemetry
+            out.unmatched_replies += stats.unmatched_replies
+            out.peer_errors += stats.peer_errors
+            out.protocol_errors += stats.bad_frames
+            out.reply_samples_ms.extend(stats.reply_samples_ms)
+        return out
 
     def inject(self, command: ScenarioCommand) -> int:
-        """Send ``command`` now on every live connection; returns how many got it."""
-        for connection in self._connections:
-            connection.session.inject(command)
-            connection.wake.set()
-        if not self._connections:
+        """Send ``command`` now to every connected daemon; returns how many got it."""
+        sent = 0
+        for robot in list(self._robots.values()):
+            if self._send(robot, command, "operator"):
+                sent += 1
+        self._own.injected += sent
+        if not sent:
             log.warning("operator %s not sent: no daemon connected", command.type)
-        return len(self._connections)
+        return sent
 
-    async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        session = BrainSession(
-            self.scenario,
-            self._summary,
-            robot_id=self.robot_id,
-            accept_robot_id=self.accept_robot_id,
-            reply_timeout_s=self.reply_timeout_s,
-            auth_key=self.auth_key,
-        )
-        messages = StreamMessages(reader, session=session.link)
-        if not await server_handshake(
-            messages, writer, session.link, on_error=self._count_auth_failure
-        ):
+    # --- the library's callbacks ---
+
+    def _on_event(self, event: ConnectionEvent) -> None:
+        robot_id = event.robot_id
+        if robot_id is None or event.kind == "refused":
             return
-        connection = _Connection(session, peer_name(writer))
-        peer = session.link.peer
+        old = self._robots.pop(robot_id, None)
+        if old is not None and old.task is not None:
+            old.task.cancel()
+        if event.kind != "connected":
+            log.info("daemon %s gone (robot %d): %s", event.peer, robot_id, event.reason)
+            return
+        robot = _Robot(self.brain.robot(robot_id), ScenarioPlayer(self.scenario), event.peer)
+        self._robots[robot_id] = robot
         log.info(
             "daemon %s up (robot %d); playing %s (%d commands)",
-            connection.name,
-            peer.robot_id if peer is not None else -1,
+            event.peer,
+            robot_id,
             self.scenario.path,
             len(self.scenario.commands),
         )
-        session.start(self._clock())
-        self._connections.add(connection)
+        robot.player.start(self._clock())
+        if robot.player.done:
+            self._own.scenarios_completed += 1
+            return
+        robot.task = asyncio.get_running_loop().create_task(self._play(robot))
+        self._tasks.add(robot.task)
+        robot.task.add_done_callback(self._tasks.discard)
+
+    def _on_telemetry(self, handle: RobotHandle, telemetry: Telemetry) -> None:
+        robot = self._robots.get(handle.robot_id)
+        if robot is None:
+            return
+        pose = telemetry.pose
+        log.info(
+            "%s telemetry seq=%d mode=%s localised=%s pose=(%.3f, %.3f, %.3f) v=%.3f w=%.3f "
+            "faults=%s",
+            robot.name,
+            telemetry.seq,
+            telemetry.mode,
+            telemetry.localised,
+            pose.x_m,
+            pose.y_m,
+            pose.heading_rad,
+            telemetry.v_mps,
+            telemetry.w_radps,
+            list(telemetry.faults),
+        )
+        if telemetry.mode == "fault":
+            self._own.faults_seen += 1
+        again = robot.player.on_telemetry(telemetry, self._clock())
+        if again is not None and self._send(robot, again, "re-sent after a fault"):
+            self._own.resent += 1
+
+    # --- sending ---
+
+    async def _play(self, robot: _Robot) -> None:
+        player = robot.player
+        while (due_s := player.next_due_s()) is not None:
+            delay = due_s - self._clock()
+            if delay > 0.0:
+                await asyncio.sleep(delay)
+            for command in player.due(self._clock()):
+                self._send(robot, command, f"+{command.at_s:g} s")
+        self._own.scenarios_completed += 1
+
+    def _send(self, robot: _Robot, command: ScenarioCommand, when: str) -> bool:
+        """Send one command to one daemon (True when it went out); its answer is logged."""
         try:
-            await first_completed(
-                self._play(connection, writer), self._listen(connection, messages, writer)
-            )
-        finally:
-            self._connections.discard(connection)
-            for line in session.close():
-                log.info("%s %s", connection.name, line)
-            log.info("daemon %s gone", connection.name)
+            request = robot.handle.send_nowait(command.message)
+        except NotConnected as exc:
+            log.info("%s %s not sent: %s", robot.name, command.type, exc)
+            return False
+        robot.player.sent(command)
+        message = request.message
+        log.info(
+            "%s %s",
+            robot.name,
+            f"sent {message.type} seq={message.seq} ({when}) {command.describe()}".rstrip(),
+        )
+        request.reply.add_done_callback(functools.partial(self._answered, robot.name, request))
+        return True
 
-    def _count_auth_failure(self, exc: ProtocolError) -> None:
-        if isinstance(exc, protocol.AuthError):
-            self._summary.auth_failures += 1
-            log.warning("daemon failed authentication: %s", exc)
-
-    async def _play(self, connection: _Connection, writer: asyncio.StreamWriter) -> None:
-        session = connection.session
-        while True:
-            outgoing, lines = session.due(self._clock())
-            for line in lines:
-                log.info("%s %s", connection.name, line)
-            for message in outgoing:
-                writer.write(session.link.frame(message))
-            if outgoing:
-                await writer.drain()
-            wakeup = session.next_wakeup_s()
-            connection.wake.clear()
-            if session.has_injected or session.resend_due:  # queued while draining
-                continue
-            timeout = None if wakeup is None else max(0.0, wakeup - self._clock())
-            try:
-                async with asyncio.timeout(timeout):
-                    await connection.wake.wait()
-            except TimeoutError:
-                pass
-
-    async def _listen(
-        self, connection: _Connection, messages: StreamMessages, writer: asyncio.StreamWriter
-    ) -> None:
-        session = connection.session
-        while True:
-            try:
-                message = await messages.next()
-            except ProtocolError as exc:
-                self._summary.protocol_errors += 1
-                self._count_auth_failure(exc)
-                log.warning("%s bad frame from daemon: %s", connection.name, exc)
-                writer.write(session.link.frame(error_for(session.link, exc)))
-                if exc.fatal:
-                    return
-                continue
-            if message is None:
-                return
-            log.info("%s %s", connection.name, session.receive(message, self._clock()))
-            connection.wake.set()  # a reply may change the next deadline
+    def _answered(self, name: str, request: Request, reply: asyncio.Future[Any]) -> None:
+        """Log a command's outcome (and retrieve it, so asyncio has nothing to complain of)."""
+        if reply.cancelled():
+            return
+        kind, seq = request.message.type, request.message.seq
+        after = f"after {request.reply_ms:.1f} ms" if request.reply_ms is not None else ""
+        error = reply.exception()
+        if error is None:
+            answer = reply.result()
+            if isinstance(answer, Status):
+                line = (
+                    f"status in_reply_to={seq} mode={answer.mode} localised={answer.localised} "
+                    f"faults={list(answer.faults)} {after}"
+                )
+            else:
+                line = f"ack {kind} seq={seq} {after}"
+        elif isinstance(error, CommandRefused):
+            line = f"error {kind} seq={seq}: {error.code}: {error.reason} {after}"
+        elif isinstance(error, ReplyTimeout):
+            line = f"unanswered seq={seq} {kind}: no reply within {self.reply_timeout_s:g} s"
+        elif isinstance(error, NotConnected):
+            line = f"unanswered seq={seq} {kind}: connection closed"
+        elif isinstance(error, BrainError):
+            line = f"unanswered seq={seq} {kind}: {error}"
+        else:
+            log.error("%s %s seq=%d failed: %r", name, kind, seq, error)
+            return
+        log.info("%s %s", name, line.rstrip())
 
 
 # --- operator channel: stdin lines ------------------------------------------------------------

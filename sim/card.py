@@ -25,6 +25,42 @@ trips, step duration percentiles), exit 0; 1 if a step failed. It asks for SCHED
 hardware and must not fall behind when the machine is busy; and it keeps off the CPUs the
 control loop is pinned to (``scheduler.cpu_affinity``), as an FPGA costs them nothing.
 
+**The field**, N robots in one field (a team run: N daemons, robot ids 0..N-1)::
+
+    racbot-sim field --config C0.toml --config C1.toml ... [--truth tcp://HOST:PORT]
+                     [--no-walls] [--summary FILE] [--log-level LEVEL]
+
+one card per configuration (its ``sim.card_path`` or the default path of its ``robot.id``,
+its start pose and seed), each a card file as above, all stepped by ONE step thread at the
+same deadline; after every step of them all, :class:`sim.field.ContactModel` resolves the
+contacts of their plants (robots as discs of 0.09 m colliding with each other and with
+the walls of the SSL Division B field, or only with each other: ``--no-walls``), and the
+information pages of the plants it moved are rewritten. ONE truth feed carries every
+robot (``--truth``; default: the first configuration's ``sim.truth_url``; empty: none) at
+the first configuration's ``sim.truth_rate_hz``. ``racbot-sim card`` is the same process
+with one card, no contacts. Refused before anything starts (one line, exit 2): a bad
+configuration, ``sim.card_rate_hz`` that differ, a robot id or card path twice, a path a
+live card owns, robots starting overlapping each other or a wall. ``field ready: N cards
+(pid P, R Hz)`` on stdout when every card runs; SIGTERM/SIGINT: every card stopped and its
+file removed as above, then ONE JSON line on stdout, ``{"field": {...}}``: per card
+(``cards``: robot_id, steps, late_steps, stalled_steps, watchdog_trips, implied_reloads,
+max_step_gap_s), ``rate_hz``, ``steps``, ``late_steps``, ``max_step_gap_s``, ``step_us``
+(p50, p99, max of the whole step), ``jitter_p99_us`` and ``collisions``
+(:meth:`~sim.field.ContactModel.as_dict`); ``--summary FILE``: the same line written to
+FILE (aside, then renamed), for a caller whose stdout is elsewhere
+(:func:`spawn_field`, :func:`read_field_summary`). It keeps off the CPUs of every
+configuration's control loop and takes the first configuration's real-time priority.
+Late steps are logged by the first card only (the cards of a field are late together).
+
+What one step thread holds (2-core machine shared with a running demo; CPU of the process
+from /proc/PID/stat over 10 s, no host driving the cards): at 2 kHz N = 1: 17 % of a core
+(``racbot-sim card``: 16 %), N = 2: 22 %, N = 5: 45 %, N = 8: 58 % (step p99 470 us of the
+500 us period), N = 12: 84 % (p99 558 us: the limit); at 1 kHz N = 1: 10 %, N = 2: 20 %,
+N = 5: 27 %, N = 16: 66 % (p99 1.04 ms: the limit). A card costs ~30 us a step; a daemon
+writing its registers every tick adds to that. Late steps (later than 2 periods) were at
+most 0.3 % of the steps in every run, for one card as for twelve: the busy machine's, not
+the field's. So: up to 8 cards at 2 kHz, up to 16 at 1 kHz (``sim.card_rate_hz``).
+
 Clock: a step every 1/``sim.card_rate_hz`` s (default 2 kHz) on absolute CLOCK_MONOTONIC
 deadlines, read from a blocking timerfd by a thread of its own (an asyncio timer cost ~50 us
 a wake-up here: a quarter of a core at 2 kHz); the process's asyncio loop serves the
@@ -115,8 +151,9 @@ non-zero to 0); NaN where nothing happened yet. The seqlock relies on the store 
 (no barriers from Python).
 
 Helpers: :func:`build_robot` (the robot a configuration describes, shared with the lock-step
-simulator), :func:`spawn_card` (start a card process and wait until it runs; stop it with
-:func:`sim._procs.stop_process`).
+simulator), :func:`spawn_card` and :func:`spawn_field` (start a card or field process and
+wait until its cards run; stop it with :func:`sim._procs.stop_process`),
+:func:`read_field_summary` (the summary a stopped field wrote).
 """
 
 from __future__ import annotations
@@ -124,6 +161,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import json
 import logging
 import math
 import mmap
@@ -135,7 +173,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Coroutine, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -157,6 +195,7 @@ from racbotd.realtime.process import affinity_cpus
 if TYPE_CHECKING:
     from racbotd.config import RacbotdConfig
     from sim.disturbances import Disturbance
+    from sim.field import ContactModel, FieldGeometry
     from sim.robot import SimulatedRobot
     from sim.truth import TruthPublisher
 
@@ -168,7 +207,11 @@ __all__ = [
     "build_robot",
     "card_command",
     "create_card_file",
+    "field_command",
+    "field_problem",
+    "read_field_summary",
     "spawn_card",
+    "spawn_field",
 ]
 
 log = logging.getLogger("sim.card")
@@ -441,6 +484,7 @@ class SharedCard:
         self._pwm_zero = True
         self._warned: set[str] = set()
         self._late_logged_s = -math.inf
+        self.log_late = True  # False: counted only (a field's other cards, late together)
         self._late_pending = 0
         self._late_worst_s = 0.0
         self.truth: TruthPublisher | None = None
@@ -503,7 +547,7 @@ class SharedCard:
         self.late_steps += 1
         self._late_pending += 1
         self._late_worst_s = max(self._late_worst_s, dt)
-        if now - self._late_logged_s >= LATE_LOG_S:
+        if self.log_late and now - self._late_logged_s >= LATE_LOG_S:
             log.warning(
                 "%d card step(s) later than 2 periods since the last report (longest gap "
                 "%.1f ms); %d in all",
@@ -788,20 +832,24 @@ class _StartError(Exception):
 
 
 async def _start_truth(
-    robot: SimulatedRobot, robot_id: int, url: str, rate_hz: float
+    robots: Sequence[tuple[int, SimulatedRobot]], url: str, rate_hz: float
 ) -> TruthPublisher:
-    """The ground-truth feed of ``robot``'s plant on ``url``, published by the owner (the
-    card's step hands each frame over stamped with its own time: ``publish_sampled``)."""
+    """The ground-truth feed of the plants of ``robots`` (robot id, robot) on ``url``, one
+    observation each, published by the owner (the step hands each frame over stamped with
+    its own time: ``publish_sampled``)."""
     import protocol
     from sim.truth import TruthPublisher, parse_truth_url
 
     host, port = parse_truth_url(url)
-    plant = robot.plant
+    plants = tuple((robot_id, robot.plant) for robot_id, robot in robots)
 
     def poses_at(_time_s: float) -> list[protocol.Observation]:
-        x, y, h = plant.pose()
-        h = math.remainder(h, math.tau)
-        return [protocol.Observation(robot_id=robot_id, x_m=x, y_m=y, heading_rad=h)]
+        poses = []
+        for robot_id, plant in plants:
+            x, y, h = plant.pose()
+            h = math.remainder(h, math.tau)
+            poses.append(protocol.Observation(robot_id=robot_id, x_m=x, y_m=y, heading_rad=h))
+        return poses
 
     publisher = TruthPublisher(
         poses_at, host=host, port=port, rate_hz=rate_hz, clock=time.monotonic, self_clocked=False
@@ -869,76 +917,136 @@ class _Steps(threading.Thread):
 
 
 async def _serve(config: RacbotdConfig, path: str) -> int:
-    simcfg = config.sim
-    robot_id = config.robot.id
-    pid = _owner(path)  # before binding the truth port: a second card names its owner
-    if pid is not None:
-        raise CardBusyError(path, pid)
+    """``racbot-sim card``: the one card of ``config`` on ``path``, no walls."""
+    return await _serve_cards([(config, path)], truth_url=config.sim.truth_url)
+
+
+async def _serve_cards(
+    cards: Sequence[tuple[RacbotdConfig, str]],
+    *,
+    truth_url: str,
+    geometry: FieldGeometry | None = None,
+    summary_path: str | None = None,
+) -> int:
+    """Run the cards (configuration, card path) on one step thread until SIGTERM/SIGINT.
+
+    ``geometry`` None: ``racbot-sim card`` (one card, no contacts, its ready line and its
+    log summary). Else ``racbot-sim field``: after each step of every card, the contacts of
+    their plants in ``geometry``; the field's ready line, and at the end its JSON summary on
+    stdout (and in ``summary_path``). The rate, the truth rate and the statistics window are
+    the first configuration's (a field checks that the rates agree).
+    """
+    from sim.field import ContactModel
+
+    first = cards[0][0]
+    simcfg = first.sim
+    for _config, path in cards:
+        pid = _owner(path)  # before binding the truth port: a second card names its owner
+        if pid is not None:
+            raise CardBusyError(path, pid)
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     failure: list[BaseException] = []
-    shared: SharedCard | None = None
+    shared: list[SharedCard] = []
+    inodes: dict[str, int] = {}
+    contacts: ContactModel | None = None
+    publisher: TruthPublisher | None = None
+    truth_period_s = 1.0 / simcfg.truth_rate_hz
+    truth_due_s = 0.0
 
     def on_step(now: float) -> None:
-        assert shared is not None
-        shared.step(now)
-        if shared.steps == 1:
+        nonlocal truth_due_s
+        for card in shared:
+            card.step(now)
+        if contacts is not None:
+            for i in contacts.resolve(now):
+                shared[i].write_info()  # the page shows the pose after the contact
+        if publisher is not None and now >= truth_due_s:
+            truth_due_s = max(truth_due_s + truth_period_s, now)
+            poses = publisher.sample(now)  # in the step thread: sample now, send there
+            if poses is not None:
+                loop.call_soon_threadsafe(publisher.publish_sampled, now, poses)
+        if shared[0].steps == 1:
+            _check_ours()
+            pid = shared[0].pid
+            if geometry is None:
+                path = cards[0][1]
+                print(f"card ready: {path} (pid {pid}, {steps.rate_hz:g} Hz)", flush=True)
+                log.info("card running on %s (timerfd, a thread of its own)", path)
+            else:
+                n = len(shared)
+                print(f"field ready: {n} cards (pid {pid}, {steps.rate_hz:g} Hz)", flush=True)
+                log.info(
+                    "field of %d cards running on %s (timerfd, a thread of its own; %s)",
+                    len(shared),
+                    ", ".join(path for _config, path in cards),
+                    f"{len(geometry.walls)} walls" if geometry.walls else "no walls",
+                )
+
+    def _check_ours() -> None:
+        for _config, path in cards:
             try:
-                ours = os.stat(path).st_ino == inode
+                ours = os.stat(path).st_ino == inodes[path]
             except OSError:
                 ours = False
             if not ours:  # two cards started on one stale file at once: the other won
                 raise CardBusyError(path, _owner(path) or 0)
-            print(f"card ready: {path} (pid {shared.pid}, {steps.rate_hz:g} Hz)", flush=True)
-            log.info("card running on %s (timerfd, a thread of its own)", path)
 
     def on_error(exc: BaseException) -> None:  # in the step thread
         log.error("card step failed: %r", exc, exc_info=exc)
         failure.append(exc)
         loop.call_soon_threadsafe(stop.set)
 
-    steps = _Steps(simcfg.card_rate_hz, on_step, on_error, config.scheduler.stats_window_ticks)
-    robot = build_robot(config)
-    truth = None
-    if simcfg.truth_url:
-        truth = await _start_truth(robot, robot_id, simcfg.truth_url, simcfg.truth_rate_hz)
+    steps = _Steps(simcfg.card_rate_hz, on_step, on_error, first.scheduler.stats_window_ticks)
+    robots = [build_robot(config) for config, _path in cards]
+    if geometry is not None:
+        contacts = ContactModel(
+            geometry, [robot.plant for robot in robots], [c.robot.id for c, _p in cards]
+        )
+    if truth_url:
+        publisher = await _start_truth(
+            [(config.robot.id, robot) for (config, _p), robot in zip(cards, robots, strict=True)],
+            truth_url,
+            simcfg.truth_rate_hz,
+        )
     # The step thread must get the interpreter at once when its timer fires: the loop
     # thread's work (a truth frame) gives it back within 0.2 ms, not the default 5 ms.
     sys.setswitchinterval(0.0002)
-    inode = -1
     try:
         for signum in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(signum, stop.set)
-        try:
-            mapped, inode = create_card_file(path, robot_id=robot_id, rate_hz=steps.rate_hz)
-        except OSError as exc:
-            raise _StartError(f"cannot create {path}: {exc.strerror or exc}") from None
-        shared = SharedCard(robot, mapped, robot_id=robot_id, rate_hz=steps.rate_hz)
-        if truth is not None:
-            publisher = truth
-
-            def publish(now: float) -> None:  # in the step thread: sample now, send there
-                poses = publisher.sample(now)
-                if poses is not None:
-                    loop.call_soon_threadsafe(publisher.publish_sampled, now, poses)
-
-            shared.attach_truth(publisher, simcfg.truth_rate_hz, publish)
-            truth = None
+        for (config, path), robot in zip(cards, robots, strict=True):
+            robot_id = config.robot.id
+            try:
+                mapped, inodes[path] = create_card_file(
+                    path, robot_id=robot_id, rate_hz=steps.rate_hz
+                )
+            except OSError as exc:
+                raise _StartError(f"cannot create {path}: {exc.strerror or exc}") from None
+            card = SharedCard(robot, mapped, robot_id=robot_id, rate_hz=steps.rate_hz)
+            card.log_late = not shared  # the cards of a field are late together: logged once
+            shared.append(card)
         steps.start()
         await stop.wait()
     finally:
-        # The signal handlers stay until the file is gone: a second SIGTERM (a supervisor's,
-        # after the terminal's SIGINT) must not kill the card half-way through its cleanup.
+        # The signal handlers stay until the files are gone: a second SIGTERM (a
+        # supervisor's, after the terminal's SIGINT) must not kill the card half-way
+        # through its cleanup.
         steps.stop()
-        if truth is not None:
-            await truth.stop()
-        if shared is not None:
-            await shared.stop()
-            _log_summary(shared, steps)
-            shared.close()
-        with contextlib.suppress(FileNotFoundError):
-            if os.stat(path).st_ino == inode:  # never remove a file another card made
-                os.unlink(path)
+        for card in shared:
+            await card.stop()
+        if publisher is not None:
+            await publisher.stop()
+        for card in shared:
+            _log_summary(card, steps)
+        if contacts is not None and len(shared) == len(cards):  # the field ran
+            _field_summary(shared, steps, contacts, summary_path)
+        for card in shared:
+            card.close()
+        for path, inode in inodes.items():
+            with contextlib.suppress(FileNotFoundError):
+                if os.stat(path).st_ino == inode:  # never remove a file another card made
+                    os.unlink(path)
         for signum in (signal.SIGINT, signal.SIGTERM):
             loop.remove_signal_handler(signum)
     return 1 if failure else 0
@@ -963,54 +1071,218 @@ def _log_summary(shared: SharedCard, steps: _Steps) -> None:
     )
 
 
-def card_command(args: argparse.Namespace) -> int:
-    """``racbot-sim card``: run the simulated card until SIGTERM/SIGINT (module docstring)."""
-    from racbotd.cli import SINGLE_THREAD_ENV, setup_logging
+def _finite(value: float) -> float | None:
+    """JSON has no NaN: None instead."""
+    return value if math.isfinite(value) else None
+
+
+def _field_figures(
+    shared: Sequence[SharedCard], steps: _Steps, contacts: ContactModel
+) -> dict[str, object]:
+    """The field's end-of-run figures (the ``field`` object of its JSON line)."""
+    snap = steps.stats.snapshot()
+    return {
+        "cards": [
+            {
+                "robot_id": card.robot_id,
+                "steps": card.steps,
+                "late_steps": card.late_steps,
+                "stalled_steps": card.stalled_steps,
+                "watchdog_trips": card.watchdog_trips,
+                "implied_reloads": card.implied_reloads,
+                "max_step_gap_s": card.max_step_gap_s,
+            }
+            for card in shared
+        ],
+        "rate_hz": steps.rate_hz,
+        "steps": steps.stats.ticks,
+        "late_steps": max((card.late_steps for card in shared), default=0),
+        "max_step_gap_s": max((card.max_step_gap_s for card in shared), default=0.0),
+        "step_us": {
+            "p50": _finite(snap.tick_p50_us),
+            "p99": _finite(snap.tick_p99_us),
+            "max": _finite(snap.tick_max_us),
+        },
+        "jitter_p99_us": _finite(snap.jitter_p99_us),
+        "collisions": contacts.as_dict(),
+    }
+
+
+def _field_summary(
+    shared: Sequence[SharedCard],
+    steps: _Steps,
+    contacts: ContactModel,
+    summary_path: str | None,
+) -> None:
+    """The JSON line on stdout, and in ``summary_path`` (written aside, then renamed)."""
+    line = json.dumps({"field": _field_figures(shared, steps, contacts)})
+    print(line, flush=True)
+    if summary_path is None:
+        return
+    directory = os.path.dirname(os.path.abspath(summary_path))
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".racbot-field-", dir=directory)
+        with os.fdopen(fd, "w") as out:
+            out.write(line + "\n")
+        os.replace(tmp, summary_path)
+    except OSError as exc:
+        log.error("cannot write the summary to %s: %s", summary_path, exc.strerror or exc)
+
+
+def _prepare(
+    command: str, config_path: str | None, path: str | None
+) -> tuple[RacbotdConfig, str] | int:
+    """A configuration and its card path, checked as ``racbot-sim card`` checks them before
+    anything starts; an exit status after printing the one refusal."""
     from racbotd.config_file import ConfigError, load_config
-    from racbotd.eventloop import loop_factory
     from racbotd.paths import sim_card_path
 
-    for name in SINGLE_THREAD_ENV:
-        os.environ.setdefault(name, "1")
     try:
-        config = load_config(args.config)
+        config = load_config(config_path)
     except ConfigError as exc:
-        print(f"racbot-sim card: error: {exc}", file=sys.stderr)
+        print(f"racbot-sim {command}: error: {exc}", file=sys.stderr)
         return 2
-    path = args.path or sim_card_path(config)
+    path = path or sim_card_path(config)
     if config.sim.truth_url:
         from sim.truth import parse_truth_url
 
         try:
             parse_truth_url(config.sim.truth_url)
         except ValueError as exc:
-            print(f"racbot-sim card: error: sim.truth_url: {exc}", file=sys.stderr)
+            print(f"racbot-sim {command}: error: sim.truth_url: {exc}", file=sys.stderr)
             return 2
     try:
         pid = _owner(path)  # refused before it logs or asks for real-time priority
     except OSError as exc:
-        print(f"racbot-sim card: error: {path}: {exc.strerror or exc}", file=sys.stderr)
+        print(f"racbot-sim {command}: error: {path}: {exc.strerror or exc}", file=sys.stderr)
         return 1
     if pid is not None:
-        print(f"racbot-sim card: error: {CardBusyError(path, pid)}", file=sys.stderr)
+        print(f"racbot-sim {command}: error: {CardBusyError(path, pid)}", file=sys.stderr)
         return 2
-    setup_logging(args.log_level)
-    _away_from_the_control_loop(config.scheduler.cpu_affinity)
-    _realtime(config.scheduler.realtime_priority)
+    return config, path
+
+
+def _run(
+    command: str,
+    scheduling: tuple[Sequence[int], int],
+    serve: Callable[[], Coroutine[object, object, int]],
+    log_level: str,
+) -> int:
+    """Log, schedule (CPU affinity away from the control loop, SCHED_FIFO priority), run."""
+    from racbotd.cli import setup_logging
+    from racbotd.eventloop import loop_factory
+
+    setup_logging(log_level)
+    _away_from_the_control_loop(scheduling[0])
+    _realtime(scheduling[1])
     factory, _name = loop_factory()
     try:
         with asyncio.Runner(loop_factory=factory) as runner:
-            return runner.run(_serve(config, path))
+            return runner.run(serve())
     except CardBusyError as exc:
-        print(f"racbot-sim card: error: {exc}", file=sys.stderr)
+        print(f"racbot-sim {command}: error: {exc}", file=sys.stderr)
         return 2
     except (_StartError, OSError) as exc:
-        print(f"racbot-sim card: error: {exc}", file=sys.stderr)
+        print(f"racbot-sim {command}: error: {exc}", file=sys.stderr)
         return 1
 
 
-def add_parser(commands: argparse._SubParsersAction) -> None:
-    """Register ``card`` on racbot-sim's subcommands (sim/cli.py calls this)."""
+def card_command(args: argparse.Namespace) -> int:
+    """``racbot-sim card``: run the simulated card until SIGTERM/SIGINT (module docstring)."""
+    from racbotd.cli import SINGLE_THREAD_ENV
+
+    for name in SINGLE_THREAD_ENV:
+        os.environ.setdefault(name, "1")
+    prepared = _prepare("card", args.config, args.path)
+    if isinstance(prepared, int):
+        return prepared
+    config, path = prepared
+    scheduling = (config.scheduler.cpu_affinity, config.scheduler.realtime_priority)
+    return _run("card", scheduling, lambda: _serve(config, path), args.log_level)
+
+
+def field_problem(
+    config_paths: Sequence[str], cards: Sequence[tuple[RacbotdConfig, str]], walls: bool
+) -> str | None:
+    """Why these cards (configuration, card path; read from ``config_paths``) cannot share
+    one field, in one line; None when they can: rates that differ, a robot id or a card path
+    twice, robots starting overlapping each other or (``walls``) a wall."""
+    from sim.field import FieldGeometry, start_overlaps
+
+    (config0, _path0), source0 = cards[0], config_paths[0]
+    for (config, _path), source in zip(cards, config_paths, strict=True):
+        if config.sim.card_rate_hz != config0.sim.card_rate_hz:
+            return (
+                f"sim.card_rate_hz differs: {config0.sim.card_rate_hz:g} Hz in {source0}, "
+                f"{config.sim.card_rate_hz:g} Hz in {source} (one step thread steps them all)"
+            )
+    ids: dict[int, str] = {}
+    paths: dict[str, str] = {}
+    for (config, path), source in zip(cards, config_paths, strict=True):
+        robot_id = config.robot.id
+        if robot_id in ids:
+            return f"robot.id {robot_id} twice: in {ids[robot_id]} and in {source}"
+        ids[robot_id] = source
+        real = os.path.realpath(path)
+        if real in paths:
+            return f"card path {path} twice: in {paths[real]} and in {source}"
+        paths[real] = source
+    geometry = FieldGeometry() if walls else FieldGeometry.no_walls()
+    starts = [(c.robot.id, c.sim.start_x_m, c.sim.start_y_m) for c, _path in cards]
+    reasons = start_overlaps(geometry, starts)
+    if reasons:
+        more = f" (and {len(reasons) - 1} more)" if len(reasons) > 1 else ""
+        return reasons[0] + more
+    return None
+
+
+def field_command(args: argparse.Namespace) -> int:
+    """``racbot-sim field``: run N cards in one field until SIGTERM/SIGINT (module
+    docstring)."""
+    from racbotd.cli import SINGLE_THREAD_ENV
+    from sim.field import FieldGeometry
+
+    for name in SINGLE_THREAD_ENV:
+        os.environ.setdefault(name, "1")
+    cards: list[tuple[RacbotdConfig, str]] = []
+    for config_path in args.config:
+        prepared = _prepare("field", config_path, None)
+        if isinstance(prepared, int):
+            return prepared
+        cards.append(prepared)
+    problem = field_problem(args.config, cards, not args.no_walls)
+    if problem is not None:
+        print(f"racbot-sim field: error: {problem}", file=sys.stderr)
+        return 2
+    truth_url = cards[0][0].sim.truth_url if args.truth is None else args.truth
+    if truth_url:
+        from sim.truth import parse_truth_url
+
+        try:
+            parse_truth_url(truth_url)
+        except ValueError as exc:
+            print(f"racbot-sim field: error: --truth: {exc}", file=sys.stderr)
+            return 2
+    geometry = FieldGeometry.no_walls() if args.no_walls else FieldGeometry()
+    # Off the CPUs of every daemon's control loop; the first configuration's priority.
+    loop_cpus = sorted({cpu for c, _p in cards for cpu in c.scheduler.cpu_affinity})
+    scheduling = (loop_cpus, cards[0][0].scheduler.realtime_priority)
+    return _run(
+        "field",
+        scheduling,
+        lambda: _serve_cards(
+            cards, truth_url=truth_url, geometry=geometry, summary_path=args.summary
+        ),
+        args.log_level,
+    )
+
+
+def add_parser(commands: argparse._SubParsersAction, command: str = "card") -> None:
+    """Register ``card`` (or ``field``) on racbot-sim's subcommands (sim/cli.py calls this
+    once for each)."""
+    if command == "field":
+        _add_field_parser(commands)
+        return
     card = commands.add_parser(
         "card",
         help="the simulated card: plant + HOSTMOT-4 registers behind a file the daemon maps",
@@ -1029,6 +1301,45 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     )
     card.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     card.set_defaults(handler=card_command)
+
+
+def _add_field_parser(commands: argparse._SubParsersAction) -> None:
+    field = commands.add_parser(
+        "field",
+        help="N simulated cards in one field: robots collide with each other and the walls",
+        description="Run one simulated card per --config (each on its sim.card_path, with "
+        "its robot.id, start pose and seed) on one clock, in one field: after every step the "
+        "robots (discs of 0.09 m) collide with each other and with the walls of the SSL "
+        "Division B field (sim/field.py); one ground-truth feed carries every robot. Refuses "
+        "(exit 2) rates that differ, a robot id or card path twice, a path a running card "
+        "owns, robots starting overlapping. Stop with Ctrl-C or SIGTERM: the files are "
+        'removed and one JSON line {"field": {...}} goes to stdout (and to --summary).',
+    )
+    field.add_argument(
+        "--config",
+        metavar="PATH",
+        action="append",
+        required=True,
+        help="racbotd TOML file of one robot (repeat: one card per file)",
+    )
+    field.add_argument(
+        "--truth",
+        metavar="URL",
+        default=None,
+        help="the ground-truth feed, tcp://HOST:PORT, empty: none (default: the first "
+        "configuration's sim.truth_url)",
+    )
+    field.add_argument(
+        "--no-walls", action="store_true", help="no walls: the robots collide only with each other"
+    )
+    field.add_argument(
+        "--summary",
+        metavar="FILE",
+        default=None,
+        help="also write the JSON summary line to FILE at the end (replaced whole)",
+    )
+    field.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    field.set_defaults(handler=field_command)
 
 
 # --- helpers for the demo, the tests and the benchmarks ------------------------------------
@@ -1062,14 +1373,91 @@ async def spawn_card(
         SimCardError: the card exited, or did not run within ``timeout_s`` (then it is killed);
             the message carries the exit status and the end of its log.
     """
-    from sim._procs import child_env
-
-    args = [sys.executable, "-m", "sim.cli", "card", "--path", card_path]
+    args = ["card", "--path", card_path]
     if config_path is not None:
         args += ["--config", config_path]
+    what = f"the simulated card for {card_path}"
+    return await _spawn(args, [card_path], what, log_path, timeout_s)
+
+
+async def spawn_field(
+    config_paths: Sequence[str],
+    *,
+    truth_url: str | None = None,
+    walls: bool = True,
+    log_path: str | None = None,
+    summary_path: str | None = None,
+    timeout_s: float = 20.0,
+) -> asyncio.subprocess.Process:
+    """Start ``python -m sim.cli field`` with one card per configuration of
+    ``config_paths`` and wait until every card file runs (as :func:`spawn_card`).
+    ``truth_url``: ``--truth`` (None: the first configuration's); ``walls`` False:
+    ``--no-walls``. Stop it with :func:`sim._procs.stop_process`.
+
+    Output: as :func:`spawn_card`. The final summary: ``summary_path`` (``--summary``) holds
+    it once the process has exited (:func:`read_field_summary`); it is also the last
+    stdout line, in ``log_path`` when given.
+
+    Raises:
+        SimCardError: a configuration cannot be read (nothing started), the field exited,
+            or did not run within ``timeout_s`` (then it is killed); the message carries the
+            exit status and the end of its log.
+    """
+    from racbotd.config_file import ConfigError, load_config
+    from racbotd.paths import sim_card_path
+
+    card_paths = []
+    for config_path in config_paths:
+        try:
+            card_paths.append(sim_card_path(load_config(config_path)))
+        except ConfigError as exc:
+            raise SimCardError(str(exc).replace("\n", ";")) from None
+    args = ["field"]
+    for config_path in config_paths:
+        args += ["--config", config_path]
+    if truth_url is not None:
+        args += ["--truth", truth_url]
+    if not walls:
+        args.append("--no-walls")
+    if summary_path is not None:
+        args += ["--summary", summary_path]
+    what = f"the simulated field ({', '.join(card_paths)})"
+    return await _spawn(args, card_paths, what, log_path, timeout_s)
+
+
+def read_field_summary(summary_path: str) -> dict[str, object]:
+    """The ``field`` object a stopped ``racbot-sim field --summary FILE`` wrote.
+
+    Raises:
+        SimCardError: no summary there (the field did not end cleanly), or not one.
+    """
+    try:
+        document = json.loads(Path(summary_path).read_text())
+        summary = document["field"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise SimCardError(f"no field summary in {summary_path}: {exc}") from None
+    if not isinstance(summary, dict):
+        raise SimCardError(f"no field summary in {summary_path}: not an object")
+    return summary
+
+
+async def _spawn(
+    args: list[str],
+    card_paths: Sequence[str],
+    what: str,
+    log_path: str | None,
+    timeout_s: float,
+) -> asyncio.subprocess.Process:
+    """Start ``python -m sim.cli ARGS`` and wait until every one of ``card_paths`` runs
+    (this process's pid on its information page, state running, a step made)."""
+    from sim._procs import child_env
+
     log_file = open(log_path, "ab") if log_path is not None else None  # noqa: SIM115
     try:
         process = await asyncio.create_subprocess_exec(
+            sys.executable,
+            "-m",
+            "sim.cli",
             *args,
             stdin=asyncio.subprocess.DEVNULL,
             stdout=log_file if log_file is not None else asyncio.subprocess.DEVNULL,
@@ -1080,21 +1468,26 @@ async def spawn_card(
         if log_file is not None:
             log_file.close()
     deadline = time.monotonic() + timeout_s
+    waiting = list(card_paths)
     try:
         while True:
             if process.returncode is not None:
                 raise SimCardError(
-                    f"the simulated card for {card_path} exited with status "
-                    f"{process.returncode} before it ran{_log_tail(log_path)}"
+                    f"{what} exited with status {process.returncode} before it ran"
+                    f"{_log_tail(log_path)}"
                 )
-            with contextlib.suppress(SimCardError), SimCardFile(card_path) as card:
-                info = card.info()
-                if info.pid == process.pid and info.running and info.steps > 0:
-                    return process
+            while waiting:
+                with contextlib.suppress(SimCardError), SimCardFile(waiting[0]) as card:
+                    info = card.info()
+                    if info.pid == process.pid and info.running and info.steps > 0:
+                        waiting.pop(0)
+                        continue
+                break
+            if not waiting:
+                return process
             if time.monotonic() > deadline:
                 raise SimCardError(
-                    f"the simulated card for {card_path} did not run within {timeout_s:g} s "
-                    f"(killed){_log_tail(log_path)}"
+                    f"{what} did not run within {timeout_s:g} s (killed){_log_tail(log_path)}"
                 )
             await asyncio.sleep(0.02)
     except BaseException:

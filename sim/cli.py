@@ -24,7 +24,10 @@ def _bench(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from sim.bench import format_bench, format_markdown, run_bench
+    from sim.team_bench import replace_team_section, team_section_of
 
+    if args.team:
+        return _bench_team(args)
     results = run_bench(
         quick=args.quick, progress=None if args.json else _stderr_line, smoke=args.smoke
     )
@@ -33,8 +36,29 @@ def _bench(args: argparse.Namespace) -> int:
         command = "racbot-sim bench" + (" --quick" if args.quick else "")
         command += " --smoke" if args.smoke else ""
         command += f" --markdown {args.markdown}"
-        Path(args.markdown).write_text(format_markdown(results, command))
+        text = format_markdown(results, command)
+        path = Path(args.markdown)
+        kept = team_section_of(path.read_text()) if path.exists() else None
+        if kept is not None:  # the team section is racbot-sim bench --team's
+            text = replace_team_section(text, kept)
+        path.write_text(text)
     return 0
+
+
+def _bench_team(args: argparse.Namespace) -> int:
+    """``racbot-sim bench --team``: the team's cost by size (sim/team_bench.py)."""
+    from pathlib import Path
+
+    from sim.team_bench import format_team_section, measure_team, write_team_section
+
+    # Unicast vision on loopback: the same on every machine, root or not.
+    results = measure_team(progress=None if args.json else _stderr_line)
+    command = "racbot-sim bench --team" + (f" --markdown {args.markdown}" if args.markdown else "")
+    section = format_team_section(results, command)
+    print(json.dumps(results) if args.json else section)
+    if args.markdown:
+        write_team_section(Path(args.markdown), section)
+    return 0 if all(row.get("passed") for row in results["team_runs"]) else 1
 
 
 def _stderr_line(text: str) -> None:
@@ -833,7 +857,7 @@ def _add_service_parsers(commands: argparse._SubParsersAction) -> None:
         type=_robot_id,
         default=0,
         metavar="N",
-        help="robot_id of our Hello (default 0)",
+        help="ignored, kept for old scripts: the brain's Hello echoes the daemon's robot_id",
     )
     brain.add_argument(
         "--expect-robot-id",
@@ -978,6 +1002,10 @@ def build_parser() -> argparse.ArgumentParser:
     from sim.card import add_parser as add_card_parser  # the handler lives in sim/card.py
 
     add_card_parser(commands)
+    add_card_parser(commands, "field")  # racbot-sim field: N cards in one field
+    from sim.team import add_parser as add_team_parser  # handler in sim/team.py
+
+    add_team_parser(commands)
     from sim.impair import add_parser as add_impair_parser  # handler in sim/impair.py
 
     add_impair_parser(commands)
@@ -987,6 +1015,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--smoke",
         action="store_true",
         help="the fewest repetitions (~30 s): checks that the bench runs, figures not for reports",
+    )
+    bench.add_argument(
+        "--team",
+        action="store_true",
+        help="only the team's cost by team size (racbot-sim team runs, ~5 min); with "
+        "--markdown it rewrites only the team section of FILE",
     )
     bench.add_argument("--json", action="store_true", help="one JSON object on stdout")
     bench.add_argument(

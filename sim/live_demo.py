@@ -52,7 +52,7 @@ import tomli_w
 import protocol
 from racbotd.control_client import ControlClient, ControlSocketError
 from racbotd.fpga.simcard import SimCardError
-from sim._procs import free_port, stop_process
+from sim._procs import LoggedProcess, free_port, spawn_logged, stop_logged, stop_process
 from sim.card import spawn_card
 from sim.impair import NetworkProfile, TcpImpairProxy, UdpImpairProxy, get_profile
 from sim.scenario import Scenario, demo_scenario_path, load_scenario
@@ -233,53 +233,12 @@ def format_network(summary: LiveDemoSummary) -> list[str]:
     return lines
 
 
-@dataclass
-class _Process:
-    name: str
-    process: asyncio.subprocess.Process
-    stdout_lines: list[str] = field(default_factory=list)
-    reader: asyncio.Task[None] | None = None
-
-
-async def _spawn(name: str, args: list[str], log_path: Path) -> _Process:
-    log_file = open(log_path, "wb")  # noqa: SIM115 (closed with the process)
-    try:
-        process = await asyncio.create_subprocess_exec(
-            sys.executable,
-            *args,
-            stdout=asyncio.subprocess.PIPE,
-            stderr=log_file,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
-        )
-    finally:
-        log_file.close()
-    proc = _Process(name, process)
-
-    async def read_stdout() -> None:
-        assert process.stdout is not None
-        while line := await process.stdout.readline():
-            proc.stdout_lines.append(line.decode(errors="replace").rstrip())
-
-    proc.reader = asyncio.create_task(read_stdout())
-    return proc
-
-
-async def _stop(proc: _Process) -> int:
-    """Stop the process (SIGTERM, then SIGKILL) and its stdout reader; the exit code."""
-    code = await stop_process(proc.process, STOP_TIMEOUT_S)
-    if proc.reader is not None:
-        with contextlib.suppress(TimeoutError):
-            async with asyncio.timeout(2.0):
-                await proc.reader
-    return -signal.SIGKILL if code is None else code
-
-
 def _last_setpoint(scenario: Scenario) -> protocol.SetPoint | None:
     points = [c.message for c in scenario.commands if isinstance(c.message, protocol.SetPoint)]
     return points[-1] if points else None
 
 
-async def _wait_for(predicate: Callable[[], bool], what: str, procs: list[_Process]) -> None:
+async def _wait_for(predicate: Callable[[], bool], what: str, procs: list[LoggedProcess]) -> None:
     try:
         async with asyncio.timeout(START_TIMEOUT_S):
             while not predicate():
@@ -315,7 +274,7 @@ async def _run(
     config_path = tmp / "racbotd.toml"
     links = contextlib.AsyncExitStack()
     summary = LiveDemoSummary(network=network)
-    procs: list[_Process] = []
+    procs: list[LoggedProcess] = []
     truth = TruthSubscriber("127.0.0.1", truth_port, reconnect_s=0.1)
     control: ControlClient | None = None
     watcher: asyncio.Task[None] | None = None
@@ -332,7 +291,7 @@ async def _run(
             )
         except SimCardError as exc:
             raise LiveDemoError(f"the simulated card did not start: {exc}") from None
-        vision = await _spawn(
+        vision = await spawn_logged(
             "vision",
             [
                 "-m",
@@ -345,7 +304,7 @@ async def _run(
             tmp / "vision.log",
         )
         procs.append(vision)
-        daemon = await _spawn(
+        daemon = await spawn_logged(
             "racbotd", ["-m", "racbotd.cli", "--config", str(config_path)], tmp / "racbotd.log"
         )
         procs.append(daemon)
@@ -393,7 +352,7 @@ async def _run(
             f"commands over {scenario.duration_s:g} s), running "
             + (f"{run_s:g} s" if fixed else f"until the robot rests (at most {run_s:g} s)")
         )
-        brain = await _spawn(
+        brain = await spawn_logged(
             "brain",
             ["-m", "sim.cli", "brain", "--port", str(brain_port), "--json"],
             tmp / "brain.log",
@@ -462,7 +421,7 @@ async def _run(
             await control.close()
         await truth.stop()
         for proc in reversed(procs):  # brain, daemon, vision
-            summary.exit_codes[proc.name] = await _stop(proc)
+            summary.exit_codes[proc.name] = await stop_logged(proc, STOP_TIMEOUT_S)
         if card is not None:
             code = await stop_process(card, STOP_TIMEOUT_S)
             summary.exit_codes["card"] = -signal.SIGKILL if code is None else code
@@ -497,7 +456,7 @@ async def _run(
     return summary
 
 
-def _judge_with_brain(summary: LiveDemoSummary, brain: _Process) -> None:
+def _judge_with_brain(summary: LiveDemoSummary, brain: LoggedProcess) -> None:
     """The brain's own summary into ``summary``, then the verdict."""
     brain_summary = next(
         (

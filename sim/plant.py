@@ -26,6 +26,10 @@ sign. The duty and the bridge-enable flags are held over one :meth:`Plant.advanc
 
 Hot path: plain floats in ``__slots__`` attributes, no allocation per sub-step; the
 no-disturbance case (both wheels rolling) solves a 2x2 system with a precomputed inverse.
+
+Contacts with other robots and the walls (:mod:`sim.field`) act between two
+:meth:`Plant.advance` calls, through :meth:`Plant.apply_contact` (a shove and an impulse);
+without a contact nothing changes.
 """
 
 from __future__ import annotations
@@ -257,6 +261,32 @@ class Plant:
         self._u_l = v_mps - self._hb * w_radps
         self._u_r = v_mps + self._hb * w_radps
         self._slip_l = self._slip_r = False
+
+    def twist(self) -> tuple[float, float]:
+        """(v [m/s], w [rad/s]) without building a full state."""
+        return self._v, self._w
+
+    def apply_contact(self, dx_m: float, dy_m: float, dvx_mps: float, dvy_mps: float) -> None:
+        """A contact's correction between two :meth:`advance` calls (:mod:`sim.field`).
+
+        The body is shoved by (``dx_m``, ``dy_m``) in the world frame without its wheels
+        turning (they skid: the encoders do not see a shove), and the world-frame velocity
+        change (``dvx_mps``, ``dvy_mps``) of the contact's impulse is taken along the heading
+        only: the wheels cannot roll sideways and their skid absorbs the lateral part (the
+        non-holonomic plant has no lateral velocity). Both wheels then roll with the new
+        speed (a held wheel stays at 0); the yaw rate and the motor currents are kept (a
+        contact through the disc's centre has no moment; the inductance holds the current).
+        """
+        self._x += dx_m
+        self._y += dy_m
+        if dvx_mps or dvy_mps:
+            th = self._th
+            v = self._v + dvx_mps * _cos(th) + dvy_mps * _sin(th)
+            hw = self._hb * self._w
+            self._v = v
+            self._u_l = 0.0 if self._blk_l else v - hw
+            self._u_r = 0.0 if self._blk_r else v + hw
+            self._slip_l = self._slip_r = False
 
     def kinetic_energy_j(self) -> float:
         """Body + wheel/rotor kinetic energy [J] (magnetic energy of L i^2/2 included)."""

@@ -247,9 +247,11 @@ def run(sock: socket.socket) -> int:
         channel.flush()
         return EXIT_FAILED
     core = HardCore(params, Hostmot4Driver(window, params.fpga))
-    lines, pm_qos_fd = _scheduling(params)
     gc.collect()
     gc.freeze()  # start-up objects out of the collector's sight (a full pass took ~10 ms)
+    # Only now real-time: a full collection at SCHED_FIFO would hold up, for its ~10 ms,
+    # every other control loop pinned to the same CPU (a team on one machine).
+    lines, pm_qos_fd = _scheduling(params)
     try:
         return _loop(sock, channel, core, params, lines)
     except BaseException:

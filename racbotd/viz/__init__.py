@@ -8,6 +8,7 @@ Modules, matplotlib-free ones first (importing them, or this package, never load
 - :mod:`racbotd.viz.history`: the live view's bounded trails of the Telemetry stream;
 - :mod:`racbotd.viz.feed`: Telemetry from the control socket (a coroutine for snapshots, a
   background thread with its own asyncio loop for the window);
-- :mod:`racbotd.viz.field`, :mod:`racbotd.viz.figures`, :mod:`racbotd.viz.live`: drawing
-  (the field and robot glyphs, the overview figure, the live view).
+- :mod:`racbotd.viz.field`, :mod:`racbotd.viz.figures`, :mod:`racbotd.viz.live`,
+  :mod:`racbotd.viz.team`: drawing (the field and robot glyphs, the overview figure, the
+  live view of one robot, the team view of several).
 """

@@ -3,14 +3,19 @@
     racbotctl [--socket PATH | --config PATH] viz [--full-field]     live window
     racbotctl [--socket PATH | --config PATH] viz --png FILE [--duration S]
                                                             live snapshot, headless
+    racbotctl --socket A --socket B [...] viz [--png FILE [--duration S]]
+                                                            the team view of several robots
     racbotctl viz --png FILE RECORDING                      a flight recording, headless
 
 ``--socket``, ``--config``, ``--timeout`` and ``--key-file`` are racbotctl's global options,
-resolved by ``racbotd.ctl.resolve_target`` as for every other command. matplotlib is
-imported only inside the handlers: racbotctl's start-up, and the daemon, never load it.
-Failures raise :class:`~racbotd._cli_common.CtlError`, one ``racbotctl: ...`` line from the
-entry point: status 1 when the daemon cannot be reached, nothing was received or there is
-nothing to draw, 2 for bad arguments, configurations or files; 130 on Ctrl-C.
+resolved by ``racbotd.ctl.resolve_target`` as for every other command; ``--socket`` may be
+repeated (:class:`SocketOption`: every other command takes the last one), and with several
+the view is :mod:`racbotd.viz.team`'s, one connection per socket, each robot keyed by the id
+its daemon's Hello announces. matplotlib is imported only inside the handlers: racbotctl's
+start-up, and the daemon, never load it. Failures raise
+:class:`~racbotd._cli_common.CtlError`, one ``racbotctl: ...`` line from the entry point:
+status 1 when a daemon cannot be reached, nothing was received or there is nothing to draw,
+2 for bad arguments, configurations or files (two sockets of one robot); 130 on Ctrl-C.
 """
 
 from __future__ import annotations
@@ -18,17 +23,38 @@ from __future__ import annotations
 import argparse
 import asyncio
 import math
+import time
 from typing import TYPE_CHECKING
 
 from racbotd._cli_common import EXIT_USAGE, CtlError
 
 if TYPE_CHECKING:  # racbotd.ctl imports this module
-    from racbotd.ctl import Target
+    from collections.abc import Sequence
 
-__all__ = ["add_commands", "run"]
+    from racbotd.control_client import ControlClient
+    from racbotd.ctl import Target
+    from racbotd.viz.history import TelemetryHistory
+
+__all__ = ["SocketOption", "add_commands", "run"]
 
 DEFAULT_DURATION_S = 3.0
 """Telemetry collected for a live snapshot (``--png`` without a recording) [s]."""
+
+
+class SocketOption(argparse.Action):
+    """racbotctl's global ``--socket PATH``, repeatable: the last PATH goes to ``socket``
+    (the one daemon of every command, as a plain option), each PATH to ``sockets`` (the
+    team view of ``viz``)."""
+
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: str | Sequence[object] | None,
+        option_string: str | None = None,
+    ) -> None:
+        setattr(namespace, self.dest, values)
+        namespace.sockets = [*(getattr(namespace, "sockets", None) or []), values]
 
 
 def add_commands(commands: argparse._SubParsersAction) -> None:
@@ -43,7 +69,8 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         "RECORDING: a flight recording (file or directory) as one figure: the field view "
         "and x, y, h vs the reference, tracking errors, wheel speeds, PWM words, m and I "
         "over time (the paper's Figs. 5-8). The daemon is found by racbotctl's global "
-        "--socket or --config (before 'viz').",
+        "--socket or --config (before 'viz'); several --socket: the team view, every robot "
+        "on one field with a table of their states.",
     )
     viz.add_argument(
         "recording",
@@ -62,7 +89,7 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     viz.add_argument(
         "--full-field",
         action="store_true",
-        help="live views: show the whole field instead of following the robot",
+        help="live views: show the whole field instead of following the robot(s)",
     )
     viz.set_defaults(handler=run)
 
@@ -95,6 +122,14 @@ def run(args: argparse.Namespace) -> int:
     from racbotd.ctl import resolve_target  # the other commands' rule (ctl imports us)
 
     target = resolve_target(args)
+    sockets = list(dict.fromkeys(getattr(args, "sockets", None) or ()))  # in order, once each
+    if len(sockets) > 1:
+        from racbotd.ctl import Target
+
+        team = [Target(path, target.timeout_s, key_file=target.key_file) for path in sockets]
+        if png is not None:
+            return _team_snapshot(team, png, duration, full_field)
+        return _team_window(team, full_field)
     if png is not None:
         return _snapshot(target, png, duration, full_field)
     return _window(target, full_field)
@@ -168,3 +203,154 @@ def _window(target: Target, full_field: bool) -> int:
             raise CtlError(f"cannot open a window: {type(exc).__name__}: {exc}") from None
     finally:
         feed.stop()
+
+
+# --- the team view: several sockets -----------------------------------------------------------
+
+
+async def _connect_all(targets: list[Target]) -> list[ControlClient]:
+    """One connection per target (Hello exchanged, the robot id learnt), in order; CtlError
+    naming the first that failed (the others closed), or two sockets of one robot."""
+    from racbotd.control_client import ControlClient, ControlSocketError
+    from racbotd.ctl import connect_problem
+
+    results = await asyncio.gather(
+        *(ControlClient.connect(t.path, t.timeout_s, key_file=t.key_file) for t in targets),
+        return_exceptions=True,
+    )
+    clients = [r for r in results if isinstance(r, ControlClient)]
+    problem: CtlError | None = None
+    for target, result in zip(targets, results, strict=True):
+        if isinstance(result, ControlSocketError):
+            problem = CtlError(connect_problem(target, result))
+            break
+        if isinstance(result, BaseException):
+            problem = CtlError(f"cannot connect to racbotd at {target.path}: {result}")
+            break
+    owners: dict[int, str] = {}
+    if problem is None:
+        for target, client in zip(targets, clients, strict=True):
+            other = owners.setdefault(client.robot_id, target.path)
+            if other != target.path:
+                problem = CtlError(
+                    f"{other} and {target.path} are both robot {client.robot_id}: the team "
+                    "view shows each robot once (give each robot's socket once)",
+                    EXIT_USAGE,
+                )
+                break
+    if problem is not None:
+        await asyncio.gather(*(client.close() for client in clients))
+        raise problem
+    return clients
+
+
+async def _collect(client: ControlClient, history: TelemetryHistory, deadline: float) -> float:
+    """Add the Telemetry arriving until ``deadline`` (monotonic) to ``history``; returns when
+    the last one arrived (-inf: none). The connection is closed after."""
+    import protocol
+
+    received = -math.inf
+    try:
+        while (left := deadline - time.monotonic()) > 0.0:
+            try:
+                message = await client.next(left)
+            except (TimeoutError, protocol.ProtocolError, OSError):
+                break
+            if message is None:
+                break
+            if isinstance(message, protocol.Telemetry):
+                history.add(message)
+                received = time.monotonic()
+    finally:
+        await client.close()
+    return received
+
+
+async def _collect_team(
+    targets: list[Target], duration_s: float
+) -> tuple[dict[int, TelemetryHistory], set[int]]:
+    """Every robot's history over ``duration_s``, and the robots silent at its end (nothing
+    for SILENT_S, on our clock: the daemons' clocks need not agree)."""
+    from racbotd.viz.history import TelemetryHistory
+    from racbotd.viz.team import SILENT_S
+
+    clients = await _connect_all(targets)
+    histories = {client.robot_id: TelemetryHistory() for client in clients}
+    deadline = time.monotonic() + duration_s
+    received = await asyncio.gather(
+        *(_collect(client, histories[client.robot_id], deadline) for client in clients)
+    )
+    end = time.monotonic()
+    silent = {
+        client.robot_id
+        for client, last in zip(clients, received, strict=True)
+        if end - last > SILENT_S
+    }
+    return histories, silent
+
+
+def _team_snapshot(targets: list[Target], png: str, duration_s: float, full_field: bool) -> int:
+    histories, silent = asyncio.run(_collect_team(targets, duration_s))
+    total = sum(history.count for history in histories.values())
+    if total == 0:
+        raise CtlError(
+            f"no Telemetry from any of the {len(targets)} daemons in {duration_s:g} s "
+            "(telemetry.rate_hz = 0, or not localised yet?)"
+        )
+    from racbotd.viz.team import render_team_snapshot
+
+    title = (
+        f"racbotctl viz: {len(histories)} robots, {total} telemetry messages over {duration_s:g} s"
+    )
+    try:
+        out = render_team_snapshot(
+            histories, png, full_field=full_field, title=title, silent=silent
+        )
+    except OSError as exc:
+        raise CtlError(f"cannot write {png}: {exc.strerror or exc}", EXIT_USAGE) from None
+    counts = ", ".join(f"robot {rid} {h.count}" for rid, h in sorted(histories.items()))
+    print(f"racbotctl viz: wrote {out} ({len(histories)} robots: {counts} telemetry messages)")
+    return 0
+
+
+async def _robot_ids(targets: list[Target]) -> list[int]:
+    """The robot behind each target, from its daemon's Hello (a connection closed again)."""
+    clients = await _connect_all(targets)
+    await asyncio.gather(*(client.close() for client in clients))
+    return [client.robot_id for client in clients]
+
+
+def _team_window(targets: list[Target], full_field: bool) -> int:
+    from racbotd.viz.feed import TelemetryFeed
+    from racbotd.viz.history import TelemetryHistory
+
+    ids = asyncio.run(_robot_ids(targets))
+    feeds = {
+        rid: TelemetryFeed(t.path, t.timeout_s, rid, t.key_file)
+        for rid, t in zip(ids, targets, strict=True)
+    }
+    for feed in feeds.values():
+        feed.start()
+    try:
+        for feed, target in zip(feeds.values(), targets, strict=True):
+            problem = feed.wait_connected(target.timeout_s + 1.0)
+            if problem is not None:
+                raise CtlError(problem)
+        histories = {rid: TelemetryHistory() for rid in feeds}
+
+        def poll() -> dict[int, TelemetryHistory]:
+            for rid, feed in feeds.items():
+                for message in feed.drain():
+                    histories[rid].add(message)
+            return histories
+
+        from racbotd.viz.team import run_team_window
+
+        title = f"racbotctl viz: team of {len(feeds)} robots ({', '.join(t.path for t in targets)})"
+        try:
+            return run_team_window(poll, title, full_field=full_field)
+        except Exception as exc:  # a toolkit that cannot open its window after all
+            raise CtlError(f"cannot open a window: {type(exc).__name__}: {exc}") from None
+    finally:
+        for feed in feeds.values():
+            feed.stop()

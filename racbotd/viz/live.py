@@ -19,6 +19,7 @@ import math
 import os
 import signal
 import sys
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -58,8 +59,12 @@ __all__ = [
     "WINDOW_S",
     "LiveView",
     "gui_unavailable",
+    "poll_window",
     "render_snapshot",
     "run_window",
+    "save_snapshot",
+    "snapshot_figure",
+    "window_figure",
 ]
 
 WINDOW_S = 30.0
@@ -330,6 +335,21 @@ def _status_lines(
 # --- the two front ends -----------------------------------------------------------------------
 
 
+def snapshot_figure(size_in: tuple[float, float] = LIVE_SIZE_IN) -> Figure:
+    """A bare Agg figure (no pyplot, no GUI) for a headless snapshot."""
+    fig = Figure(figsize=size_in, dpi=100, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def save_snapshot(fig: Figure, path: str | Path) -> Path:
+    """Save ``fig`` as a PNG at ``path`` (its folder created); returns the path."""
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    return out
+
+
 def render_snapshot(
     telemetry: list[protocol.Telemetry], path: str | Path, title: str, full_field: bool = False
 ) -> Path:
@@ -337,58 +357,57 @@ def render_snapshot(
     history = TelemetryHistory()
     for message in telemetry:
         history.add(message)
-    fig = Figure(figsize=LIVE_SIZE_IN, dpi=100, layout="constrained")
-    FigureCanvasAgg(fig)
+    fig = snapshot_figure()
     view = LiveView(fig, full_field=full_field)
     fig.suptitle(title, fontsize=10)
     fig.canvas.draw()  # lay out first, so the field limits fit the final box
     view.update(history)
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100)
-    return out
+    return save_snapshot(fig, path)
 
 
-def run_window(feed: TelemetryFeed, title: str, full_field: bool = False) -> int:
-    """Show the live window until it is closed (0) or Ctrl-C (130); ``feed`` is running.
+def window_figure(title: str, size_in: tuple[float, float] = LIVE_SIZE_IN) -> Figure:
+    """A pyplot figure for a window titled ``title`` (the GUI backend's)."""
+    import matplotlib.pyplot as plt
 
-    Keys (besides matplotlib's own): ``a`` whole field / follow the robot, ``e`` erase the
-    trails. Ctrl-C: a GUI toolkit's main loop swallows a KeyboardInterrupt raised in its
-    callbacks (Tk prints it and goes on), so SIGINT only sets a flag here and the next
-    refresh closes the window.
+    fig = plt.figure(figsize=size_in, layout="constrained")
+    fig.canvas.manager.set_window_title(title)  # type: ignore[union-attr]
+    fig.suptitle(title, fontsize=10)
+    return fig
+
+
+def poll_window(
+    fig: Figure, refresh: Callable[[], None], keys: Mapping[str, Callable[[], None]]
+) -> int:
+    """Show ``fig`` and call ``refresh`` (then redraw) every :data:`REFRESH_MS` until the
+    window is closed (0) or Ctrl-C (130); a key in ``keys`` runs its action, then refreshes.
+
+    Ctrl-C: a GUI toolkit's main loop swallows a KeyboardInterrupt raised in its callbacks
+    (Tk prints it and goes on), so SIGINT only sets a flag here and the next refresh closes
+    the window.
     """
     import matplotlib.pyplot as plt
 
-    history = TelemetryHistory()
-    fig = plt.figure(figsize=LIVE_SIZE_IN, layout="constrained")
-    fig.canvas.manager.set_window_title(title)  # type: ignore[union-attr]
-    view = LiveView(fig, full_field=full_field)
-    fig.suptitle(title, fontsize=10)
     interrupted = False
 
     def on_sigint(_signum: int, _frame: object) -> None:
         nonlocal interrupted
         interrupted = True
 
-    def refresh() -> None:
+    def tick() -> None:
         if interrupted:
             plt.close(fig)
             return
-        for message in feed.drain():
-            history.add(message)
-        view.update(history, feed.state)
+        refresh()
         fig.canvas.draw_idle()
 
     def on_key(event: object) -> None:
-        key = getattr(event, "key", None)
-        if key == "a":
-            view.toggle_full_field()
-        elif key == "e":
-            history.clear()
-        refresh()
+        action = keys.get(getattr(event, "key", None) or "")
+        if action is not None:
+            action()
+        tick()
 
     timer = fig.canvas.new_timer(interval=REFRESH_MS)
-    timer.add_callback(refresh)
+    timer.add_callback(tick)
     fig.canvas.mpl_connect("key_press_event", on_key)
     fig.canvas.mpl_connect("close_event", lambda _event: timer.stop())
     previous = signal.signal(signal.SIGINT, on_sigint)
@@ -402,3 +421,21 @@ def run_window(feed: TelemetryFeed, title: str, full_field: bool = False) -> int
         timer.stop()
         plt.close("all")
     return 130 if interrupted else 0
+
+
+def run_window(feed: TelemetryFeed, title: str, full_field: bool = False) -> int:
+    """Show the live window until it is closed (0) or Ctrl-C (130); ``feed`` is running.
+
+    Keys (besides matplotlib's own): ``a`` whole field / follow the robot, ``e`` erase the
+    trails (see :func:`poll_window` for Ctrl-C).
+    """
+    history = TelemetryHistory()
+    fig = window_figure(title)
+    view = LiveView(fig, full_field=full_field)
+
+    def refresh() -> None:
+        for message in feed.drain():
+            history.add(message)
+        view.update(history, feed.state)
+
+    return poll_window(fig, refresh, {"a": view.toggle_full_field, "e": history.clear})

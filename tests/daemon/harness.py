@@ -52,13 +52,14 @@ class CardTruth:
 
     def __init__(self) -> None:
         self.card: SimCardFile | None = None
+        self.robot_id = 0  # the daemon's robot.id
 
     def latest(self, _time_s: float) -> list[Observation] | None:
         if self.card is None:
             return None
         info = self.card.info()
         h = math.remainder(info.h_rad, math.tau)
-        return [Observation(robot_id=0, x_m=info.x_m, y_m=info.y_m, heading_rad=h)]
+        return [Observation(robot_id=self.robot_id, x_m=info.x_m, y_m=info.y_m, heading_rad=h)]
 
 
 class ScriptedBrain:
@@ -197,9 +198,11 @@ async def running_stack(
     vision_settings: VisionSettings | None = None,
     notifier: Notifier | None = None,
     vision_transport: str = "tcp",
+    brain_url: str | None = None,
 ) -> AsyncIterator[Stack]:
     """Card + vision + brain + daemon (sim backend) on free loopback ports and a temporary
-    directory, all stopped at the end."""
+    directory, all stopped at the end. ``brain_url``: the test's own brain server instead
+    of a fake brain (``Stack.brain`` is then None)."""
     truth = CardTruth()
     vision = VisionService(
         truth,
@@ -207,7 +210,8 @@ async def running_stack(
         tcp_port=0 if vision_transport == "tcp" else None,
         udp_port=0 if vision_transport == "udp" else None,
     )
-    brain = None if scripted_brain else BrainService(Scenario("test", ()), port=0)
+    own_brain = scripted_brain or brain_url is not None
+    brain = None if own_brain else BrainService(Scenario("test", ()), port=0)
     scripted = ScriptedBrain() if scripted_brain else None
     tmp = tempfile.mkdtemp(prefix="racbotd-")
     daemon: Daemon | None = None
@@ -219,12 +223,12 @@ async def running_stack(
         assert vision_address is not None
         if brain is not None:
             _, brain_port = await brain.start()
-        else:
-            assert scripted is not None
-            brain_port = await scripted.start()
+            brain_url = f"tcp://127.0.0.1:{brain_port}"
+        elif scripted is not None:
+            brain_url = f"tcp://127.0.0.1:{await scripted.start()}"
         data: dict[str, Any] = {
             "links": {
-                "brain_url": f"tcp://127.0.0.1:{brain_port}",
+                "brain_url": brain_url,
                 "vision_url": f"{vision_transport}://127.0.0.1:{vision_address[1]}",
                 "control_socket_path": f"{tmp}/ctl.sock",
                 "reconnect_initial_s": 0.05,
@@ -245,6 +249,7 @@ async def running_stack(
         for section, values in (overrides or {}).items():
             data.setdefault(section, {}).update(values)
         config = parse_config(data, "test")
+        truth.robot_id = config.robot.id
         config_path = f"{tmp}/racbotd.toml"
         with open(config_path, "wb") as handle:
             tomli_w.dump(data, handle)

@@ -1,4 +1,5 @@
-"""Fake brain over real loopback sockets, with a fake daemon on the other end."""
+"""Fake brain over real loopback sockets, with a fake daemon on the other end; its
+scenario player (sans-IO) on its own."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import time
 import pytest
 
 import protocol
-from sim.brain_service import RESEND_PERIOD_S, BrainService, BrainSession, BrainSummary
+from sim.brain_service import RESEND_PERIOD_S, BrainService, ScenarioPlayer
 from sim.scenario import parse_operator_line, parse_scenario
 from tests.sim_services._helpers import WAIT_S, RobotClient, hello_frame, raw_exchange, raw_frame
 
@@ -95,6 +96,7 @@ def reply_to(daemon: RobotClient, command) -> None:
 @pytest.mark.asyncio
 async def test_daemon_gets_the_scenario_in_order_on_time_and_the_summary_counts_replies(caplog):
     caplog.set_level(logging.INFO, logger="sim.brain")
+    caplog.set_level(logging.INFO, logger="racbotd.brain")  # unmatched answers
     brain = BrainService(parse_scenario(PLAN, "plan.toml"), port=0, robot_id=3, reply_timeout_s=0.5)
     daemon = None
     try:
@@ -180,6 +182,7 @@ async def test_operator_injection_goes_out_at_once_and_bad_frames_get_an_error()
     ],
 )
 async def test_brain_refuses_a_bad_hello_with_its_code_then_closes(payload, code):
+    """Its Hello (sent once ours is read, echoing our id) comes first, then the refusal."""
     brain = BrainService(parse_scenario(PLAN, "plan.toml"), port=0, accept_robot_id=3)
     try:
         address = await brain.start()
@@ -215,27 +218,72 @@ def test_after_a_fault_the_brain_re_sends_its_command_and_a_trajectory_as_a_set_
     from wherever the robot stopped would usually be infeasible, so the brain re-sends it
     as a setPoint to its last waypoint (heading along the velocity there), at most once a
     RESEND_PERIOD_S while the fault lasts, and nothing once a Halt came after it."""
-    session = BrainSession(parse_scenario(RECOVERY_PLAN), BrainSummary())
+    player = ScenarioPlayer(parse_scenario(RECOVERY_PLAN))
     fault = protocol.Telemetry(seq=1, **{**TELEMETRY, "mode": "fault", "faults": ["trip"]})
     period = RESEND_PERIOD_S
-    session.start(0.0)
-    sent, _ = session.due(0.0)
-    assert [m.type for m in sent] == ["SetVelocity"]
-    session.receive(fault, 0.1)
-    again, _ = session.due(0.1)
-    assert [m.type for m in again] == ["SetVelocity"] and again[0].seq > sent[0].seq
-    session.receive(fault, 0.1 + period / 2)  # too soon: not yet again
-    assert session.due(0.1 + period / 2)[0] == []
-    assert [m.type for m in session.due(1.0)[0]] == ["SetTrajectory"]
-    session.receive(fault, 1.1)
-    (point,), _ = session.due(1.1)
+    assert player.next_due_s() is None and player.due(0.0) == []  # not started
+    player.start(0.0)
+
+    def play(now_s: float) -> list[str]:
+        commands = player.due(now_s)
+        for command in commands:
+            player.sent(command)
+        return [c.type for c in commands]
+
+    def recover(now_s: float) -> protocol.Message | None:
+        command = player.on_telemetry(fault, now_s)
+        if command is None:
+            return None
+        player.sent(command)
+        return command.message
+
+    assert play(0.0) == ["SetVelocity"]
+    assert player.on_telemetry(TELEMETRY_OK, 0.05) is None  # no fault: nothing
+    assert isinstance(recover(0.1), protocol.SetVelocity)
+    assert recover(0.1 + period / 2) is None  # too soon: not yet again
+    assert player.next_due_s() == 1.0 and play(0.99) == []
+    assert play(1.0) == ["SetTrajectory"]
+    point = recover(1.1)
     assert isinstance(point, protocol.SetPoint)
     assert (point.x_m, point.y_m) == (1.0, 0.5)
     assert point.heading_rad == pytest.approx(math.pi / 2)
-    session.receive(fault, 1.1 + period)  # the setPoint is now the command in force
-    (point_again,), _ = session.due(1.1 + period)
-    assert isinstance(point_again, protocol.SetPoint)
-    assert [m.type for m in session.due(3.0)[0]] == ["Halt"]
-    session.receive(fault, 3.0 + period)
-    assert session.due(3.0 + period)[0] == []  # halted: nothing in force
-    assert session.summary.resent == 3
+    assert isinstance(recover(1.1 + period), protocol.SetPoint)  # now the command in force
+    assert play(3.0) == ["Halt"] and player.done and player.next_due_s() is None
+    assert recover(3.0 + period) is None  # halted: nothing in force
+
+
+TELEMETRY_OK = protocol.Telemetry(seq=0, **TELEMETRY)
+
+FAULT_PLAN = """\
+[[command]]
+at_s = 0.0
+type = "SetVelocity"
+angle_rad = 0.0
+speed_mps = 0.3
+"""
+
+
+@pytest.mark.asyncio
+async def test_a_fault_in_telemetry_gets_the_command_in_force_again_once_a_period():
+    brain = BrainService(parse_scenario(FAULT_PLAN, "fault.toml"), port=0)
+    daemon = None
+    try:
+        daemon = await RobotClient.connect(await brain.start())
+        first = await daemon.next()
+        assert isinstance(first, protocol.SetVelocity) and first.seq == 1
+        daemon.send(protocol.Ack(seq=daemon.session.next_seq(), in_reply_to=first.seq))
+        fault = {**TELEMETRY, "mode": "fault", "faults": ["watchdog"]}
+        daemon.send(protocol.Telemetry(seq=daemon.session.next_seq(), **fault))
+        again = await daemon.next()
+        assert isinstance(again, protocol.SetVelocity) and again.seq == 2
+        assert again.speed_mps == first.speed_mps and again.stamp_s >= first.stamp_s
+        daemon.send(protocol.Ack(seq=daemon.session.next_seq(), in_reply_to=again.seq))
+        daemon.send(protocol.Telemetry(seq=daemon.session.next_seq(), **fault))  # too soon
+        await wait_until(lambda: brain.summary().faults_seen == 2 and brain.summary().acked == 2)
+        summary = brain.summary()
+    finally:
+        if daemon is not None:
+            await daemon.close()
+        await brain.stop()
+    assert summary.resent == 1 and summary.commands_sent == 2 and summary.scenarios_completed == 1
+    assert summary.telemetry == 2 and summary.reply_ms()["count"] == 2

@@ -156,3 +156,50 @@ def circle_telemetry(n: int = 40, rate_hz: float = 10.0) -> list[protocol.Teleme
             )
         )
     return out
+
+
+def _shifted(pose: protocol.Pose | None, dx: float, dy: float) -> protocol.Pose | None:
+    if pose is None:
+        return None
+    return pose.model_copy(update={"x_m": pose.x_m + dx, "y_m": pose.y_m + dy})
+
+
+def team_offset_m(robot_id: int) -> tuple[float, float]:
+    """Where robot ``robot_id``'s circle is moved to: 1.6 m apart, five to a row."""
+    return -3.2 + 1.6 * (robot_id % 5), 1.4 - 2.0 * (robot_id // 5)
+
+
+def team_telemetry(
+    robot_id: int, n: int = 40, rate_hz: float = 10.0, start_s: float = 100.0
+) -> list[protocol.Telemetry]:
+    """Robot ``robot_id`` of a team: the circle run moved by :func:`team_offset_m`, from
+    ``start_s`` on its clock, with loop statistics (and a fault on robot 1)."""
+    dx, dy = team_offset_m(robot_id)
+    loop = protocol.LoopStats(
+        rate_hz=200.0,
+        ticks=4000,
+        overruns=robot_id,
+        jitter_p50_us=20.0,
+        jitter_p99_us=100.0 + robot_id,
+        jitter_max_us=400.0,
+    )
+    out = []
+    for tel in circle_telemetry(n, rate_hz):
+        out.append(
+            tel.model_copy(
+                update={
+                    "stamp_s": tel.stamp_s - 100.0 + start_s,
+                    "pose": _shifted(tel.pose, dx, dy),
+                    "reference": _shifted(tel.reference, dx, dy),
+                    "vision_pose": _shifted(tel.vision_pose, dx, dy),
+                    "true_pose": _shifted(tel.true_pose, dx, dy),
+                    "virtual_points": [
+                        protocol.Point(x_m=p.x_m + dx, y_m=p.y_m + dy)
+                        for p in tel.virtual_points or []
+                    ],
+                    "loop": loop,
+                    "faults": ["encoder_left: no pulses for 0.5 s"] if robot_id == 1 else [],
+                }
+            )
+        )
+    return out
