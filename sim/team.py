@@ -156,6 +156,9 @@ class TeamSummary:
     total_cpu_percent: float | None = None
     """Every process of the run together [% of a core]."""
     field_late_steps: int | None = None
+    steal_ms: float | None = None
+    """CPU time the hypervisor took from this machine over the play [ms] (all CPUs): a
+    stall of every control loop at once (missed ticks, watchdog trips) often is this."""
     exit_codes: dict[str, int] = field(default_factory=dict)
     failures: list[str] = field(default_factory=list)
     logs_dir: str | None = None
@@ -531,6 +534,7 @@ async def _run(
     on_progress: Callable[[str], None],
     keep_logs: Path | None,
     histories: dict[int, Any] | None,
+    stages: list[Stage] | None = None,
 ) -> TeamSummary:
     from protocol import load_key_file, write_key_file
     from racbotd.brain import Brain
@@ -605,7 +609,8 @@ async def _run(
         for i in range(robots):
             meter.start(f"robot-{i}", _daemon_pids(procs[1 + i].process.pid))
         me.start()
-        plan = team_plan(robots)
+        steal0_s = _steal_s()
+        plan = team_plan(robots) if stages is None else stages
         on_progress(
             f"every robot localised; playing {len(plan)} stages then a team Halt"
             + (f" (at most {duration_s:g} s)" if duration_s is not None else "")
@@ -630,7 +635,10 @@ async def _run(
         summary.failures += await _watching(procs, play.team_halt())
         summary.duration_s = time.monotonic() - t0
         summary.cut_short = any(s["status"] in ("cut", "skipped") for s in summary.stages)
-        await play.finish(None if summary.cut_short else final_spots(robots))
+        await play.finish(None if summary.cut_short else final_spots(plan, robots))
+        steal1_s = _steal_s()
+        if steal0_s is not None and steal1_s is not None:
+            summary.steal_ms = (steal1_s - steal0_s) * 1000.0
         summary.brain_cpu_percent = me.percent()
         summary.field_cpu_percent = meter.percent("field")
         summary.vision_cpu_percent = meter.percent("vision")
@@ -707,6 +715,13 @@ def _field_summary(path: Path) -> dict[str, Any] | None:
         return None
 
 
+def _steal_s() -> float | None:
+    try:
+        return procstat.steal_s()
+    except OSError:
+        return None
+
+
 def _free_udp_port() -> int:
     import socket
 
@@ -725,10 +740,13 @@ def run_team(
     on_progress: Callable[[str], None] | None = None,
     keep_logs: Path | None = None,
     histories: dict[int, Any] | None = None,
+    stages: list[Stage] | None = None,
 ) -> TeamSummary:
     """Run the team in this process's network namespace (see the module docstring);
-    ``multicast`` needs a namespace of its own (:func:`run_in_namespace` makes one).
-    ``histories``: robot id -> TelemetryHistory, fed for a view. Raises TeamError."""
+    ``multicast`` needs a namespace of its own (``racbot-sim team`` re-runs itself in
+    one: :func:`team_namespace`). ``histories``: robot id -> TelemetryHistory, fed for a
+    view; ``stages``: another choreography than :func:`~sim.team_plan.team_plan` (tests).
+    Raises TeamError."""
     from racbotd.eventloop import loop_factory
 
     factory, _ = loop_factory()
@@ -736,7 +754,7 @@ def run_team(
         return runner.run(
             _run(
                 robots, duration_s, rate_hz, card_rate_hz, multicast,
-                on_progress or (lambda _line: None), keep_logs, histories,
+                on_progress or (lambda _line: None), keep_logs, histories, stages,
             )
         )  # fmt: skip
 
@@ -798,12 +816,13 @@ def _table(summary: TeamSummary) -> list[str]:
             f"{r.robot_id:>5} {r.commands_sent:>5} {r.commands_acked:>5} {r.errors:>6} "
             f"{num(r.final_pose_error_m, 100, 2):>8} {num(r.estimate_error_m, 1000):>7} "
             f"{missed:>14} {num(r.loop_jitter_p99_us, 1, 0):>7} {num(r.cpu_percent):>6} "
-            f"{num(r.pss_mb):>7}  {', '.join(r.faults) or '-'}"
+            f"{num(r.pss_mb):>7}  {_faults(r.faults)}"
         )
     c = summary.collisions
     lines.append(
         f"collisions: {c.get('robot_robot', '?')} robot-robot, {c.get('robot_wall', '?')} "
-        f"robot-wall; field late steps {summary.field_late_steps}"
+        f"robot-wall; field late steps {summary.field_late_steps}; hypervisor steal "
+        f"{num(summary.steal_ms, 1, 0)} ms"
     )
     lines.append(
         f"CPU [% of a core]: field {num(summary.field_cpu_percent)}, vision "
@@ -811,6 +830,14 @@ def _table(summary: TeamSummary) -> list[str]:
         f"{num(summary.total_cpu_percent)} (of {100 * (os.cpu_count() or 1)})"
     )
     return lines
+
+
+def _faults(faults: list[str]) -> str:
+    """The faults of a table row, each cut at its first colon or parenthesis."""
+    if not faults:
+        return "-"
+    short = [f.split(":")[0].split(" (")[0] for f in faults]
+    return "; ".join(short)
 
 
 def team_command(args: argparse.Namespace) -> int:

@@ -33,6 +33,7 @@ __all__ = [
     "SPREAD",
     "Spot",
     "Stage",
+    "final_spots",
     "formation",
     "lineup",
     "min_separation_m",
@@ -165,10 +166,10 @@ def team_plan(robots: int) -> list[Stage]:
     return stages
 
 
-def final_spots(robots: int) -> dict[int, Spot]:
-    """Where every robot is to end: its last stage goal."""
-    spots: dict[int, Spot] = {}
-    for stage in team_plan(robots):
+def final_spots(stages: list[Stage], robots: int) -> dict[int, Spot]:
+    """Where every robot is to end: its last stage goal (its line-up spot if it has none)."""
+    spots = dict(enumerate(lineup(robots)))
+    for stage in stages:
         spots.update(stage.goals)
     return spots
 
@@ -198,13 +199,14 @@ def _static_distance(p: tuple[Spot, Spot], s: Spot) -> float:
     )
 
 
-def min_separation_m(robots: int) -> float:
-    """The least centre distance between two robots over the choreography, every robot
-    moving in a straight line from stage goal to stage goal at once (robots not in a stage
-    stand still): the margin the plan leaves for tracking errors and timing [m]."""
+def min_separation_m(robots: int, stages: list[Stage] | None = None) -> float:
+    """The least centre distance between two robots over the choreography (``stages``,
+    default :func:`team_plan`), every robot moving in a straight line from stage goal to
+    stage goal at once (robots not in a stage stand still): the margin the plan leaves for
+    tracking errors and timing [m]."""
     where = dict(enumerate(lineup(robots)))
     best = math.inf
-    for stage in team_plan(robots):
+    for stage in team_plan(robots) if stages is None else stages:
         moves = {i: (where[i], stage.goals[i]) for i in stage.goals}
         ids = sorted(where)
         for index, i in enumerate(ids):
