@@ -212,7 +212,9 @@ def run_bench(
         live = measure_live(quick=quick, progress=say)
     results.update(live)
     network_s, network_rounds = ((8.0, 3), (4.0, 1), (1.0, 1))[size]
-    results.update(measure_network(network_s, network_rounds, progress=say))
+    results.update(
+        measure_network(network_s, network_rounds, progress=say, across_namespaces=not smoke)
+    )
     results["bench_s"] = round(time.monotonic() - started, 1)
     results["targets"] = check_targets(results)
     return results

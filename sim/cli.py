@@ -628,7 +628,6 @@ def _brain(args: argparse.Namespace) -> int:
             scenario,
             host=args.host,
             port=args.port,
-            robot_id=args.robot_id,
             accept_robot_id=args.expect_robot_id,
             reply_timeout_s=args.reply_timeout,
             auth_key=key,
@@ -851,13 +850,6 @@ def _add_service_parsers(commands: argparse._SubParsersAction) -> None:
         "--stdin",
         action="store_true",
         help='operator commands from stdin, one per line, e.g. type = "Halt"',
-    )
-    brain.add_argument(
-        "--robot-id",
-        type=_robot_id,
-        default=0,
-        metavar="N",
-        help="ignored, kept for old scripts: the brain's Hello echoes the daemon's robot_id",
     )
     brain.add_argument(
         "--expect-robot-id",

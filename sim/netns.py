@@ -400,14 +400,17 @@ type = "Halt"
 
 
 def measure_network(
-    seconds: float = 6.0, rounds: int = 1, progress: Callable[[str], None] | None = None
+    seconds: float = 6.0,
+    rounds: int = 1,
+    progress: Callable[[str], None] | None = None,
+    across_namespaces: bool = True,
 ) -> dict[str, Any]:
     """Command -> Ack round trips seen by the brain [ms], the whole daemon in between,
     authenticated: on loopback and across the namespace pair, ``rounds`` times each,
     alternating, so both see the same machine (``racbot-sim bench``, phase ``network``).
     Each figure is the median over the rounds of each run's percentile (``max``: the largest);
-    ``command_ack_runs`` has every run. Without namespaces: loopback only, and
-    ``network_skipped`` says why."""
+    ``command_ack_runs`` has every run. Without namespaces (or ``across_namespaces``
+    False): loopback only, and ``network_skipped`` says why."""
     import statistics
     import tempfile
 
@@ -415,7 +418,11 @@ def measure_network(
     scenario = _ACK_SCENARIO.format(until_s=0.3 + seconds)
     out: dict[str, Any] = {}
     names = ["loopback"]
-    reason = namespaces_available()
+    reason = (
+        namespaces_available()
+        if across_namespaces
+        else "not asked for (--smoke: tests/net runs the stack across namespaces)"
+    )
     if reason is None:
         names.append("netns")
     else:

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import collections
 import contextlib
 import json
 import math
@@ -229,7 +230,6 @@ class _RobotState:
     """What to send after a fault: a setPoint to the current stage's goal (a trajectory
     re-sent from where the fault stopped the robot is usually no longer feasible)."""
     last_resend_s: float = -math.inf
-    history: Any = None  # racbotd.viz.history.TelemetryHistory (viz only)
     last_seq: int | None = None
 
 
@@ -242,20 +242,20 @@ class _Play:
         robots: int,
         truth: Any,
         on_progress: Callable[[str], None],
-        histories: dict[int, Any] | None,
+        on_telemetry: Callable[[int, protocol.Telemetry], object] | None,
     ) -> None:
         self.brain = brain
         self.robots = robots
         self.truth = truth
         self.on_progress = on_progress
         self.state = {i: _RobotState(brain.robot(i), RobotReport(i)) for i in range(robots)}
-        self.histories = histories
-        if histories is not None:
-            for i, s in self.state.items():
-                s.history = histories[i]
+        self.on_telemetry = on_telemetry
         self.stage_name = "line-up"
         self.t0 = time.monotonic()
         self.next_line_s = self.t0 + 1.0
+        self.resends: set[asyncio.Task[bool]] = set()
+        self.playing = False
+        """Every robot localised: the choreography runs (Telemetry goes to the view)."""
 
     # -- telemetry ---------------------------------------------------------------------------
     def _observe(self) -> None:
@@ -266,8 +266,9 @@ class _Play:
             if telemetry is None or telemetry.seq == state.last_seq:
                 continue
             state.last_seq = telemetry.seq
-            if state.history is not None:
-                state.history.add(telemetry)
+            if self.on_telemetry is not None and self.playing:
+                # From the play on: before its first fixes an estimate sits at the origin.
+                self.on_telemetry(state.report.robot_id, telemetry)
             for fault in telemetry.faults:
                 if fault not in state.report.faults and len(state.report.faults) < 16:
                     state.report.faults.append(fault)
@@ -278,7 +279,9 @@ class _Play:
             ):
                 state.last_resend_s = now
                 state.report.resent += 1
-                asyncio.get_running_loop().create_task(self._send(state, state.recovery))
+                task = asyncio.get_running_loop().create_task(self._send(state, state.recovery))
+                self.resends.add(task)  # a strong reference until it is done
+                task.add_done_callback(self.resends.discard)
         if now >= self.next_line_s:
             self.next_line_s += 1.0
             self.on_progress(self._progress_line(now))
@@ -344,6 +347,7 @@ class _Play:
                 if not (s.handle.connected and s.handle.telemetry and s.handle.telemetry.localised)
             ]
             if not missing:
+                self.playing = True
                 return
             if time.monotonic() > deadline:
                 raise TeamError(f"robots {missing} not connected and localised within "
@@ -430,6 +434,7 @@ class _Play:
         poses = {o.robot_id: o for o in (self.truth.latest() or [])}
         for i, state in self.state.items():
             report, handle = state.report, state.handle
+            commands_sent = handle.stats.commands_sent  # before our StatusRequest
             try:
                 status = await handle.status()
             except BrainError:
@@ -443,7 +448,7 @@ class _Play:
                 if status.loop is not None:
                     report.loop_jitter_p99_us = status.loop.jitter_p99_us
             stats = handle.stats
-            report.commands_sent = stats.commands_sent - 1  # commands, not our StatusRequest
+            report.commands_sent = commands_sent
             report.commands_acked = stats.acked
             report.error_codes = dict(stats.errors)
             report.errors = sum(report.error_codes.values())
@@ -533,7 +538,7 @@ async def _run(
     multicast: bool,
     on_progress: Callable[[str], None],
     keep_logs: Path | None,
-    histories: dict[int, Any] | None,
+    on_telemetry: Callable[[int, protocol.Telemetry], object] | None,
     stages: list[Stage] | None = None,
 ) -> TeamSummary:
     from protocol import load_key_file, write_key_file
@@ -598,7 +603,7 @@ async def _run(
                     tmp / f"racbotd-{i}.log",
                 )
             )
-        play = _Play(brain, robots, truth, on_progress, histories)
+        play = _Play(brain, robots, truth, on_progress, on_telemetry)
         on_progress(
             f"team of {robots}: field, vision ({summary.vision}), {robots} daemons at "
             f"{rate_hz:g} Hz started; waiting for every robot to connect and localise"
@@ -656,8 +661,13 @@ async def _run(
     finally:
         await truth.stop()
         await brain.stop()
-        for proc in reversed(procs):
-            summary.exit_codes[proc.name] = await stop_logged(proc, STOP_TIMEOUT_S)
+        # The daemons together (each clears its PWM first), then the vision, then the field.
+        daemons = [proc for proc in procs if proc.name.startswith("racbotd-")]
+        codes = await asyncio.gather(*(stop_logged(proc, STOP_TIMEOUT_S) for proc in daemons))
+        summary.exit_codes.update(zip((proc.name for proc in daemons), codes, strict=True))
+        for proc in procs:
+            if proc not in daemons:
+                summary.exit_codes[proc.name] = await stop_logged(proc, STOP_TIMEOUT_S)
         if field_proc is not None:
             code = await stop_process(field_proc, STOP_TIMEOUT_S)
             summary.exit_codes["field"] = -9 if code is None else code
@@ -739,13 +749,14 @@ def run_team(
     multicast: bool = False,
     on_progress: Callable[[str], None] | None = None,
     keep_logs: Path | None = None,
-    histories: dict[int, Any] | None = None,
+    on_telemetry: Callable[[int, protocol.Telemetry], object] | None = None,
     stages: list[Stage] | None = None,
 ) -> TeamSummary:
     """Run the team in this process's network namespace (see the module docstring);
-    ``multicast`` needs a namespace of its own (``racbot-sim team`` re-runs itself in
-    one: :func:`team_namespace`). ``histories``: robot id -> TelemetryHistory, fed for a
-    view; ``stages``: another choreography than :func:`~sim.team_plan.team_plan` (tests).
+    ``multicast`` needs a namespace of its own (``racbot-sim team`` re-runs itself in one:
+    :func:`team_namespace`). ``on_telemetry(robot_id, telemetry)``: every Telemetry the
+    brain hears once every robot is localised (for a view; on the run's thread);
+    ``stages``: another choreography than :func:`~sim.team_plan.team_plan` (tests).
     Raises TeamError."""
     from racbotd.eventloop import loop_factory
 
@@ -754,7 +765,7 @@ def run_team(
         return runner.run(
             _run(
                 robots, duration_s, rate_hz, card_rate_hz, multicast,
-                on_progress or (lambda _line: None), keep_logs, histories, stages,
+                on_progress or (lambda _line: None), keep_logs, on_telemetry, stages,
             )
         )  # fmt: skip
 
@@ -865,7 +876,7 @@ def team_command(args: argparse.Namespace) -> int:
     if mode == "multicast" and not args.inside_namespace:
         return _reexec_in_namespace()
     say = (lambda _line: None) if args.json else (lambda line: print(line, flush=True))
-    histories = _histories(args.robots) if (args.viz or args.png) else None
+    view = _TeamFeed(args.robots) if (args.viz or args.png) else None
     kwargs = dict(
         duration_s=args.duration,
         rate_hz=args.rate_hz,
@@ -873,20 +884,21 @@ def team_command(args: argparse.Namespace) -> int:
         multicast=mode == "multicast",
         on_progress=say,
         keep_logs=Path(args.keep_logs) if args.keep_logs else None,
-        histories=histories,
+        on_telemetry=None if view is None else view.offer,
     )
     try:
         if args.viz:
-            summary = _with_window(args.robots, kwargs, histories)
+            assert view is not None
+            summary = _with_window(args.robots, kwargs, view)
         else:
             summary = run_team(args.robots, **kwargs)  # type: ignore[arg-type]
     except TeamError as exc:
         print(f"racbot-sim team: error: {exc}", file=sys.stderr)
         return 1
-    if args.png and histories is not None:
+    if args.png and view is not None:
         from racbotd.viz.team import render_team_snapshot
 
-        render_team_snapshot(histories, args.png)
+        render_team_snapshot(view.histories(), args.png)
         say(f"team view written to {args.png}")
     if args.json:
         print(json.dumps(summary.as_dict()))
@@ -902,13 +914,30 @@ def team_command(args: argparse.Namespace) -> int:
     return 0 if not summary.failures else 1
 
 
-def _histories(robots: int) -> dict[int, Any]:
-    from racbotd.viz.history import TelemetryHistory
+class _TeamFeed:
+    """Telemetry from the run's thread to the view's: :meth:`offer` queues (a bounded deque,
+    thread-safe append), :meth:`histories` drains into the trails on the caller's thread,
+    so the view never reads a trail while it grows."""
 
-    return {i: TelemetryHistory() for i in range(robots)}
+    def __init__(self, robots: int) -> None:
+        from racbotd.viz.history import TelemetryHistory
+
+        self._queue: collections.deque[tuple[int, protocol.Telemetry]] = collections.deque(
+            maxlen=10_000
+        )
+        self._histories = {i: TelemetryHistory() for i in range(robots)}
+
+    def offer(self, robot_id: int, telemetry: protocol.Telemetry) -> None:
+        self._queue.append((robot_id, telemetry))
+
+    def histories(self) -> dict[int, Any]:
+        while self._queue:
+            robot_id, telemetry = self._queue.popleft()
+            self._histories[robot_id].add(telemetry)
+        return self._histories
 
 
-def _with_window(robots: int, kwargs: dict[str, Any], histories: Any) -> TeamSummary:
+def _with_window(robots: int, kwargs: dict[str, Any], view: _TeamFeed) -> TeamSummary:
     """The run in a thread, the team view's window in this one (GUIs want the main thread);
     the window stays after the run until it is closed."""
     from racbotd.viz.team import run_team_window
@@ -923,7 +952,7 @@ def _with_window(robots: int, kwargs: dict[str, Any], histories: Any) -> TeamSum
 
     thread = threading.Thread(target=work, name="team-run", daemon=True)
     thread.start()
-    run_team_window(lambda: histories, title=f"racbot team of {robots}")
+    run_team_window(view.histories, title=f"racbot team of {robots}")
     thread.join()
     if "error" in result:
         raise result["error"]
@@ -943,6 +972,21 @@ def _reexec_in_namespace() -> int:
     except (OSError, subprocess.SubprocessError) as exc:
         print(f"racbot-sim team: error: cannot make the team's namespace: {exc}", file=sys.stderr)
         return 1
+
+
+def _bounded(low: float, high: float, unit: str) -> Callable[[str], float]:
+    """An argparse type: a number in [low, high] (``low`` excluded when it is 0)."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        if not (low < value if low == 0.0 else low <= value) or not value <= high:
+            raise argparse.ArgumentTypeError(f"{value:g} {unit} is outside {low:g}..{high:g}")
+        return value
+
+    return parse
 
 
 def _robots(text: str) -> int:
@@ -968,16 +1012,16 @@ def add_parser(commands: argparse._SubParsersAction) -> argparse.ArgumentParser:
     )
     team.add_argument("--robots", type=_robots, default=5, help="team size (default 5)")
     team.add_argument(
-        "--duration", type=float, default=None, metavar="S",
+        "--duration", type=_bounded(0.0, 3600.0, "s"), default=None, metavar="S",
         help="stop the choreography after S seconds (the team Halt still comes)",
     )  # fmt: skip
     team.add_argument("--json", action="store_true", help="one JSON object on stdout")
     team.add_argument(
-        "--rate-hz", type=float, default=DEFAULT_RATE_HZ,
+        "--rate-hz", type=_bounded(100.0, 1000.0, "Hz"), default=DEFAULT_RATE_HZ,
         help=f"the daemons' control rate (default {DEFAULT_RATE_HZ:g} Hz)",
     )  # fmt: skip
     team.add_argument(
-        "--card-rate-hz", type=float, default=DEFAULT_CARD_RATE_HZ,
+        "--card-rate-hz", type=_bounded(500.0, 10000.0, "Hz"), default=DEFAULT_CARD_RATE_HZ,
         help=f"the field's step rate (default {DEFAULT_CARD_RATE_HZ:g} Hz)",
     )  # fmt: skip
     team.add_argument(

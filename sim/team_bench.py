@@ -1,8 +1,9 @@
 """``racbot-sim bench --team``: what a team costs on this machine, per robot, by team size.
 
 Runs :func:`sim.team.run_team` for each size of :data:`SIZES` at the team's control rate
-(:data:`sim.team.DEFAULT_RATE_HZ`), and the largest size again at the robots' own rate
-(1 kHz), so the table shows both what the machine holds and where it stops holding.
+(:data:`sim.team.DEFAULT_RATE_HZ`), and the largest size again at 500 Hz and at the robots'
+own rate (1 kHz), so the table shows both what the machine holds and where it stops
+holding (:func:`verdict`).
 Per run: CPU per robot (its daemon and control loop, mean over the robots), PSS per robot,
 the missed ticks of the worst robot and of the team, the field's, vision's and brain's CPU,
 all processes together, the collisions, whether the run passed. ``--markdown FILE``
@@ -69,18 +70,92 @@ def _row(robots: int, rate_hz: float, card_rate_hz: float, multicast: bool) -> d
 
 def measure_team(
     sizes: tuple[int, ...] = SIZES,
+    rounds: int = 3,
     multicast: bool = False,
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
-    """One team run per size at the team rate, then the largest at the robots' own rate."""
+    """Team runs: each size at the team rate, the largest also at :data:`HIGHER_RATES_HZ`;
+    ``rounds`` times over, the configurations alternating so each sees the same machine.
+    A row is the median of its rounds (missed ticks: the sum; passed: every round)."""
     say = progress or (lambda _text: None)
-    rows = []
-    plan = [(n, DEFAULT_RATE_HZ) for n in sizes] + [(max(sizes), OWN_RATE_HZ)]
-    for robots, rate in plan:
-        say(f"team: {robots} robot(s) at {rate:g} Hz ...")
-        rows.append(_row(robots, rate, DEFAULT_CARD_RATE_HZ, multicast))
-        say(f"team: {robots} robot(s) at {rate:g} Hz: {_brief(rows[-1])}")
-    return {"team_runs": rows, "cores": os.cpu_count(), "written_utc": time.gmtime()[:6]}
+    plan = [(n, DEFAULT_RATE_HZ) for n in sizes] + [(max(sizes), r) for r in HIGHER_RATES_HZ]
+    runs: dict[tuple[int, float], list[dict[str, Any]]] = {key: [] for key in plan}
+    for round_index in range(rounds):
+        for robots, rate in plan:
+            say(f"team: {robots} robot(s) at {rate:g} Hz (round {round_index + 1} of {rounds}) ...")
+            row = _row(robots, rate, DEFAULT_CARD_RATE_HZ, multicast)
+            runs[(robots, rate)].append(row)
+            say(f"team: {robots} robot(s) at {rate:g} Hz: {_brief(row)}")
+    rows = [_median_row(runs[key]) for key in plan]
+    for row in rows:
+        row["verdict"] = verdict(row, os.cpu_count() or 1)
+    return {
+        "team_runs": rows,
+        "team_rounds": {f"{n}@{r:g}": runs[(n, r)] for n, r in plan},
+        "rounds": rounds,
+        "cores": os.cpu_count(),
+    }
+
+
+def _median_row(rounds: list[dict[str, Any]]) -> dict[str, Any]:
+    """One row of several rounds of a configuration (an error round counts as failed)."""
+    good = [r for r in rounds if "error" not in r]
+    if not good:
+        return dict(rounds[0])
+    row = dict(good[0])
+    for key in MEDIAN_KEYS:
+        values = [r[key] for r in good if r.get(key) is not None]
+        row[key] = statistics.median(values) if values else None
+    for key in ("missed_ticks", "ticks", "collisions"):
+        row[key] = sum(r[key] for r in good)
+    row["missed_tick_fraction_worst"] = max(
+        (
+            r["missed_tick_fraction_worst"]
+            for r in good
+            if r["missed_tick_fraction_worst"] is not None
+        ),
+        default=None,
+    )
+    row["faults"] = sorted({f for r in good for f in r["faults"]})
+    row["passed"] = len(good) == len(rounds) and all(r["passed"] for r in good)
+    row["failures"] = [f for r in rounds for f in r.get("failures", [r.get("error", "")])][:3]
+    row["rounds"] = len(rounds)
+    return row
+
+
+MEDIAN_KEYS = (
+    "robot_cpu_percent",
+    "robot_pss_mb",
+    "field_cpu_percent",
+    "field_late_steps",
+    "vision_cpu_percent",
+    "brain_cpu_percent",
+    "total_cpu_percent",
+    "run_s",
+)
+HIGHER_RATES_HZ = (500.0, OWN_RATE_HZ)
+"""The largest team is also measured at these control rates."""
+HOLDS_MISSED_FRACTION = 0.005
+HOLDS_CPU_SHARE = 0.8
+"""A configuration *holds* on this machine when every round passed, no robot missed more
+than HOLDS_MISSED_FRACTION of its deadlines, and the whole team took less than
+HOLDS_CPU_SHARE of the machine (the rest for the OS, the hypervisor and its neighbours)."""
+
+
+def verdict(row: dict[str, Any], cores: int) -> str:
+    """``holds`` or why the configuration does not hold (see HOLDS_*)."""
+    if "error" in row:
+        return f"does not run: {row['error']}"
+    reasons = []
+    if not row["passed"]:
+        reasons.append("a run failed")
+    worst = row["missed_tick_fraction_worst"]
+    if worst is None or worst > HOLDS_MISSED_FRACTION:
+        reasons.append(f"a robot missed {'?' if worst is None else f'{worst:.2%}'} of its ticks")
+    total = row["total_cpu_percent"]
+    if total is None or total > HOLDS_CPU_SHARE * 100 * cores:
+        reasons.append(f"the team took {_n(total)} % of {100 * cores} %")
+    return "holds" if not reasons else "does not hold: " + "; ".join(reasons)
 
 
 def _brief(row: dict[str, Any]) -> str:
@@ -106,13 +181,20 @@ def format_team_section(results: dict[str, Any], command: str) -> str:
         "## Team",
         "",
         f"Written by `{command}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}: "
-        "one `racbot-sim team` run per row (formation, swaps, team Halt; authenticated; "
-        f"the field at {DEFAULT_CARD_RATE_HZ:g} Hz). CPU in % of one core ({cores} cores = "
-        f"{100 * (cores or 1)} %); per robot = its daemon and control loop, mean over the "
-        "robots; missed = deadlines the control loops skipped (their own counters).",
+        f"`racbot-sim team` runs (formation, swaps, team Halt; authenticated; the field at "
+        f"{DEFAULT_CARD_RATE_HZ:g} Hz), {results.get('rounds')} rounds, the configurations "
+        "alternating; a row is the median of its rounds (missed ticks: their sum; the worst "
+        "robot: the largest fraction of any round). CPU in % of one core "
+        f"({cores} cores = {100 * (cores or 1)} %); per robot = its daemon and control loop, "
+        "mean over the robots; missed = deadlines the control loops skipped (their own "
+        f"counters). A configuration holds when every round passed, no robot missed more "
+        f"than {HOLDS_MISSED_FRACTION:.1%} of its ticks and the team took less than "
+        f"{HOLDS_CPU_SHARE:.0%} of the machine. Every round is in `racbot-sim bench --team "
+        "--json` (`team_rounds`).",
         "",
         "| robots | rate [Hz] | CPU / robot | PSS / robot [MiB] | missed ticks (team) | "
-        "worst robot | field CPU | vision CPU | brain CPU | all CPU | collisions | passed |",
+        "worst robot | field CPU | vision CPU | brain CPU | all CPU | collisions | "
+        "on this machine |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for row in results["team_runs"]:
@@ -126,8 +208,7 @@ def format_team_section(results: dict[str, Any], command: str) -> str:
             f"{_n(row['robot_pss_mb'])} | {row['missed_ticks']} / {row['ticks']} | "
             f"{'-' if worst is None else f'{worst:.2%}'} | {_n(row['field_cpu_percent'])} | "
             f"{_n(row['vision_cpu_percent'])} | {_n(row['brain_cpu_percent'])} | "
-            f"{_n(row['total_cpu_percent'])} | {row['collisions']} | "
-            f"{'yes' if row['passed'] else '**no**'} |"
+            f"{_n(row['total_cpu_percent'])} | {row['collisions']} | {row['verdict']} |"
         )
     lines += ["", END]
     return "\n".join(lines)

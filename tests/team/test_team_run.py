@@ -55,7 +55,7 @@ def test_two_robots_play_the_choreography_and_the_view_draws_both(tmp_path: Path
 
     histories = {i: TelemetryHistory() for i in range(2)}
     lines: list[str] = []
-    summary = run_team(2, on_progress=lines.append, histories=histories)
+    summary = run_team(2, on_progress=lines.append, on_telemetry=lambda i, t: histories[i].add(t))
     data = summary.as_dict()
     _expect_a_clean_run(data, 2)
     assert [s["name"] for s in data["stages"]] == [
@@ -85,7 +85,7 @@ def test_a_robot_driven_into_another_shows_as_a_collision_and_fails_the_run() ->
             {0: Spot(b.x_m, b.y_m), 1: Spot(b.x_m, b.y_m, 0.0)},
         )
     ]
-    summary = run_team(2, duration_s=8.0, stages=crash)
+    summary = run_team(2, duration_s=5.0, stages=crash)
     assert summary.collisions["robot_robot"] >= 1, summary.collisions
     events = summary.collisions["events"]
     assert events and sorted(events[0]["robots"]) == [0, 1]
