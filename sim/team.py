@@ -69,8 +69,10 @@ __all__ = [
 ]
 
 DEFAULT_RATE_HZ = 250.0
-"""Control rate of a team run [Hz] (the robot's own is 1 kHz): what five daemons, their
-field, the vision and the brain hold on a 2-core machine (BENCHMARKS.md, "Team")."""
+"""Control rate of a team run [Hz] (the robot's own is 1 kHz). ``racbot-sim bench --team``
+on this 2-core machine: five robots at 250 Hz take ~137 % of the 200 %, at 500 Hz ~150 %
+(one round 198 %), at 1 kHz the machine is saturated and a start can fail (BENCHMARKS.md,
+"Team"); 250 Hz keeps the headroom a busy machine needs."""
 DEFAULT_CARD_RATE_HZ = 1000.0
 """The field's step rate in a team run [Hz] (one card alone: 2 kHz)."""
 GROUP = "239.255.74.11"
