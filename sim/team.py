@@ -681,11 +681,13 @@ async def _run(
             keep_logs.mkdir(parents=True, exist_ok=True)
             for log in tmp.glob("*.log"):
                 shutil.copy(log, keep_logs / log.name)
-        if failed_run:
-            for proc in procs:
-                tail = proc.log_tail(600).strip()
-                if tail:
-                    on_progress(f"--- {proc.name} log tail ---\n{tail}")
+        if failed_run:  # a start-up failure or an interrupt: no verdict, no directory kept
+            if isinstance(sys.exc_info()[1], TeamError):
+                for proc in procs:
+                    tail = proc.log_tail(600).strip()
+                    if tail:
+                        on_progress(f"--- {proc.name} log tail ---\n{tail}")
+            shutil.rmtree(tmp, ignore_errors=True)
     summary.failures = judge(summary)
     if summary.failures and keep_logs is None:
         summary.logs_dir = str(tmp)
@@ -897,6 +899,9 @@ def team_command(args: argparse.Namespace) -> int:
     except TeamError as exc:
         print(f"racbot-sim team: error: {exc}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:  # every process of the team was stopped on the way out
+        print("racbot-sim team: interrupted", file=sys.stderr)
+        return 130
     if args.png and view is not None:
         from racbotd.viz.team import render_team_snapshot
 
@@ -970,7 +975,12 @@ def _reexec_in_namespace() -> int:
             if argv[0] == sys.executable:
                 argv += ["-m", "sim.cli"]
             command = ["ip", "netns", "exec", name, *argv, *sys.argv[1:], "--inside-namespace"]
-            return subprocess.run(command, check=False).returncode
+            process = subprocess.Popen(command)
+            while True:
+                try:
+                    return process.wait()
+                except KeyboardInterrupt:  # the team inside got the same Ctrl-C: it stops
+                    continue
     except (OSError, subprocess.SubprocessError) as exc:
         print(f"racbot-sim team: error: cannot make the team's namespace: {exc}", file=sys.stderr)
         return 1

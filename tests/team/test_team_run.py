@@ -72,7 +72,9 @@ def test_two_robots_play_the_choreography_and_the_view_draws_both(tmp_path: Path
     assert png.stat().st_size > 10_000
 
 
-def test_a_robot_driven_into_another_shows_as_a_collision_and_fails_the_run() -> None:
+def test_a_robot_driven_into_another_shows_as_a_collision_and_fails_the_run(
+    tmp_path: Path,
+) -> None:
     b = lineup(2)[1]
     # Robot 0 is sent to robot 1's place; robot 1 is told to stay where it is.
     crash = [
@@ -85,12 +87,14 @@ def test_a_robot_driven_into_another_shows_as_a_collision_and_fails_the_run() ->
             {0: Spot(b.x_m, b.y_m), 1: Spot(b.x_m, b.y_m, 0.0)},
         )
     ]
-    summary = run_team(2, duration_s=5.0, stages=crash)
+    # A failed run keeps its logs: here in tmp_path, not in a directory of its own.
+    summary = run_team(2, duration_s=5.0, stages=crash, keep_logs=tmp_path)
     assert summary.collisions["robot_robot"] >= 1, summary.collisions
     events = summary.collisions["events"]
     assert events and sorted(events[0]["robots"]) == [0, 1]
     assert any("collisions" in failure for failure in summary.failures)
     assert summary.stages[0]["status"] == "cut"  # robot 0 never got there
+    assert summary.logs_dir is None and (tmp_path / "field.log").exists()
 
 
 def test_the_five_robot_run_as_a_command_gives_its_json() -> None:
