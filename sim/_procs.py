@@ -16,6 +16,7 @@ __all__ = [
     "LoggedProcess",
     "child_env",
     "free_port",
+    "free_udp_port",
     "rss_mb",
     "spawn_logged",
     "stable_port",
@@ -30,6 +31,13 @@ SYSTEMD_VARS = ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID", "JOURNAL_STREA
 def free_port(host: str = "127.0.0.1") -> int:
     """A TCP port free on ``host`` now (bound to 0 and released: a child binds it next)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        probe.bind((host, 0))
+        return int(probe.getsockname()[1])
+
+
+def free_udp_port(host: str = "127.0.0.1") -> int:
+    """A UDP port free on ``host`` now (a child binds it next)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
         probe.bind((host, 0))
         return int(probe.getsockname()[1])
 

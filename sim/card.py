@@ -52,14 +52,9 @@ FILE (aside, then renamed), for a caller whose stdout is elsewhere
 configuration's control loop and takes the first configuration's real-time priority.
 Late steps are logged by the first card only (the cards of a field are late together).
 
-What one step thread holds (2-core machine shared with a running demo; CPU of the process
-from /proc/PID/stat over 10 s, no host driving the cards): at 2 kHz N = 1: 17 % of a core
-(``racbot-sim card``: 16 %), N = 2: 22 %, N = 5: 45 %, N = 8: 58 % (step p99 470 us of the
-500 us period), N = 12: 84 % (p99 558 us: the limit); at 1 kHz N = 1: 10 %, N = 2: 20 %,
-N = 5: 27 %, N = 16: 66 % (p99 1.04 ms: the limit). A card costs ~30 us a step; a daemon
-writing its registers every tick adds to that. Late steps (later than 2 periods) were at
-most 0.3 % of the steps in every run, for one card as for twelve: the busy machine's, not
-the field's. So: up to 8 cards at 2 kHz, up to 16 at 1 kHz (``sim.card_rate_hz``).
+What one step thread holds: a card costs some tens of microseconds a step, so the step
+thread's CPU grows with N; ``racbot-sim bench --team`` measures the field of a running team
+(``field_cpu_percent``, ``field_late_steps``); a team runs its field at 1 kHz.
 
 Clock: a step every 1/``sim.card_rate_hz`` s (default 2 kHz) on absolute CLOCK_MONOTONIC
 deadlines, read from a blocking timerfd by a thread of its own (an asyncio timer cost ~50 us

@@ -38,7 +38,6 @@ import os
 import random
 import shutil
 import signal
-import socket
 import sys
 import tempfile
 import time
@@ -52,7 +51,14 @@ import tomli_w
 import protocol
 from racbotd.control_client import ControlClient, ControlSocketError
 from racbotd.fpga.simcard import SimCardError
-from sim._procs import LoggedProcess, free_port, spawn_logged, stop_logged, stop_process
+from sim._procs import (
+    LoggedProcess,
+    free_port,
+    free_udp_port,
+    spawn_logged,
+    stop_logged,
+    stop_process,
+)
 from sim.card import spawn_card
 from sim.impair import NetworkProfile, TcpImpairProxy, UdpImpairProxy, get_profile
 from sim.scenario import Scenario, demo_scenario_path, load_scenario
@@ -201,13 +207,6 @@ def demo_config(tmp: Path, network: DemoNetwork, truth_port: int) -> dict[str, A
     }
 
 
-def _free_udp_port(host: str = "127.0.0.1") -> int:
-    """A UDP port free on ``host`` now (the vision binds it next)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-        probe.bind((host, 0))
-        return int(probe.getsockname()[1])
-
-
 def format_network(summary: LiveDemoSummary) -> list[str]:
     """Lines describing the proxies' counters (none for ``--network none``)."""
     lines = []
@@ -267,7 +266,7 @@ async def _run(
     impaired = get_profile(network).name != "none"
     tmp = Path(tempfile.mkdtemp(prefix="racbot-demo-"))
     brain_port = free_port()
-    vision_port = _free_udp_port() if impaired else free_port()
+    vision_port = free_udp_port() if impaired else free_port()
     truth_port = free_port()
     control_path = str(tmp / "control.sock")
     card_path = str(tmp / "card")

@@ -107,6 +107,22 @@ def namespace_pair(tag: str) -> Iterator[NamespacePair]:
                 _ip("netns", "del", name)
 
 
+@contextlib.contextmanager
+def loopback_namespace(tag: str) -> Iterator[str]:
+    """One fresh namespace (loopback up, multicast routed on it) for a run whose every
+    process is started inside it (``racbot-sim team``), deleted on exit; yields its name."""
+    name = f"rb{tag}-{os.getpid() % 100000}"
+    _ip("netns", "add", name)
+    try:
+        _ip("link", "set", "lo", "up", namespace=name)
+        _ip("link", "set", "lo", "multicast", "on", namespace=name)
+        _ip("route", "add", "224.0.0.0/4", "dev", "lo", namespace=name)
+        yield name
+    finally:
+        with contextlib.suppress(OSError, subprocess.SubprocessError):
+            _ip("netns", "del", name)
+
+
 # --- the team's processes across the pair -----------------------------------------------------
 
 GROUP = "239.255.74.11"

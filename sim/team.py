@@ -9,9 +9,9 @@ What runs (every process of it on loopback, or inside a network namespace of its
    their N plants on one field where robots collide with each other and with the walls
    (:mod:`sim.field`), one ground-truth feed with every robot;
 2. one fake vision photographing the whole field: multicast to the team's group
-   (:data:`GROUP`) when this process can make a network namespace (root), every process then
-   started inside it (multicast never leaves it); else UDP unicast on loopback, each robot
-   subscribing (``--vision`` forces one);
+   (:data:`sim.netns.GROUP`) when this process can make a network namespace (root), every
+   process then started inside it (multicast never leaves it); else UDP unicast on
+   loopback, each robot subscribing (``--vision`` forces one);
 3. N racbotd daemons (``robot.id`` 0..N-1) on the sim backend, control loop at ``--rate-hz``;
 4. the brain: this process, on the brain library (:mod:`racbotd.brain`), authenticated,
    playing :mod:`sim.team_plan`: the robots leave the line-up, drive a formation through
@@ -55,7 +55,22 @@ import tomli_w
 
 import protocol
 from sim import procstat
-from sim._procs import LoggedProcess, free_port, spawn_logged, stop_logged, stop_process
+from sim._procs import (
+    LoggedProcess,
+    free_port,
+    free_udp_port,
+    spawn_logged,
+    stop_logged,
+    stop_process,
+)
+from sim.netns import (
+    BRAIN_PORT,
+    GROUP,
+    TRUTH_PORT,
+    VISION_PORT,
+    loopback_namespace,
+    namespaces_available,
+)
 from sim.team_plan import MAX_ROBOTS, Spot, Stage, final_spots, lineup, team_plan
 
 __all__ = [
@@ -75,10 +90,6 @@ on this 2-core machine: five robots at 250 Hz take ~137 % of the 200 %, at 500 H
 "Team"); 250 Hz keeps the headroom a busy machine needs."""
 DEFAULT_CARD_RATE_HZ = 1000.0
 """The field's step rate in a team run [Hz] (one card alone: 2 kHz)."""
-GROUP = "239.255.74.11"
-"""The team's vision multicast group inside the namespace (administratively scoped)."""
-BRAIN_PORT, VISION_PORT, TRUTH_PORT = 7410, 7411, 7412
-"""Fixed ports inside the team's own namespace (nothing else listens there)."""
 START_TIMEOUT_S = 90.0
 """Bound on the start-up (every daemon connected and localised; a loaded 2-core machine)."""
 STOP_TIMEOUT_S = 15.0
@@ -373,16 +384,16 @@ class _Play:
         await asyncio.gather(
             *(self._send(self.state[i], message) for i, message in stage.commands.items())
         )
-        timeout_s = started + STAGE_TIMEOUT_S
+        give_up_s = started + STAGE_TIMEOUT_S
         bounds = (SETTLED_M, SETTLED_MPS) if last else (ARRIVE_M, ARRIVE_MPS)
         while True:
             self._observe()
             waiting = [i for i, goal in stage.goals.items() if not self._arrived(i, goal, *bounds)]
             now = time.monotonic()
-            if not waiting or now >= timeout_s or now >= deadline_s:
+            if not waiting or now >= give_up_s or now >= deadline_s:
                 break
             await asyncio.sleep(0.02)
-        status = "arrived" if not waiting else "late" if now >= timeout_s else "cut"
+        status = "arrived" if not waiting else "late" if now >= give_up_s else "cut"
         return {
             "name": stage.name,
             "duration_s": round(now - started, 3),
@@ -553,7 +564,7 @@ async def _run(
     if multicast:
         links = _Links(BRAIN_PORT, VISION_PORT, TRUTH_PORT, True)
     else:
-        links = _Links(free_port(), _free_udp_port(), free_port(), False)
+        links = _Links(free_port(), free_udp_port(), free_port(), False)
     key_path = tmp / "team.key"
     write_key_file(key_path)
     key = load_key_file(key_path)
@@ -736,14 +747,6 @@ def _steal_s() -> float | None:
         return None
 
 
-def _free_udp_port() -> int:
-    import socket
-
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-        probe.bind(("127.0.0.1", 0))
-        return int(probe.getsockname()[1])
-
-
 def run_team(
     robots: int,
     *,
@@ -758,8 +761,8 @@ def run_team(
 ) -> TeamSummary:
     """Run the team in this process's network namespace (see the module docstring);
     ``multicast`` needs a namespace of its own (``racbot-sim team`` re-runs itself in one:
-    :func:`team_namespace`). ``on_telemetry(robot_id, telemetry)``: every Telemetry the
-    brain hears once every robot is localised (for a view; on the run's thread);
+    :func:`sim.netns.loopback_namespace`). ``on_telemetry(robot_id, telemetry)``: every
+    Telemetry the brain hears once every robot is localised (for a view; on the run's thread);
     ``stages``: another choreography than :func:`~sim.team_plan.team_plan` (tests).
     Raises TeamError."""
     from racbotd.eventloop import loop_factory
@@ -777,33 +780,11 @@ def run_team(
 # --- a namespace of its own ------------------------------------------------------------------
 
 
-@contextlib.contextmanager
-def team_namespace() -> Any:
-    """A fresh network namespace (loopback up, multicast routed on it) for one team run,
-    deleted on exit; yields its name."""
-    name = f"rbteam-{os.getpid()}"
-
-    def ip(*args: str) -> None:
-        subprocess.run(["ip", *args], check=True, capture_output=True, timeout=10.0)
-
-    ip("netns", "add", name)
-    try:
-        ip("-n", name, "link", "set", "lo", "up")
-        ip("-n", name, "link", "set", "lo", "multicast", "on")
-        ip("-n", name, "route", "add", "224.0.0.0/4", "dev", "lo")
-        yield name
-    finally:
-        with contextlib.suppress(OSError, subprocess.SubprocessError):
-            ip("netns", "del", name)
-
-
 def _vision_mode(requested: str) -> str:
     """``multicast`` or ``unicast`` for ``auto``/the requested mode; TeamError when
     multicast was asked for and no namespace can be made."""
     if requested == "unicast":
         return "unicast"
-    from sim.netns import namespaces_available
-
     reason = namespaces_available()
     if reason is None:
         return "multicast"
@@ -970,7 +951,7 @@ def _reexec_in_namespace() -> int:
     """Run this very command again inside a fresh namespace (every process of the team is
     started in there, so its multicast never leaves it); its exit status."""
     try:
-        with team_namespace() as name:
+        with loopback_namespace("team") as name:
             argv = [sys.argv[0] if sys.argv[0].endswith("racbot-sim") else sys.executable]
             if argv[0] == sys.executable:
                 argv += ["-m", "sim.cli"]

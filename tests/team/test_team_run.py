@@ -61,10 +61,9 @@ def test_two_robots_play_the_choreography_and_the_view_draws_both(tmp_path: Path
     assert [s["name"] for s in data["stages"]] == [
         "formation", "swap: out", "swap: across", "swap: in"
     ]  # fmt: skip
-    # The swap traded places: robot 0 ends where robot 1's formation place was (y > 0).
-    assert summary.per_robot[0].final_pose_error_m is not None
     assert any(line.startswith("t=") for line in lines)  # a progress line a second
-    # The view, fed from the brain's Telemetry: both robots, their paths.
+    # The view, fed from the brain's Telemetry: both robots, their paths; the swap traded
+    # places (robot 0 started lowest in y and ends above robot 1).
     assert all(h.count > 20 for h in histories.values())
     assert histories[0].latest is not None and histories[0].latest.pose.y_m > 0.0
     assert histories[1].latest is not None and histories[1].latest.pose.y_m < 0.0
