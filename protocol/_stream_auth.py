@@ -170,6 +170,7 @@ class StreamSubscriber:
             raise ValueError(f"nonce must be {NONCE_BYTES} bytes, got {len(self.nonce)}")
         """Our current Hello nonce (changes every time a new stream is adopted)."""
         self.stream_nonce: bytes | None = None
+        self._previous_nonce: bytes | None = None  # the nonce the adopted stream answered
         self._stream_key: bytes | None = None
         self._window = ReplayWindow(window)
 
@@ -206,8 +207,22 @@ class StreamSubscriber:
         self.stream_nonce = stream_nonce
         self._stream_key = stream_key(self._key, self.peer_role, stream_nonce)
         self._window = ReplayWindow(self.window_size)
-        self.nonce = new_nonce()
+        self._previous_nonce, self.nonce = self.nonce, new_nonce()
         return True
+
+    def open_repeated_answer(self, payload: bytes | bytearray | memoryview) -> bytes:
+        """An answer bound to the nonce the adopted stream answered; else AuthFailed.
+
+        A Hello sent twice before its answer came back is answered twice; the second answer
+        arrives after :meth:`adopt` drew a new nonce. The caller drops it if its ``auth`` is
+        the adopted stream (nothing new), and refuses it otherwise: an answer to an older
+        nonce must never bring in another stream.
+        """
+        body, tag = _split(payload)
+        previous = self._previous_nonce
+        if previous is None or not hmac.compare_digest(answer_tag(self._key, previous, body), tag):
+            raise AuthFailed("not an answer to the Hello the adopted stream answered")
+        return body
 
     def open(self, payload: bytes | bytearray | memoryview) -> bytes:
         """A frame's map if its tag verifies under the stream key; else AuthFailed.

@@ -31,6 +31,8 @@ HMAC-SHA256 tag; the session (:class:`protocol.Session`) tags and verifies, and 
 On UDP our Hellos carry a nonce, the service's answer bound to it keys its stream, and each
 frame must verify under the stream key and pass the replay window
 (:class:`protocol._stream_auth.StreamSubscriber`); a failing datagram is dropped and counted.
+Datagrams before the stream is keyed (a multicast group's frames) and a repeated answer to a
+Hello sent twice are dropped and counted apart: they are no sign of an attack.
 
 States (``LinkState``): ``down`` (not running, or waiting out a back-off), ``connecting``
 (TCP connect in progress; UDP: sending Hellos, nothing heard), ``handshake`` (TCP connected,
@@ -188,6 +190,11 @@ class LinkStats:
     """Of those, frames left incomplete for ``frame_timeout_s`` (slow-loris; TCP)."""
     auth_failures: int = 0
     """Frames (Hellos included) that failed authentication: no key, bad tag, replayed seq."""
+    frames_before_keyed: int = 0
+    """UDP datagrams that came before the vision's answer keyed its stream (a multicast
+    group's frames from the moment we join): dropped unverified, not failures."""
+    repeated_answers: int = 0
+    """UDP answers to a Hello of ours already answered (sent twice, answered twice): dropped."""
     dropped_out: int = 0
     """Outgoing frames dropped because the send queue was full (the oldest Telemetry first,
     an answer only when nothing else is queued; see ``queue_frame``)."""
@@ -806,6 +813,12 @@ class ClientLink:
         except AuthFailed:
             if self.url.is_multicast and _is_robot_hello(payload, self.limits):
                 return None  # a teammate's tagged subscription, looped back by the group
+            if not stream.keyed:
+                self._count_before_keyed()
+                return None
+            if self._is_repeated_answer(stream, payload):
+                self.stats.repeated_answers += 1
+                return None
             raise not_a_frame from None
         answer = decode_payload(body, self.limits)
         if not isinstance(answer, Hello):
@@ -813,6 +826,30 @@ class ClientLink:
         if stream.adopt(answer.auth):
             log.info("%s: keyed to the vision's stream", self.name)
         return answer
+
+    def _count_before_keyed(self) -> None:
+        """A datagram before the vision's answer keyed the stream: dropped unverified.
+
+        A multicast group carries the stream's frames from the moment we join, before our
+        first Hello is answered; they are not failures. Should the link never come up, a
+        vision with another key is the likely cause (the log says so once).
+        """
+        self.stats.frames_before_keyed += 1
+        if self.stats.frames_before_keyed == 1:
+            log.info(
+                "%s: frames arrive before the vision answered our Hello; dropped unverified "
+                "until it does (if it never does, the vision has another key)",
+                self.name,
+            )
+
+    def _is_repeated_answer(self, stream: StreamSubscriber, payload: memoryview) -> bool:
+        """Whether a datagram is a second answer to the Hello the adopted stream answered
+        (a Hello sent twice before its answer arrived), re-stating that same stream."""
+        try:
+            answer = decode_payload(stream.open_repeated_answer(payload), self.limits)
+        except ProtocolError:
+            return False
+        return isinstance(answer, Hello) and answer.auth == stream.stream_nonce
 
     def _heard(self, now_s: float) -> None:
         self._udp_last_s = now_s

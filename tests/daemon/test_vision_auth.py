@@ -16,6 +16,7 @@ import pytest
 import protocol
 from protocol._codec import encode_payload, frame_of
 from protocol._stream_auth import StreamPublisher
+from racbotd.daemon.links import ClientLink
 from sim.truth import ScriptedTruth
 from sim.vision_service import VisionService, VisionSettings
 from tests.daemon.test_links import Recorder, make_link, running, still_poses, wait_until
@@ -70,6 +71,25 @@ async def test_a_vision_without_our_key_is_never_subscribed(service_key, link_ke
     assert _frames(recorder) == []
 
 
+async def _tapped_link(
+    tap_protocol: type[asyncio.DatagramProtocol], recorder: Recorder
+) -> tuple[asyncio.DatagramTransport, ClientLink]:
+    """A loopback UDP tap (``tap_protocol`` relays between service and robot) and an
+    authenticated vision link subscribed through it."""
+    tap_socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tap_socket.bind(("127.0.0.1", 0))
+    tap_socket.setblocking(False)
+    loop = asyncio.get_running_loop()
+    tap, _ = await loop.create_datagram_endpoint(tap_protocol, sock=tap_socket)
+    link = make_link(
+        f"udp://127.0.0.1:{tap_socket.getsockname()[1]}",
+        recorder,
+        accept_role="vision",
+        auth_key=KEY,
+    )
+    return tap, link
+
+
 @pytest.mark.asyncio
 async def test_a_replayed_or_forged_datagram_is_dropped_and_counted():
     """An attacker on the network replays the service's datagrams and sends forged ones."""
@@ -79,10 +99,6 @@ async def test_a_replayed_or_forged_datagram_is_dropped_and_counted():
         ScriptedTruth(still_poses), FAST_CAMERA, key=KEY, tcp_port=None, udp_port=0
     ) as vision:
         # A tap between the service and the link: forward everything, keep a copy.
-        loop = asyncio.get_running_loop()
-        tap_socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        tap_socket.bind(("127.0.0.1", 0))
-        tap_socket.setblocking(False)
         robot_address: list[tuple[str, int]] = []
 
         class Tap(asyncio.DatagramProtocol):
@@ -98,13 +114,7 @@ async def test_a_replayed_or_forged_datagram_is_dropped_and_counted():
                     robot_address[:] = [addr]
                     self.transport.sendto(data, vision.udp_address)
 
-        tap, _ = await loop.create_datagram_endpoint(Tap, sock=tap_socket)
-        link = make_link(
-            f"udp://127.0.0.1:{tap_socket.getsockname()[1]}",
-            recorder,
-            accept_role="vision",
-            auth_key=KEY,
-        )
+        tap, link = await _tapped_link(Tap, recorder)
         try:
             async with running(link):
                 await wait_until(lambda: len(_frames(recorder)) >= 10)
@@ -131,3 +141,49 @@ async def test_a_replayed_or_forged_datagram_is_dropped_and_counted():
     )
     seqs = [frame.seq for frame in _frames(recorder)]
     assert len(seqs) == len(set(seqs)) and len(seqs) >= delivered
+
+
+@pytest.mark.asyncio
+async def test_frames_before_the_answer_and_a_repeated_answer_are_no_failures():
+    """A multicast group carries frames before our Hello is answered, and a Hello sent twice
+    is answered twice: both are dropped quietly (counted apart), never as auth failures.
+
+    A tap between service and link holds the service's first answer back, passes the next
+    three frames first, then the answer twice.
+    """
+    recorder = Recorder()
+    async with VisionService(
+        ScriptedTruth(still_poses), FAST_CAMERA, key=KEY, tcp_port=None, udp_port=0
+    ) as vision:
+        robot_address: list[tuple[str, int]] = []
+        held: list[bytes] = []
+        early_frames = 3
+
+        class Tap(asyncio.DatagramProtocol):
+            def connection_made(self, transport):
+                self.transport = transport
+                self.passed = 0
+
+            def datagram_received(self, data, addr):
+                if addr != vision.udp_address:
+                    robot_address[:] = [addr]
+                    self.transport.sendto(data, vision.udp_address)
+                elif not held:
+                    held.append(data)  # the answer to our first Hello
+                else:
+                    self.transport.sendto(data, robot_address[0])
+                    self.passed += 1
+                    if self.passed == early_frames:
+                        for _ in range(2):
+                            self.transport.sendto(held[0], robot_address[0])
+
+        tap, link = await _tapped_link(Tap, recorder)
+        try:
+            async with running(link):
+                await wait_until(lambda: len(_frames(recorder)) >= 10)
+                assert link.up
+        finally:
+            tap.close()
+    assert link.stats.auth_failures == 0 and link.stats.decode_errors == 0
+    assert link.stats.frames_before_keyed == early_frames
+    assert link.stats.repeated_answers == 1

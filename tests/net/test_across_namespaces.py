@@ -94,7 +94,8 @@ def test_the_demo_commands_run_across_hosts_authenticated(tmp_path):
     assert set(summary["errors"]) <= {"kicker_recharging", "fault_active"}, summary["errors"]
     assert summary["reply_ms"]["count"] == summary["commands_sent"] - summary["status_replies"]
     assert status is not None
-    assert status["status"]["counters"]["auth_failures"] == 0
+    counters = status["status"]["counters"]
+    assert counters["auth_failures"] == 0, {k: v for k, v in counters.items() if "auth" in k}
     assert status["status"]["links"]["vision"] == "up"  # the brain has ended by now
     pose = status["telemetry"]["pose"]
     assert math.hypot(pose["x_m"], pose["y_m"]) < 0.02, pose  # the final setPoint: home

@@ -54,6 +54,21 @@ def test_a_restarted_vision_is_adopted_and_an_old_answer_never_brings_the_old_st
         robot.open(first.seal(b"\x80"))
 
 
+def test_a_second_answer_to_the_same_hello_opens_only_as_a_repeat():
+    vision, robot = StreamPublisher(KEY), StreamSubscriber(KEY)
+    answer = _answer(vision, robot.nonce)
+    robot.open_answer(answer)
+    robot.adopt(vision.nonce)
+    with pytest.raises(AuthFailed, match="older Hello"):
+        robot.open_answer(answer)  # our nonce moved on
+    assert robot.open_repeated_answer(answer) == answer[:-32]
+    restarted = StreamPublisher(KEY)
+    robot.open_answer(_answer(restarted, robot.nonce))
+    robot.adopt(restarted.nonce)
+    with pytest.raises(AuthFailed, match="adopted stream"):
+        robot.open_repeated_answer(answer)  # two streams ago: refused
+
+
 def test_another_key_verifies_nothing():
     vision, robot = StreamPublisher(OTHER_KEY), StreamSubscriber(KEY)
     with pytest.raises(AuthFailed, match="does not verify"):
