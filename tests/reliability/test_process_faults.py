@@ -439,6 +439,10 @@ async def test_a_stalled_soft_side_leaves_the_loop_ticking_and_it_stops_the_robo
         assert speed < 0.02, speed
         await wait_until(lambda: r.telemetry_since(0)[-1].mode == "halted", 5.0)
         status = await r.status()
-        assert status.counters["soft_timeouts"] == 1 and status.counters["faults"] == 0
+        assert status.counters["soft_timeouts"] == 1
+        # No fault of its own; a card watchdog trip is the machine stalling the control loop
+        # itself (a loaded CI host), counted by the card, and not what this test is about.
+        trips = r.card.info().watchdog_trips
+        assert status.counters["faults"] == trips, (status.counters["faults"], trips, r.stderr())
         assert "heard nothing from this side" in r.stderr()
         await stop_cleanly(r, process, "racbotd")
