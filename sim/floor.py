@@ -9,10 +9,10 @@ deadlines, nothing else. Start jitter = wake-up (``time.monotonic_ns`` right aft
 - the deadline the read reported, as the control loop measures its own (its records'
 ``time_s - deadline_s``); deadlines that passed while the process was held up are
 ``overruns`` (the kernel's expiration count - 1, as the control loop's ``missed``). Prints
-one JSON line: ``p50``, ``p99``, ``max`` [us] (linear-interpolated percentiles, as numpy's
-default, which the daemon's statistics use), ``overruns``, ``ticks`` (deadlines in the run),
-``overrun_fraction``, ``duration_s``, ``rate_hz``, ``scheduling`` (what was obtained or
-refused, one line each) and ``policy`` (what the process ran under).
+one JSON line: ``p50``, ``p99``, ``max`` [us] (:mod:`racbotd.stats`' percentiles, linear
+interpolation as numpy's default, as the daemon's own statistics), ``overruns``, ``ticks``
+(deadlines in the run), ``overrun_fraction``, ``duration_s``, ``rate_hz``, ``scheduling``
+(what was obtained or refused, one line each) and ``policy`` (what the process ran under).
 
 ``python -m sim.floor hog --duration-s S``: one CPU-bound process on the normal scheduler
 (a pure-Python busy loop) that ends by itself after ``S`` seconds: the "one extra
@@ -26,25 +26,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 import time
 from array import array
 from types import SimpleNamespace
 
-__all__ = ["main", "percentile"]
+from racbotd.stats import summarize, table_figures
 
-
-def percentile(ordered: list[float] | array, q: float) -> float:
-    """The ``q`` percentile of sorted values, linear interpolation (numpy's default)."""
-    n = len(ordered)
-    if n == 0:
-        return math.nan
-    pos = q / 100.0 * (n - 1)
-    lo = math.floor(pos)
-    hi = min(lo + 1, n - 1)
-    return float(ordered[lo] + (ordered[hi] - ordered[lo]) * (pos - lo))
+__all__ = ["floor", "hog", "main"]
 
 
 def _scheduler(config_path: str | None) -> object:
@@ -84,11 +74,8 @@ def floor(rate_hz: float, duration_s: float, config_path: str | None) -> dict[st
         ran_under = policy(0)
         if qos_fd is not None:
             os.close(qos_fd)
-    samples = sorted(jitter_ns[:n])
     return {
-        "p50": percentile(samples, 50.0) / 1e3,
-        "p99": percentile(samples, 99.0) / 1e3,
-        "max": samples[-1] / 1e3 if samples else math.nan,
+        **table_figures(summarize(jitter_ns[:n], 1e-3)),  # ns -> us
         "overruns": overruns,
         "ticks": index,
         "overrun_fraction": overruns / max(1, index),

@@ -12,14 +12,12 @@ connection it made.
 from __future__ import annotations
 
 import collections
-import math
 from collections.abc import Collection, Iterable
 from dataclasses import dataclass, field
 from typing import Generic, TypeVar
 
-import numpy as np
-
 from protocol import Ack, Error, Status
+from racbotd.stats import summarize, table_figures
 
 __all__ = [
     "MAX_PENDING",
@@ -44,19 +42,11 @@ T = TypeVar("T")
 def summarize_ms(samples: Iterable[float]) -> dict[str, float]:
     """``{count, p50, p99, max}`` of round trips [ms]; NaN figures when there are none.
 
-    Percentiles interpolate linearly between ranks (numpy's default, as the daemon's own
-    jitter figures).
+    Percentiles are :mod:`racbotd.stats`' (linear interpolation between ranks, numpy's
+    default), as the daemon's own jitter figures.
     """
-    values = np.fromiter(samples, dtype=float)
-    if values.size == 0:
-        return {"count": 0, "p50": math.nan, "p99": math.nan, "max": math.nan}
-    p50, p99 = np.percentile(values, (50.0, 99.0))
-    return {
-        "count": int(values.size),
-        "p50": float(p50),
-        "p99": float(p99),
-        "max": float(values.max()),
-    }
+    summary = summarize(samples)
+    return {"count": summary["count"], **table_figures(summary)}
 
 
 @dataclass

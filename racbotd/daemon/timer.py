@@ -14,14 +14,16 @@ Two mechanisms, same semantics:
   deadline. Its resolution is the loop's: about 1 ms on uvloop, ~1 ms late on the stock loop
   (epoll's millisecond timeout is rounded up).
 
-On a shared machine, measure against a bare timer floor in the
-same run; :func:`measure_timer_jitter` does that (``python -m racbotd.daemon.timer``).
+On a shared machine, measure against a bare timer floor in the same run:
+``python -m sim.bench_timer`` does that for this timer alone (the test bench, not installed
+on the robot), ``racbot-sim bench`` for the daemon's control loop. Percentiles are
+:mod:`racbotd.stats`' (linear interpolation, numpy's default), as every figure the project
+reports.
 """
 
 from __future__ import annotations
 
 import asyncio
-import json
 import logging
 import math
 import os
@@ -34,13 +36,13 @@ from typing import Literal
 import numpy as np
 
 from racbotd.realtime.timerfd import timerfd_api, timerfd_available
+from racbotd.stats import summarize
 
 __all__ = [
     "LoopSnapshot",
     "LoopStatistics",
     "PeriodicTimer",
     "TickInfo",
-    "measure_timer_jitter",
     "timerfd_available",
 ]
 
@@ -156,11 +158,9 @@ class LoopStatistics:
         nan = math.nan
         if n == 0:
             return LoopSnapshot(nan, self.ticks, self.overruns, 0, *([nan] * 7))
-        jit = self._jitter_us[:n]
-        dur = self._duration_us[:n]
+        jit = summarize(self._jitter_us[:n])
+        dur = summarize(self._duration_us[:n])
         woke = self._woke_s[:n]
-        jp50, jp99 = np.percentile(jit, (50.0, 99.0))
-        dp50, dp99 = np.percentile(dur, (50.0, 99.0))
         span_s = float(woke.max() - woke.min())
         rate_hz = (n - 1) / span_s if n > 1 and span_s > 0.0 else nan
         return LoopSnapshot(
@@ -168,13 +168,13 @@ class LoopStatistics:
             ticks=self.ticks,
             overruns=self.overruns,
             window=n,
-            jitter_min_us=float(jit.min()),
-            jitter_p50_us=float(jp50),
-            jitter_p99_us=float(jp99),
-            jitter_max_us=float(jit.max()),
-            tick_p50_us=float(dp50),
-            tick_p99_us=float(dp99),
-            tick_max_us=float(dur.max()),
+            jitter_min_us=jit["min"],
+            jitter_p50_us=jit["p50"],
+            jitter_p99_us=jit["p99"],
+            jitter_max_us=jit["max"],
+            tick_p50_us=dur["p50"],
+            tick_p99_us=dur["p99"],
+            tick_max_us=dur["max"],
         )
 
 
@@ -341,160 +341,3 @@ class PeriodicTimer:
         finally:
             end_s = time.monotonic()
             self.stats.record(woke_s - deadline_s, end_s - woke_s, woke_s, missed)
-
-
-# --------------------------------------------------------------------------- benchmark
-
-
-def _summary(prefix: str, jitter_us: np.ndarray, overruns: int) -> dict[str, float]:
-    if jitter_us.size == 0:
-        mn = p50 = p99 = mx = math.nan
-    else:
-        p50, p99 = (float(v) for v in np.percentile(jitter_us, (50.0, 99.0)))
-        mn, mx = float(jitter_us.min()), float(jitter_us.max())
-    return {
-        f"{prefix}_min_us": mn,
-        f"{prefix}_p50_us": p50,
-        f"{prefix}_p99_us": p99,
-        f"{prefix}_max_us": mx,
-        f"{prefix}_overruns": float(overruns),
-        f"{prefix}_ticks": float(jitter_us.size),
-    }
-
-
-def _bare_floor(period_ns: int, duration_s: float) -> tuple[np.ndarray, int]:
-    """Blocking ``os.read`` on a timerfd, no event loop: the best this process can do."""
-    api = _timerfd_api()
-    fd = api.create(nonblocking=False)
-    n_max = int(duration_s * _NS_PER_S // period_ns)
-    jitter_us = np.empty(n_max)
-    overruns = 0
-    try:
-        t0_ns = time.monotonic_ns()
-        api.arm_absolute(fd, t0_ns + period_ns, period_ns)
-        index = n = 0
-        while index < n_max:
-            expirations = int.from_bytes(os.read(fd, 8), sys.byteorder)
-            woke_ns = time.monotonic_ns()
-            index += expirations
-            overruns += expirations - 1
-            jitter_us[n] = (woke_ns - t0_ns - index * period_ns) / 1e3
-            n += 1
-    finally:
-        os.close(fd)
-    return jitter_us[:n], overruns
-
-
-async def _scheduler_run(
-    rate_hz: float, duration_s: float, mechanism: Mechanism
-) -> tuple[np.ndarray, int, str]:
-    capacity = int(rate_hz * duration_s) + 16
-    timer = PeriodicTimer(rate_hz, lambda _info: None, mechanism=mechanism, stats_capacity=capacity)
-    timer.start()
-    try:
-        await asyncio.sleep(duration_s)
-    finally:
-        timer.stop()
-    return timer.stats.jitter_us(), timer.stats.overruns, timer.mechanism
-
-
-async def _sleep_run(period_ns: int, duration_s: float) -> tuple[np.ndarray, int]:
-    """The naive way: ``asyncio.sleep`` until each absolute deadline (skipping missed ones)."""
-    n_max = int(duration_s * _NS_PER_S // period_ns)
-    jitter_us = np.empty(n_max)
-    overruns = n = 0
-    t0_ns = time.monotonic_ns()
-    index = 1
-    while index <= n_max:
-        await asyncio.sleep(max(0.0, (t0_ns + index * period_ns - time.monotonic_ns()) / 1e9))
-        woke_ns = time.monotonic_ns()
-        # Same accounting as PeriodicTimer: the tick is the latest deadline passed at wake.
-        tick = max(index, (woke_ns - t0_ns) // period_ns)
-        overruns += tick - index
-        jitter_us[n] = (woke_ns - t0_ns - tick * period_ns) / 1e3
-        n += 1
-        index = tick + 1
-    return jitter_us[:n], overruns
-
-
-def _new_loop_factory(use_uvloop: bool) -> tuple[Callable[[], asyncio.AbstractEventLoop], str]:
-    if use_uvloop:
-        try:
-            import uvloop
-        except ImportError:
-            log.warning("uvloop unavailable; benchmarking the stock asyncio loop")
-        else:
-            return uvloop.new_event_loop, "uvloop"
-    return asyncio.new_event_loop, "asyncio"
-
-
-def measure_timer_jitter(
-    rate_hz: float = 1000.0,
-    duration_s: float = 3.0,
-    mechanism: str = "auto",
-    use_uvloop: bool = True,
-) -> dict[str, float]:
-    """Start jitter (wake - deadline) [us] of :class:`PeriodicTimer` against a bare timer floor.
-
-    Three phases of ``duration_s`` each, in this process, one after the other:
-    ``floor_*`` (blocking reads on a timerfd, no event loop; NaN where timerfd is missing),
-    ``scheduler_*`` (a PeriodicTimer with an empty ``on_tick`` in a fresh loop) and ``sleep_*``
-    (an absolute-deadline ``asyncio.sleep`` loop in a fresh loop of the same kind). Each phase
-    gives min/p50/p99/max [us], overruns and ticks; ``ratio_p99`` = scheduler p99 / floor p99.
-    ``uvloop`` is 1.0 when the loops were uvloop; ``timerfd`` 1.0 when the scheduler used it.
-    """
-    if mechanism not in ("auto", "timerfd", "call_at"):
-        raise ValueError(f"unknown mechanism {mechanism!r}")
-    period_ns = max(1, round(_NS_PER_S / rate_hz))
-    result: dict[str, float] = {"rate_hz": _NS_PER_S / period_ns, "duration_s": duration_s}
-
-    if timerfd_available():
-        floor_us, floor_over = _bare_floor(period_ns, duration_s)
-    else:
-        floor_us, floor_over = np.empty(0), 0
-    result |= _summary("floor", floor_us, floor_over)
-
-    factory, loop_name = _new_loop_factory(use_uvloop)
-    with asyncio.Runner(loop_factory=factory) as runner:
-        sched_us, sched_over, used = runner.run(
-            _scheduler_run(_NS_PER_S / period_ns, duration_s, mechanism)  # type: ignore[arg-type]
-        )
-    result |= _summary("scheduler", sched_us, sched_over)
-    with asyncio.Runner(loop_factory=factory) as runner:
-        sleep_us, sleep_over = runner.run(_sleep_run(period_ns, duration_s))
-    result |= _summary("sleep", sleep_us, sleep_over)
-
-    floor_p99 = result["floor_p99_us"]
-    result["ratio_p99"] = result["scheduler_p99_us"] / floor_p99 if floor_p99 > 0 else math.nan
-    result["uvloop"] = 1.0 if loop_name == "uvloop" else 0.0
-    result["timerfd"] = 1.0 if used == "timerfd" else 0.0
-    return result
-
-
-def _main(argv: list[str] | None = None) -> int:
-    """Print JSON: one :func:`measure_timer_jitter` result per (mechanism, loop) combination."""
-    import argparse
-
-    parser = argparse.ArgumentParser(prog="python -m racbotd.daemon.timer", description=__doc__)
-    parser.add_argument("--rate-hz", type=float, default=1000.0)
-    parser.add_argument("--duration-s", type=float, default=3.0)
-    parser.add_argument("--mechanism", choices=("all", "auto", "timerfd", "call_at"), default="all")
-    parser.add_argument("--loop", choices=("all", "uvloop", "asyncio"), default="all")
-    args = parser.parse_args(argv)
-    mechanisms = ["timerfd", "call_at"] if args.mechanism == "all" else [args.mechanism]
-    if "timerfd" in mechanisms and not timerfd_available():
-        mechanisms.remove("timerfd")
-    loops = ["uvloop", "asyncio"] if args.loop == "all" else [args.loop]
-    out = {
-        f"{mech}/{loop}": measure_timer_jitter(
-            args.rate_hz, args.duration_s, mech, use_uvloop=loop == "uvloop"
-        )
-        for mech in mechanisms
-        for loop in loops
-    }
-    print(json.dumps(out, indent=2))
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(_main())

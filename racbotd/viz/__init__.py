@@ -12,3 +12,28 @@ Modules, matplotlib-free ones first (importing them, or this package, never load
   :mod:`racbotd.viz.team`: drawing (the field and robot glyphs, the overview figure, the
   live view of one robot, the team view of several).
 """
+
+from __future__ import annotations
+
+import importlib.util
+
+__all__ = ["INSTALL_HINT", "matplotlib_missing"]
+
+INSTALL_HINT = (
+    "install racbotd[viz] (pip install 'racbotd[viz]'; from a checkout: pip install '.[viz]')"
+)
+"""What to do when matplotlib is absent: it is the ``viz`` extra, not on the robot by default."""
+
+
+def matplotlib_missing() -> str | None:
+    """None when matplotlib can be imported, else one line saying to install racbotd[viz].
+
+    Looks the package up without importing it (racbotctl's start-up stays matplotlib-free).
+    """
+    try:
+        found = importlib.util.find_spec("matplotlib") is not None
+    except (ImportError, ValueError):  # a broken or stand-in entry in sys.modules
+        found = False
+    if found:
+        return None
+    return f"matplotlib is not installed (the visualiser needs it); {INSTALL_HINT}"

@@ -24,7 +24,6 @@ from racbotd.daemon.timer import (
     LoopStatistics,
     PeriodicTimer,
     TickInfo,
-    measure_timer_jitter,
     timerfd_available,
 )
 
@@ -410,17 +409,3 @@ def test_statistics_empty_snapshot_is_nan():
     assert math.isnan(snap.rate_hz) and math.isnan(snap.jitter_p99_us)
     with pytest.raises(ValueError):
         LoopStatistics(capacity=0)
-
-
-# --------------------------------------------------------------------------- benchmark
-
-
-@pytest.mark.parametrize("use_uvloop", [True, False])
-def test_measure_timer_jitter_smoke(use_uvloop):
-    result = measure_timer_jitter(rate_hz=500.0, duration_s=0.05, use_uvloop=use_uvloop)
-    for phase in ("floor", "scheduler", "sleep"):
-        assert result[f"{phase}_ticks"] >= 5
-        assert result[f"{phase}_p50_us"] <= result[f"{phase}_p99_us"] <= result[f"{phase}_max_us"]
-        assert result[f"{phase}_overruns"] >= 0
-    assert result["uvloop"] == (1.0 if use_uvloop else 0.0) and result["timerfd"] == 1.0
-    assert result["ratio_p99"] > 0

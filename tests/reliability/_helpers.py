@@ -1,4 +1,4 @@
-"""Shared pieces of the reliability tests (issue 10): a well-behaved commander that records
+"""Shared pieces of the reliability tests: a well-behaved commander that records
 every command it sends and checks each got exactly one answer, in order; raw peers that
 misbehave byte by byte; and the motor-safety checks at the simulated card's outputs.
 
@@ -24,6 +24,7 @@ import pytest
 import protocol
 from protocol import Session
 from racbotd.daemon.streams import StreamMessages
+from racbotd.stats import percentiles
 from tests.daemon.harness import WAIT_S, ScriptedBrain, Stack, wait_until
 
 REST_SPEED_MPS = 0.02
@@ -349,12 +350,12 @@ async def loop_phase(stack: Stack, duration_s: float) -> LoopPhase:
     jitter = stats.jitter_us()[-n:]
     woke = stats._ordered(stats._woke_s)[-n:]  # wake-up times: the stats' own ring
     gaps = np.diff(woke)
-    p50, p99 = np.percentile(jitter, (50.0, 99.0))
+    p50, p99 = percentiles(jitter, (50.0, 99.0))
     return LoopPhase(
         n,
         stats.overruns - overruns,
-        float(p50),
-        float(p99),
+        p50,
+        p99,
         float(gaps.max() * 1e3),
         int((gaps > LONG_GAP_S).sum()),
         machine_stall_ms,
