@@ -8,24 +8,22 @@ from racbotd.control.adaptive import AdaptiveDynamics
 from racbotd.control.conventions import LEFT, RIGHT, angle_diff, wrap_angle
 from racbotd.control.encoders import AlphaBetaTracker, WheelEncoders, counter_delta
 from racbotd.control.interfaces import (
-    Mode,
     PointTarget,
     Pose,
     PoseEstimator,
     Reference,
     ReferenceSample,
     ReferenceSource,
+    StepMode,
     StepOutput,
     VisionSample,
 )
 from racbotd.control.kinematic import KanayamaController, VelocityLimiter, kanayama_law
 from racbotd.control.motor import (
     MotorCommand,
-    MotorDriver,
+    TorqueToDuty,
     duty_to_pwm_word,
     paper_duty_percent,
-    pwm_word_to_register,
-    register_to_pwm_word,
 )
 from racbotd.control.odometry import (
     DeadReckoning,
@@ -56,9 +54,7 @@ __all__ = [
     "FixedPointTarget",
     "HaltReference",
     "KanayamaController",
-    "Mode",
     "MotorCommand",
-    "MotorDriver",
     "PointStabiliser",
     "PointTarget",
     "Pose",
@@ -66,7 +62,9 @@ __all__ = [
     "Reference",
     "ReferenceSample",
     "ReferenceSource",
+    "StepMode",
     "StepOutput",
+    "TorqueToDuty",
     "VelocityLimiter",
     "VisionSample",
     "WheelEncoders",
@@ -83,8 +81,6 @@ __all__ = [
     "paper_duty_percent",
     "polar_coordinates",
     "pose_error",
-    "pwm_word_to_register",
-    "register_to_pwm_word",
     "straight_line",
     "wrap_angle",
 ]

@@ -17,7 +17,7 @@ fading-memory alpha-beta tracker on its (unwrapped) angle in counts::
 
 This is the steady-state Kalman filter of a constant-velocity model (Kalata/Brookner):
 zero steady-state error at constant speed and a velocity noise far below the one-tick
-quantisation (tests/control/test_encoders.py measures it). A plain alpha-beta tracker lags
+quantisation (tests/control/test_blocks.py measures it). A plain alpha-beta tracker lags
 by about (alpha/beta) dt under acceleration (~20 ms here); the control step removes that
 bias by feeding the acceleration its own model predicts for the last interval as a known
 input (predict with omega + a dt), so the tracker only corrects the model's error.

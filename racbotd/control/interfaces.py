@@ -19,13 +19,13 @@ from typing import NamedTuple, Protocol, runtime_checkable
 
 __all__ = [
     "ORIGIN",
-    "Mode",
     "PointTarget",
     "Pose",
     "PoseEstimator",
     "Reference",
     "ReferenceSample",
     "ReferenceSource",
+    "StepMode",
     "StepOutput",
     "VisionSample",
 ]
@@ -120,8 +120,13 @@ class ReferenceSource(Protocol):
         ...
 
 
-class Mode(IntEnum):
-    """What the control step did this tick."""
+class StepMode(IntEnum):
+    """Which branch of the control step ran this tick (``StepOutput.mode``).
+
+    An IntEnum: it travels in every tick record as a number. Not the command in force
+    (:data:`racbotd.motion.plan.MotionMode`: one setPoint runs APPROACH, ALIGN, then
+    ARRIVED here), and not what the daemon reports on the wire (``protocol.Mode``).
+    """
 
     INIT = 0  # first call: counters latched, zero output
     HALT = 1  # no reference: decelerate to rest
@@ -145,7 +150,7 @@ class StepOutput(NamedTuple):
     torque_right_nm: float
     time_s: float
     dt_s: float
-    mode: Mode
+    mode: StepMode
     x_m: float
     y_m: float
     h_rad: float

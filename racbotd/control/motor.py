@@ -16,10 +16,11 @@ Fail safe: a non-finite torque or speed on either wheel yields zero duty and zer
 on BOTH wheels and the ``fault`` flag; so does a back-EMF larger than the supply (the bridge
 cannot hold any current bound then; duty 0 draws no supply power).
 
-PWM word (HOSTMOT-4 signed mode): duty in [-1, 1] maps linearly to the 16-bit two's
-complement word ``round(duty * full_scale)`` with full scale 32767 as LinuxCNC's hal_m5i20
-writes it; the card outputs the top 10 magnitude bits plus a direction bit, so the effective
-resolution is 1/1023 of full scale.
+PWM word (HOSTMOT-4 signed mode): duty in [-1, 1] maps linearly to the signed word
+``round(duty * full_scale)`` with full scale 32767 as LinuxCNC's hal_m5i20 writes it; the
+card outputs the top 10 magnitude bits plus a direction bit, so the effective resolution is
+1/1023 of full scale. How a word is laid out in the PWMVAL register (16-bit two's
+complement) is the card's business: :func:`racbotd.fpga.hostmot4.pwm_word_to_register`.
 """
 
 from __future__ import annotations
@@ -34,16 +35,12 @@ if TYPE_CHECKING:  # pydantic models at type-check time only: the control loop's
 
 __all__ = [
     "MotorCommand",
-    "MotorDriver",
+    "TorqueToDuty",
     "duty_to_pwm_word",
     "paper_duty_percent",
-    "pwm_word_to_register",
-    "register_to_pwm_word",
 ]
 
-_WORD_MIN = -(1 << 15)
 _WORD_MAX = (1 << 15) - 1
-_WORD_MASK = (1 << 16) - 1
 _ROUNDOFF = 1e-12  # relative margin so a clamped value never exceeds its bound by an ulp
 _sqrt = math.sqrt
 _isfinite = math.isfinite
@@ -65,20 +62,6 @@ def duty_to_pwm_word(duty: float, full_scale: int = _WORD_MAX) -> int:
     return round(duty * full_scale)
 
 
-def pwm_word_to_register(word: int) -> int:
-    """Unsigned 16-bit register pattern of a signed PWMVAL word (two's complement)."""
-    if not _WORD_MIN <= word <= _WORD_MAX:
-        raise ValueError(f"PWM word {word} outside the signed 16-bit range")
-    return word & _WORD_MASK
-
-
-def register_to_pwm_word(register: int) -> int:
-    """Inverse of :func:`pwm_word_to_register` (for register models and read-back)."""
-    if not 0 <= register <= _WORD_MASK:
-        raise ValueError(f"register value {register} outside 16 bits")
-    return register - (1 << 16) if register & (1 << 15) else register
-
-
 class MotorCommand(NamedTuple):
     """One tick of the motor block, left first."""
 
@@ -96,8 +79,15 @@ class MotorCommand(NamedTuple):
 _ZERO_FAULT = MotorCommand(0.0, 0.0, 0.0, 0.0, 0, 0, 0.0, True, True)
 
 
-class MotorDriver:
-    """Torque -> current -> (I_MAX, V, P_MAX) clamp -> duty -> PWM word, for both wheels."""
+class TorqueToDuty:
+    """Torque -> current -> (I_MAX, V, P_MAX) clamp -> duty -> PWM word, for both wheels.
+
+    Named for what it computes: a map from the two wheel torques to the two duties (and
+    their signed PWM words), through the motor's electrical model run backwards. It is not
+    a driver (it touches no register: :class:`racbotd.fpga.hostmot4.Hostmot4Driver` writes
+    the words) and not a motor model in the simulator's sense (``sim.plant`` integrates the
+    motor forward in time). The name says the direction: torque in, duty out.
+    """
 
     __slots__ = (
         "_comp",

@@ -26,7 +26,7 @@ import math
 from typing import TYPE_CHECKING
 
 from racbotd.control.conventions import wrap_angle
-from racbotd.control.interfaces import Mode
+from racbotd.control.interfaces import StepMode
 from racbotd.control.state import Stateful
 
 if TYPE_CHECKING:  # pydantic models at type-check time only: the control loop's
@@ -106,7 +106,7 @@ class PointStabiliser(Stateful):
         x_g_m: float,
         y_g_m: float,
         h_g_rad: float | None,
-    ) -> tuple[float, float, Mode]:
+    ) -> tuple[float, float, StepMode]:
         """Desired (v, w) and the phase (APPROACH, ALIGN or ARRIVED)."""
         has_heading = h_g_rad is not None
         h_goal = h_g_rad if h_g_rad is not None else h_rad
@@ -121,9 +121,9 @@ class PointStabiliser(Stateful):
             v, w = aicardi_law(
                 rho, alpha, theta, self._gamma, self._k, self._h if has_heading else 0.0
             )
-            return v, w, Mode.APPROACH
+            return v, w, StepMode.APPROACH
         if not has_heading:
-            return 0.0, 0.0, Mode.ARRIVED
+            return 0.0, 0.0, StepMode.ARRIVED
         e_h = wrap_angle(h_goal - h_rad)
         if self._aligned:
             if abs(e_h) > self._tol_leave:
@@ -131,5 +131,5 @@ class PointStabiliser(Stateful):
         elif abs(e_h) < self._tol:
             self._aligned = True
         if self._aligned:
-            return 0.0, 0.0, Mode.ARRIVED
-        return 0.0, self._gain_align * e_h, Mode.ALIGN
+            return 0.0, 0.0, StepMode.ARRIVED
+        return 0.0, self._gain_align * e_h, StepMode.ALIGN

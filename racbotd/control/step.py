@@ -10,8 +10,8 @@
 
 Time is an argument; there is no I/O, no clock, no global state, no logging. Faults (time
 not strictly increasing, a gap above ``loop.max_tick_period_s``, a non-finite time, pose,
-reference or command) give zero PWM words for that tick and ``mode == Mode.FAULT``; odometry
-still integrates the exact counter deltas so the pose is not lost.
+reference or command) give zero PWM words for that tick and ``mode == StepMode.FAULT``;
+odometry still integrates the exact counter deltas so the pose is not lost.
 """
 
 from __future__ import annotations
@@ -22,17 +22,17 @@ from typing import TYPE_CHECKING
 from racbotd.control.adaptive import AdaptiveDynamics
 from racbotd.control.encoders import WheelEncoders
 from racbotd.control.interfaces import (
-    Mode,
     PointTarget,
     Pose,
     PoseEstimator,
     Reference,
     ReferenceSample,
+    StepMode,
     StepOutput,
     VisionSample,
 )
 from racbotd.control.kinematic import KanayamaController, VelocityLimiter
-from racbotd.control.motor import MotorDriver
+from racbotd.control.motor import TorqueToDuty
 from racbotd.control.odometry import DeadReckoning
 from racbotd.control.point_stabilisation import PointStabiliser
 from racbotd.control.pose_error import pose_error
@@ -58,7 +58,7 @@ class ControlStep:
 
     Lifecycle: :meth:`reset` latches the counters, the time and the initial pose; the first
     :meth:`step` without a prior reset does that itself and returns a zero command
-    (``Mode.INIT``). Same inputs after the same reset give bit-identical outputs.
+    (``StepMode.INIT``). Same inputs after the same reset give bit-identical outputs.
     """
 
     def __init__(self, config: ControlConfig, estimator: PoseEstimator | None = None) -> None:
@@ -74,7 +74,7 @@ class ControlStep:
         self.limiter = VelocityLimiter(config.kinematic, config.geometry)
         self.point = PointStabiliser(config.point)
         self.dynamics = AdaptiveDynamics(config.dynamics, config.adaptive, config.geometry)
-        self.motor = MotorDriver(config.motor, config.drivetrain)
+        self.torque_to_duty = TorqueToDuty(config.motor, config.drivetrain)
         self._initialised = False
         self._t = 0.0
         self._last_target: PointTarget | None = None
@@ -166,7 +166,7 @@ class ControlStep:
         """
         if not self._initialised:
             self.reset(counts_left, counts_right, time_s)
-            return self._zero_output(time_s, 0.0, Mode.INIT, fault=False)
+            return self._zero_output(time_s, 0.0, StepMode.INIT, fault=False)
         dt = time_s - self._t
         time_ok = _isfinite(dt) and 0.0 < dt <= self._max_dt
         enc = self.encoders
@@ -190,20 +190,20 @@ class ControlStep:
             enc.restart_speed(s_l, s_r)
             self.limiter.reset(0.5 * (s_l + s_r), (s_r - s_l) / b)
             self._dv_ff = self._dw_ff = 0.0
-            return self._zero_output(time_s, dt, Mode.FAULT, fault=True, pose=pose)
+            return self._zero_output(time_s, dt, StepMode.FAULT, fault=True, pose=pose)
         v_meas = 0.5 * (s_l + s_r)
         w_meas = (s_r - s_l) / b
         x, y, h = pose
 
         # Reference -> desired twist.
         if reference is None:
-            mode = Mode.HALT
+            mode = StepMode.HALT
             v_cmd = w_cmd = 0.0
             rx, ry, rh, rv, rw = x, y, h, 0.0, 0.0
             x_e = y_e = h_e = 0.0
             self._last_target = None
         elif isinstance(reference, ReferenceSample):
-            mode = Mode.TRACK
+            mode = StepMode.TRACK
             rx, ry, rh, rv, rw = reference[:5]
             x_e, y_e, h_e = pose_error(x, y, h, rx, ry, rh)
             v_cmd, w_cmd = self.kinematic.command(x_e, y_e, h_e, rv, rw)
@@ -222,7 +222,7 @@ class ControlStep:
         if not (_isfinite(v_cmd) and _isfinite(w_cmd)):
             self.limiter.reset(v_meas, w_meas)
             self._dv_ff = self._dw_ff = 0.0
-            return self._zero_output(time_s, dt, Mode.FAULT, fault=True, pose=pose)
+            return self._zero_output(time_s, dt, StepMode.FAULT, fault=True, pose=pose)
 
         # Envelope, dynamics, motor.
         v_d, w_d, dv_d, dw_d, limited = self.limiter.limit(v_cmd, w_cmd, dt)
@@ -237,110 +237,112 @@ class ControlStep:
         dyn = self.dynamics
         tau_l, tau_r, _, _ = dyn.torques(v_d, w_d, dv_d, dw_d, v_meas, w_meas)
         inv_r = self._inv_r
-        mc = self.motor.command(tau_l, tau_r, s_l * inv_r, s_r * inv_r)
+        mc = self.torque_to_duty.command(tau_l, tau_r, s_l * inv_r, s_r * inv_r)
         fault = mc.fault
         frozen = not dyn.adapt(dt, mc.saturated)
         if fault:
-            mode = Mode.FAULT
+            mode = StepMode.FAULT
             tau_l = tau_r = 0.0
         else:
             tau_l *= mc.scale
             tau_r *= mc.scale
             self._acc_v, self._acc_w = dyn.expected_accel(mc.scale)
         return StepOutput(
-            mc.word_left,
-            mc.word_right,
-            mc.duty_left,
-            mc.duty_right,
-            mc.current_left_a,
-            mc.current_right_a,
-            tau_l,
-            tau_r,
-            time_s,
-            dt,
-            mode,
-            x,
-            y,
-            h,
-            rx,
-            ry,
-            rh,
-            rv,
-            rw,
-            x_e,
-            y_e,
-            h_e,
-            v_cmd,
-            w_cmd,
-            v_d,
-            w_d,
-            dv_d,
-            dw_d,
-            v_meas,
-            w_meas,
-            s_l,
-            s_r,
-            dyn.m_hat,
-            dyn.i_hat,
-            dyn.cv_hat,
-            dyn.cw_hat,
-            dyn.dv_hat,
-            dyn.dw_hat,
-            mc.scale,
-            limited,
-            mc.saturated,
-            frozen,
-            fault,
+            pwm_word_left=mc.word_left,
+            pwm_word_right=mc.word_right,
+            duty_left=mc.duty_left,
+            duty_right=mc.duty_right,
+            current_left_a=mc.current_left_a,
+            current_right_a=mc.current_right_a,
+            torque_left_nm=tau_l,
+            torque_right_nm=tau_r,
+            time_s=time_s,
+            dt_s=dt,
+            mode=mode,
+            x_m=x,
+            y_m=y,
+            h_rad=h,
+            ref_x_m=rx,
+            ref_y_m=ry,
+            ref_h_rad=rh,
+            ref_v_mps=rv,
+            ref_w_radps=rw,
+            x_e_m=x_e,
+            y_e_m=y_e,
+            h_e_rad=h_e,
+            v_cmd_mps=v_cmd,
+            w_cmd_radps=w_cmd,
+            v_d_mps=v_d,
+            w_d_radps=w_d,
+            dv_d_mps2=dv_d,
+            dw_d_radps2=dw_d,
+            v_mps=v_meas,
+            w_radps=w_meas,
+            wheel_speed_left_mps=s_l,
+            wheel_speed_right_mps=s_r,
+            mass_kg=dyn.m_hat,
+            inertia_kgm2=dyn.i_hat,
+            friction_linear_n_per_mps=dyn.cv_hat,
+            friction_angular_nm_per_radps=dyn.cw_hat,
+            bias_force_n=dyn.dv_hat,
+            bias_torque_nm=dyn.dw_hat,
+            actuator_scale=mc.scale,
+            velocity_limited=limited,
+            saturated=mc.saturated,
+            adaptation_frozen=frozen,
+            fault=fault,
         )
 
     def _zero_output(
-        self, time_s: float, dt: float, mode: Mode, fault: bool, pose: Pose | None = None
+        self, time_s: float, dt: float, mode: StepMode, fault: bool, pose: Pose | None = None
     ) -> StepOutput:
+        """What a tick that commands nothing reports: zero actuation, the pose it has, NaN
+        for what it did not compute (reference, errors, measured speeds)."""
         x, y, h = pose if pose is not None else self.estimator.pose
         dyn = self.dynamics
         n = _NAN
         return StepOutput(
-            0,
-            0,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            time_s,
-            dt,
-            mode,
-            x,
-            y,
-            h,
-            n,
-            n,
-            n,
-            n,
-            n,
-            n,
-            n,
-            n,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            n,
-            n,
-            n,
-            n,
-            dyn.m_hat,
-            dyn.i_hat,
-            dyn.cv_hat,
-            dyn.cw_hat,
-            dyn.dv_hat,
-            dyn.dw_hat,
-            0.0,
-            False,
-            False,
-            True,
-            fault,
+            pwm_word_left=0,
+            pwm_word_right=0,
+            duty_left=0.0,
+            duty_right=0.0,
+            current_left_a=0.0,
+            current_right_a=0.0,
+            torque_left_nm=0.0,
+            torque_right_nm=0.0,
+            time_s=time_s,
+            dt_s=dt,
+            mode=mode,
+            x_m=x,
+            y_m=y,
+            h_rad=h,
+            ref_x_m=n,
+            ref_y_m=n,
+            ref_h_rad=n,
+            ref_v_mps=n,
+            ref_w_radps=n,
+            x_e_m=n,
+            y_e_m=n,
+            h_e_rad=n,
+            v_cmd_mps=0.0,
+            w_cmd_radps=0.0,
+            v_d_mps=0.0,
+            w_d_radps=0.0,
+            dv_d_mps2=0.0,
+            dw_d_radps2=0.0,
+            v_mps=n,
+            w_radps=n,
+            wheel_speed_left_mps=n,
+            wheel_speed_right_mps=n,
+            mass_kg=dyn.m_hat,
+            inertia_kgm2=dyn.i_hat,
+            friction_linear_n_per_mps=dyn.cv_hat,
+            friction_angular_nm_per_radps=dyn.cw_hat,
+            bias_force_n=dyn.dv_hat,
+            bias_torque_nm=dyn.dw_hat,
+            actuator_scale=0.0,
+            velocity_limited=False,
+            saturated=False,
+            adaptation_frozen=True,
+            fault=fault,
         )

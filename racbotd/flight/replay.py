@@ -49,7 +49,7 @@ import protocol
 from racbotd import __version__
 from racbotd.config_file import parse_config
 from racbotd.control import StepOutput, VisionSample
-from racbotd.control.interfaces import Mode, Pose
+from racbotd.control.interfaces import Pose, StepMode
 from racbotd.daemon.core import SUPERSEDED, SoftCore
 from racbotd.flight.format import (
     TICK_FIELDS,
@@ -103,9 +103,9 @@ class ReplayMismatch(Exception):
 
 
 class ReplayDriver:
-    """Stands in for :class:`~racbotd.fpga.hostmot4.Hostmot4Driver` during a replay: hands
-    back what :meth:`load` was given for the next call of the core and keeps what the core
-    writes."""
+    """The card during a replay (a :class:`~racbotd.fpga.driver.CardDriver`, with
+    :class:`~racbotd.fpga.hostmot4.Hostmot4Driver`'s signatures): hands back what
+    :meth:`load` was given for the next call of the core and keeps what the core writes."""
 
     def __init__(self) -> None:
         self.counts: deque[tuple[int, int]] = deque()
@@ -148,9 +148,9 @@ class ReplayDriver:
         self._access("watchdog_tripped")
         return self.tripped
 
-    def write_pwm(self, left: int, right: int) -> None:
+    def write_pwm(self, word_left: int, word_right: int) -> None:
         self._access("write_pwm")
-        self.pwm = (left, right)
+        self.pwm = (word_left, word_right)
 
     def clear_all_pwm(self) -> None:
         self._access("clear_all_pwm")
@@ -375,7 +375,7 @@ class _Replay:
         self.run_id = header.get("run_id")
         self.report = ReplayReport(files=files, recorded_version=str(header.get("racbotd_version")))
         self.driver = ReplayDriver()
-        self.hard = HardCore(config, self.driver)  # type: ignore[arg-type]
+        self.hard = HardCore(config, self.driver)
         self.soft = SoftCore(config)
         self.start_s: float | None = None
         self.last_tick_s: float | None = None
@@ -850,7 +850,7 @@ def _neighbours(value: float, n: int) -> Iterator[float]:
 def _tick_record(rec: list[Any]) -> TickRecord:
     values = list(rec[1:])
     try:
-        values[_MODE_AT - 1] = Mode(values[_MODE_AT - 1])
+        values[_MODE_AT - 1] = StepMode(values[_MODE_AT - 1])
     except ValueError:
         mode = values[_MODE_AT - 1]
         raise RecordingError(f"a tick record with an unknown step mode {mode}") from None

@@ -1,7 +1,7 @@
 """HOSTMOT-4 driver: the card's register protocol over any :class:`RegisterWindow`.
 
 Register map and bit meanings: the constants below (Mesa 4I65/5I20 HOSTMOT-4, as LinuxCNC's
-``hal_m5i20``/REGMAP4E name them); SIMULATOR.md describes their semantics.
+``hal_m5i20``/REGMAP4E name them); HARDWARE.md tabulates them.
 
 Lifecycle (ros2_control style): :meth:`Hostmot4Driver.configure` once (safe, ordered), then
 per control tick :meth:`latch_and_read_counts`, :meth:`write_pwm`, :meth:`reload_watchdog`
@@ -18,7 +18,6 @@ from __future__ import annotations
 import time
 from typing import TYPE_CHECKING
 
-from racbotd.control.motor import pwm_word_to_register
 from racbotd.fpga.window import RegisterAccessError, RegisterWindow, check_access
 
 if TYPE_CHECKING:  # pydantic models at type-check time only: the control loop's
@@ -64,7 +63,9 @@ __all__ = [
     "ccr_offset",
     "counter_offset",
     "pcr_offset",
+    "pwm_word_to_register",
     "pwmval_offset",
+    "register_to_pwm_word",
 ]
 
 # --- Register offsets [bytes] -------------------------------------------------------------
@@ -135,7 +136,9 @@ CONFIGURE_SETTLE_S = 0.05
 [s] (the simulated card takes up to one step, 0.5 ms; a busy machine more)."""
 CONFIGURE_POLL_S = 0.0002
 _MASK32 = 0xFFFFFFFF
-_WORD_LIMIT = 32767  # |word| the driver ever writes (see _invert_word)
+_WORD_MIN = -(1 << 15)
+_WORD_MAX = (1 << 15) - 1  # also the largest |word| the driver writes (see _invert_word)
+_WORD_MASK = (1 << 16) - 1
 
 MOTOR_CCR = CCR_QUAD_FILTER_4MHZ
 """CCR of the motor counters: quadrature, 4 MHz filter (as hal_m5i20), latched mode (bit 3
@@ -167,9 +170,24 @@ def pcr_offset(channel: int) -> int:
     return PCR_BASE + 2 * channel
 
 
+def pwm_word_to_register(word: int) -> int:
+    """PWMVAL register pattern of a signed PWM word: signed mode (PCR bit 2 clear) reads
+    the register as 16-bit two's complement, so the word is stored modulo 2**16."""
+    if not _WORD_MIN <= word <= _WORD_MAX:
+        raise ValueError(f"PWM word {word} outside the signed 16-bit range")
+    return word & _WORD_MASK
+
+
+def register_to_pwm_word(register: int) -> int:
+    """Inverse of :func:`pwm_word_to_register` (for register models and read-back)."""
+    if not 0 <= register <= _WORD_MASK:
+        raise ValueError(f"register value {register} outside 16 bits")
+    return register - (1 << 16) if register & (1 << 15) else register
+
+
 def _invert_word(word: int) -> int:
     # -(-32768) does not fit 16 bits; the control core never produces it (full scale 32767).
-    return -word if word >= -_WORD_LIMIT else _WORD_LIMIT
+    return -word if word >= -_WORD_MAX else _WORD_MAX
 
 
 class Hostmot4Driver:

@@ -86,7 +86,7 @@ class RegisterWindow(ABC):
         Args:
             offset: byte offset, even, with ``offset + 2 <= size_bytes``.
             value: unsigned value 0..0xFFFF (convert signed words first, e.g. with
-                :func:`racbotd.control.motor.pwm_word_to_register`).
+                :func:`racbotd.fpga.hostmot4.pwm_word_to_register`).
 
         Raises:
             RegisterAccessError: misaligned, out of bounds, value out of range, closed, or

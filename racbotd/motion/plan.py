@@ -45,7 +45,7 @@ __all__ = [
 ]
 
 MotionMode = Literal["idle", "velocity", "trajectory", "point", "halted"]
-"""The protocol ``Mode`` strings the planner can be in (``fault`` is the daemon's)."""
+"""The wire's ``protocol.Mode`` less "fault" (the daemon's); own copy: no protocol import here."""
 MOTION_MODES: tuple[MotionMode, ...] = ("idle", "velocity", "trajectory", "point", "halted")
 
 _cos = math.cos

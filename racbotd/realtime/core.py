@@ -2,8 +2,9 @@
 
 The daemon's control-loop process, the lock-step simulator (scenarios, ``--lockstep`` demo,
 benchmarks) and offline replay all run this class; time and the card (a
-:class:`~racbotd.fpga.hostmot4.Hostmot4Driver` over any register window) are arguments,
-nothing here reads a clock, sleeps, logs or touches a socket.
+:class:`~racbotd.fpga.driver.CardDriver`: the
+:class:`~racbotd.fpga.hostmot4.Hostmot4Driver` over any register window, or the replay's
+driver) are arguments, nothing here reads a clock, sleeps, logs or touches a socket.
 
 Per tick (:meth:`HardCore.tick`), in this order:
 
@@ -27,7 +28,8 @@ and holds it at zero (odometry still integrated, the watchdog still reloaded) un
 plan clears it (the card is configured again and the step restarts, adaptive estimates
 kept). If clearing the PWM itself fails the core stops touching the card: its watchdog cuts
 the bridges. Which card access failed is known from the stage the tick was in, not from
-tracebacks (a replay raises at the same stage).
+tracebacks (a replay raises at the same stage): each stage is the name of the
+:class:`~racbotd.fpga.driver.CardDriver` method about to be called.
 
 What happened leaves as :attr:`HardCore.events` (``[name, time_s, ...]`` lists, the
 ``EVENTS`` of :mod:`racbotd.realtime.records`), for the shell to send.
@@ -39,9 +41,9 @@ import math
 from collections.abc import Callable
 from typing import Any
 
-from racbotd.control.interfaces import Mode, Pose, Reference, ReferenceSource, StepOutput
+from racbotd.control.interfaces import Pose, Reference, ReferenceSource, StepMode, StepOutput
 from racbotd.control.step import ControlStep
-from racbotd.fpga.hostmot4 import Hostmot4Driver
+from racbotd.fpga.driver import CardDriver
 from racbotd.motion.plan import HALT, IDLE_PLAN, Plan, PlanSampler, decode_plan, encode_plan
 from racbotd.realtime.odometry import CorrectedOdometry
 from racbotd.realtime.records import TickInputs
@@ -63,16 +65,16 @@ class HardCore:
         config: the configuration: a :class:`~racbotd.config.RacbotdConfig`, or the same
             values as :class:`~racbotd.realtime.params.Params` in the control loop's process.
             Read once here.
-        driver: the card.
+        driver: the card (only the :class:`~racbotd.fpga.driver.CardDriver` accesses).
 
     Lifecycle: :meth:`start` (configures the card, latches the counters), then :meth:`tick`
     once per period with :meth:`offer` / :meth:`halt` / :meth:`soft_alive` in between,
     :meth:`shutdown` last.
     """
 
-    def __init__(self, config: Any, driver: Hostmot4Driver) -> None:
+    def __init__(self, config: Any, driver: CardDriver) -> None:
         control = config.control
-        self.driver = driver
+        self.driver: CardDriver = driver
         self.odometry = CorrectedOdometry(control.geometry.wheelbase_m)
         self.step = ControlStep(control, self.odometry)
         self._deadman_s = float(config.safety.command_timeout_s)
@@ -257,7 +259,7 @@ class HardCore:
     def _zero(self, now_s: float) -> StepOutput:
         # The step's own zero output (its last pose, NaN references): what a faulted tick
         # reports.
-        return self.step._zero_output(now_s, math.nan, Mode.FAULT, fault=True)
+        return self.step._zero_output(now_s, math.nan, StepMode.FAULT, fault=True)
 
     def _take_offers(self, now_s: float) -> None:
         offered = self._offered_plan

@@ -26,7 +26,7 @@ from typing import Any, NamedTuple
 
 import msgpack
 
-from racbotd.control.interfaces import Mode, Pose, StepOutput
+from racbotd.control.interfaces import Pose, StepMode, StepOutput
 
 __all__ = [
     "CORE_EVENTS",
@@ -181,7 +181,7 @@ def decode(datagram: bytes | memoryview) -> TickRecord | list[Any]:
         out = list(values[_N_TIMING + _N_INPUTS :])
         mode_at = _MODE_AT - _N_TIMING - _N_INPUTS
         try:
-            out[mode_at] = Mode(out[mode_at])
+            out[mode_at] = StepMode(out[mode_at])
         except ValueError:
             raise RecordError(f"tick record with an unknown step mode {out[mode_at]}") from None
         return TickRecord(

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from racbotd.control.interfaces import Mode
+from racbotd.control.interfaces import StepMode
 
 __all__ = [
     "PANELS",
@@ -49,7 +49,7 @@ PANELS = (
 )
 """Names of the overview's time panels (keys of :attr:`RunSeries.extra_curves`)."""
 
-_TRACKING_MODES = (int(Mode.TRACK), int(Mode.APPROACH), int(Mode.ALIGN))
+_TRACKING_MODES = (int(StepMode.TRACK), int(StepMode.APPROACH), int(StepMode.ALIGN))
 """Step modes in which the reference and tracking errors mean something."""
 
 

@@ -18,9 +18,9 @@ from racbotd.config import (
 from racbotd.control import (
     AlphaBetaTracker,
     DeadReckoning,
-    MotorDriver,
     Pose,
     PoseEstimator,
+    TorqueToDuty,
     VelocityLimiter,
     WheelEncoders,
     aicardi_law,
@@ -35,8 +35,6 @@ from racbotd.control import (
     paper_duty_percent,
     polar_coordinates,
     pose_error,
-    pwm_word_to_register,
-    register_to_pwm_word,
     wrap_angle,
 )
 
@@ -153,7 +151,7 @@ def test_aicardi_hand_values():
 def test_duty_eq_27_hand_value_and_driver_agree():
     # DC = k_ap k_i tau = (100 / 0.4) * 48.7 * 0.005 N*m (motor shaft) = 60.875 %.
     assert paper_duty_percent(0.005, 48.7, 0.4) == pytest.approx(60.875)
-    drv = MotorDriver(CFG.motor, CFG.drivetrain)
+    drv = TorqueToDuty(CFG.motor, CFG.drivetrain)
     mc = drv.command(0.005 * 3.71, -0.0025 * 3.71)  # wheel torques for 5 and -2.5 mN*m
     assert mc.current_left_a == pytest.approx(0.2435)
     assert mc.duty_left == pytest.approx(0.60875) and mc.duty_right == pytest.approx(-0.304375)
@@ -162,7 +160,7 @@ def test_duty_eq_27_hand_value_and_driver_agree():
 
 
 def test_saturation_hand_values_keep_ratio():
-    drv = MotorDriver(CFG.motor, CFG.drivetrain)
+    drv = TorqueToDuty(CFG.motor, CFG.drivetrain)
     mc = drv.command(10.0, 5.0)
     assert mc.saturated
     assert mc.current_left_a == pytest.approx(0.4) and mc.current_right_a == pytest.approx(0.2)
@@ -171,30 +169,21 @@ def test_saturation_hand_values_keep_ratio():
 
 
 def test_back_emf_compensation_hand_value():
-    drv = MotorDriver(MotorConfig(back_emf_compensation=True), CFG.drivetrain)
+    drv = TorqueToDuty(MotorConfig(back_emf_compensation=True), CFG.drivetrain)
     # 5 mN*m at the motor shaft -> I = 48.7 * 0.005 = 0.2435 A; wheel speeds +-10 rad/s.
     mc = drv.command(0.005 * 3.71, 0.0, 10.0, -10.0)
     emf = (1.0 / 48.7) * 3.71 * 10.0
     assert mc.current_left_a == pytest.approx(0.2435)
     assert mc.duty_left == pytest.approx((30.0 * 0.2435 + emf) / 12.0)
     assert mc.duty_right == pytest.approx(-emf / 12.0)
-    off = MotorDriver(CFG.motor, CFG.drivetrain).command(0.005 * 3.71, 0.0, 10.0, -10.0)
+    off = TorqueToDuty(CFG.motor, CFG.drivetrain).command(0.005 * 3.71, 0.0, 10.0, -10.0)
     assert off.duty_right == 0.0  # switch off reproduces the paper: no speed term
 
 
-def test_pwm_word_helpers():
+def test_duty_to_pwm_word():
     assert duty_to_pwm_word(1.0) == 32767 and duty_to_pwm_word(-1.0) == -32767
     assert duty_to_pwm_word(5.0) == 32767 and duty_to_pwm_word(-math.inf) == -32767
     assert duty_to_pwm_word(math.nan) == 0 and duty_to_pwm_word(0.0) == 0
-    assert pwm_word_to_register(-1) == 0xFFFF and pwm_word_to_register(-32767) == 0x8001
-    assert pwm_word_to_register(12345) == 12345
-    assert register_to_pwm_word(0x8001) == -32767 and register_to_pwm_word(0x7FFF) == 32767
-    for w in (-32768, -1, 0, 1, 32767):
-        assert register_to_pwm_word(pwm_word_to_register(w)) == w
-    with pytest.raises(ValueError):
-        pwm_word_to_register(40000)
-    with pytest.raises(ValueError):
-        register_to_pwm_word(-1)
 
 
 # -- binary interpreter (28) ---------------------------------------------------------------

@@ -11,9 +11,9 @@ from racbotd.config import AdaptiveConfig, ControlConfig, MotorConfig
 from racbotd.control import (
     ControlStep,
     FixedPointTarget,
-    Mode,
     Pose,
     ReferenceSample,
+    StepMode,
     circular_arc,
     straight_line,
     wrap_angle,
@@ -35,9 +35,10 @@ def _assert_actuation_safe(outs, cfg=None):
     [straight_line(Pose(0.0, 0.1, 0.3), 0.3), circular_arc(Pose(0.0, -0.05, 0.2), 0.3, 0.5)],
     ids=["line", "arc"],
 )
+@pytest.mark.slow
 def test_tracking_from_initial_error_converges(ref):
     final, outs, _ = run_closed_loop(ref.sample, 6.0)
-    assert all(o.mode == Mode.TRACK for o in outs)
+    assert all(o.mode == StepMode.TRACK for o in outs)
     o = outs[-1]
     assert abs(o.x_e_m) < 2e-3 and abs(o.y_e_m) < 2e-3 and abs(o.h_e_rad) < 5e-3
     assert abs(o.x_m - final.x_m) < 1e-3 and abs(o.y_m - final.y_m) < 1e-3  # odometry
@@ -45,6 +46,7 @@ def test_tracking_from_initial_error_converges(ref):
 
 
 @pytest.mark.parametrize("heading", [None, math.pi / 2, -2.5])
+@pytest.mark.slow
 def test_set_point_converges_without_chattering(heading):
     target = FixedPointTarget(0.8, -0.4, heading)
     final, outs, _ = run_closed_loop(target.sample, 8.0)
@@ -52,7 +54,7 @@ def test_set_point_converges_without_chattering(heading):
     if heading is not None:
         assert abs(wrap_angle(final.h_rad - heading)) < 0.05
     modes = [o.mode for o in outs]
-    assert modes[-1] == Mode.ARRIVED
+    assert modes[-1] == StepMode.ARRIVED
     assert sum(a != b for a, b in pairwise(modes)) <= 2  # APPROACH -> (ALIGN) -> ARRIVED
     tail = outs[-1000:]
     # At rest only the velocity loop's dither on encoder quantisation remains: zero on
@@ -81,6 +83,7 @@ def _exciting_reference():
 
 
 @pytest.mark.parametrize(("mass_f", "inertia_f"), [(1.5, 1.5), (0.5, 0.5), (1.5, 0.5), (0.5, 1.5)])
+@pytest.mark.slow
 def test_adaptation_converges_and_beats_fixed_model(mass_f, inertia_f):
     plant = PlantParameters(mass_kg=1.5 * mass_f, inertia_kgm2=0.006 * inertia_f)
     results = {}
@@ -118,7 +121,7 @@ def test_halt_decelerates_within_limits():
     cfg = ControlConfig()
     _, outs, states = run_closed_loop(lambda t: ref.sample(t) if t < 2.0 else None, 3.0, config=cfg)
     halted = [o for o in outs if o.time_s > 2.0]
-    assert all(o.mode == Mode.HALT for o in halted)
+    assert all(o.mode == StepMode.HALT for o in halted)
     assert all(abs(o.dv_d_mps2) <= cfg.kinematic.max_accel_mps2 + 1e-9 for o in halted)
     assert abs(states[-1].v_mps) < 1e-3
 
@@ -133,17 +136,19 @@ def test_determinism_and_faults():
         return c, out
 
     (c1, a), (_, b) = run(), run()
-    assert a[0].mode == Mode.INIT and a[0].pwm_word_left == 0
+    assert a[0].mode == StepMode.INIT and a[0].pwm_word_left == 0
     assert repr(a) == repr(b)  # bit-identical (repr also compares NaN fields)
     t = 0.199
     ref = ReferenceSample(0.0, 0.0, 0.0, 0.3, 0.0)
     for bad_t in (t - 0.001, t, math.nan, math.inf, t + 1.0):
         o = c1.step(2400, 2600, bad_t, ref)
-        assert o.mode == Mode.FAULT and o.fault and (o.pwm_word_left, o.pwm_word_right) == (0, 0)
+        assert (
+            o.mode == StepMode.FAULT and o.fault and (o.pwm_word_left, o.pwm_word_right) == (0, 0)
+        )
     o = c1.step(2412, 2613, t + 1.001, ReferenceSample(math.nan, 0.0, 0.0, 0.3, 0.0))
-    assert o.mode == Mode.FAULT and (o.pwm_word_left, o.pwm_word_right) == (0, 0)
+    assert o.mode == StepMode.FAULT and (o.pwm_word_left, o.pwm_word_right) == (0, 0)
     o = c1.step(2424, 2626, t + 1.002, ref)
-    assert o.mode == Mode.TRACK and not o.fault
+    assert o.mode == StepMode.TRACK and not o.fault
     with pytest.raises(TypeError):
         c1.step(2424, 2626, t + 1.003, (0.0, 0.0))
 

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import math
 
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from racbotd.config import ControlConfig, MotorConfig
 from racbotd.control import (
-    MotorDriver,
+    TorqueToDuty,
     counter_delta,
     direct_kinematics,
     inverse_kinematics,
@@ -43,6 +44,7 @@ def _closed_loop_rhs(s, v_r, w_r, gains, scaled):
     k_y=st.sampled_from([1.0, 10.0, 40.0]),
     scaled=st.booleans(),
 )
+@pytest.mark.slow
 def test_kanayama_lyapunov_never_increases_and_error_converges(
     x_e, y_e, h_e, v_r, w_r, k_y, scaled
 ):
@@ -94,9 +96,10 @@ adversarial = st.one_of(
     comp=st.booleans(),
     p_max=st.sampled_from([4.8, 2.0, 0.5]),
 )
+@pytest.mark.slow
 def test_motor_never_exceeds_duty_current_or_power(tau_l, tau_r, om_l, om_r, comp, p_max):
     mcfg = MotorConfig(back_emf_compensation=comp, max_power_w=p_max)
-    mc = MotorDriver(mcfg, CFG.drivetrain).command(tau_l, tau_r, om_l, om_r)
+    mc = TorqueToDuty(mcfg, CFG.drivetrain).command(tau_l, tau_r, om_l, om_r)
     tol = 1.0 + 1e-9
     for duty, cur, word in (
         (mc.duty_left, mc.current_left_a, mc.word_left),

@@ -9,7 +9,7 @@ import math
 import statistics
 
 import protocol
-from racbotd.control import Mode, Pose
+from racbotd.control import Pose, StepMode
 from racbotd.motion import Accepted
 from tests.motion.harness import heading_settle_time_s, run_commands
 
@@ -39,7 +39,7 @@ def test_set_velocity_0_3_along_x():
     assert abs(mean - 0.3) < 0.05 and all(abs(s - 0.3) < 0.05 for s in speeds)
     assert all(abs(q[3]) < 0.05 for q in truth[1500:]) and lateral < 0.01
     # From the tick that took the plan (the one after the command's) on.
-    assert all(o.mode == Mode.TRACK for o in run.result.outputs[1:])
+    assert all(o.mode == StepMode.TRACK for o in run.result.outputs[1:])
 
 
 def test_sequence_of_set_velocity_commands_is_followed():

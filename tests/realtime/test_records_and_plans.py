@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 
 import protocol
 from racbotd.config import RacbotdConfig
-from racbotd.control import Mode, Pose, StepOutput
+from racbotd.control import Pose, StepMode, StepOutput
 from racbotd.motion import MotionPlanner
 from racbotd.motion.plan import PlanError, PlanSampler, decode_plan, encode_plan
 from racbotd.realtime.records import (
@@ -42,7 +42,7 @@ def _outputs(draw: st.DrawFn) -> StepOutput:
         if name.startswith("pwm_word"):
             values.append(draw(_word))
         elif name == "mode":
-            values.append(draw(st.sampled_from(list(Mode))))
+            values.append(draw(st.sampled_from(list(StepMode))))
         elif name in ("velocity_limited", "saturated", "adaptation_frozen", "fault"):
             values.append(draw(st.booleans()))
         else:
@@ -82,7 +82,7 @@ def test_a_tick_record_survives_the_channel_bit_for_bit(record: TickRecord) -> N
     back = decode(datagram)
     assert isinstance(back, TickRecord)
     assert _same(back, record)
-    assert isinstance(back.output.mode, Mode)
+    assert isinstance(back.output.mode, StepMode)
 
 
 @settings(max_examples=200, deadline=None)
@@ -112,7 +112,7 @@ def test_a_malformed_datagram_is_refused_with_what_is_wrong(datagram: bytes, wha
 
 
 def test_a_tick_record_with_an_unknown_step_mode_is_refused() -> None:
-    def datagram(mode: Mode) -> bytes:
+    def datagram(mode: StepMode) -> bytes:
         out = [0.0] * len(StepOutput._fields)
         out[0] = out[1] = 0  # the PWM words
         out[StepOutput._fields.index("mode")] = mode
@@ -121,7 +121,7 @@ def test_a_tick_record_with_an_unknown_step_mode_is_refused() -> None:
         inputs = TickInputs(0.0, 0, 0, False, False, 0, 0, 0, 0, 0, 0.0, 0.0, 0.0, 0.0, 0.0)
         return encode_tick(TickTiming(0.0, 0, 0.0), inputs, StepOutput(*out))
 
-    a, b = datagram(Mode.HALT), datagram(Mode.TRACK)
+    a, b = datagram(StepMode.HALT), datagram(StepMode.TRACK)
     [at] = [i for i in range(len(a)) if a[i] != b[i]]  # the mode's byte
     bad = bytearray(a)
     bad[at] = 99

@@ -7,7 +7,7 @@ import math
 import statistics
 
 import protocol
-from racbotd.control import FixedPointTarget, Mode, Pose, straight_line
+from racbotd.control import FixedPointTarget, Pose, StepMode, straight_line
 from racbotd.control.references import circular_arc
 from sim.lockstep import Lockstep, measure_sim_speed_x
 
@@ -32,7 +32,7 @@ def test_same_seed_gives_identical_runs_and_the_seed_matters():
 def test_straight_line_at_0_3_mps_on_the_motor_plant():
     sim = Lockstep(reference=straight_line(Pose(0.0, 0.0, 0.0), 0.3), seed=1)
     result = sim.run(4.0)
-    assert all(o.mode == Mode.TRACK for o in result.outputs)
+    assert all(o.mode == StepMode.TRACK for o in result.outputs)
     truth = result.truth
     speeds = [
         math.hypot(q[1] - p[1], q[2] - p[2]) / (q[0] - p[0])
@@ -49,7 +49,7 @@ def test_fixed_point_target_reached_within_2_cm():
     final = result.final_truth
     assert math.hypot(final.x_m - 0.8, final.y_m + 0.4) < 0.02
     assert abs(math.remainder(final.h_rad - math.pi / 2, math.tau)) < 0.05
-    assert result.outputs[-1].mode == Mode.ARRIVED
+    assert result.outputs[-1].mode == StepMode.ARRIVED
 
 
 def test_the_hook_is_called_every_tick_and_speed_is_measured():

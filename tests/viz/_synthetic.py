@@ -10,7 +10,7 @@ import msgpack
 import numpy as np
 
 import protocol
-from racbotd.control.interfaces import Mode
+from racbotd.control.interfaces import StepMode
 from racbotd.flight.format import FORMAT_NAME, FORMAT_VERSION, TICK_FIELDS, TICK_INPUT_FIELDS
 
 CIRCLE_CENTRE_M = (0.5, -0.25)
@@ -51,7 +51,7 @@ def _tick(t_s: float, noise: np.ndarray) -> list:
         pwm_word_right=7000,
         time_s=t_s,
         dt_s=1.0 / TICK_HZ,
-        mode=int(Mode.TRACK),
+        mode=int(StepMode.TRACK),
         x_m=x + float(noise[0]),
         y_m=y + float(noise[1]),
         h_rad=h,
