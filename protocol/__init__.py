@@ -10,8 +10,10 @@ Public names::
     codec      FrameDecoder encode_frame encode_payload decode_payload decode_datagram
                CodecLimits
     errors     ProtocolError and one subclass per kind of bad input, each with a stable code
-    session    Session (Hello exchange, seq, authentication) SubscriptionTable (UDP vision)
-               error_for
+    session    Session (Hello checks, seq, authentication) SubscriptionTable (UDP vision)
+               error_for KeyNeeded
+    connection Connection (the Hello exchange as a sans-IO state machine) ConnectionState
+               HelloAccepted MessageReceived PeerRefused WeRefused BadFrame Closed
     auth       AuthRequired AuthFailed (fatal) load_key_file KeyFileError: PROTOCOL.md §9
     urls       LinkUrl parse_link_url (tcp://HOST:PORT, udp://HOST:PORT; names resolved later)
 """
@@ -42,6 +44,19 @@ from protocol._codec import (
     decode_payload,
     encode_frame,
     encode_payload,
+)
+from protocol._connection import (
+    Admit,
+    BadFrame,
+    Closed,
+    Connection,
+    ConnectionState,
+    HandshakeFailed,
+    HelloAccepted,
+    MessageReceived,
+    PeerRefused,
+    StreamEvent,
+    WeRefused,
 )
 from protocol._errors import (
     ALL_ERROR_CLASSES,
@@ -96,6 +111,7 @@ from protocol._session import (
     SESSION_ERROR_CODES,
     UDP_SUBSCRIPTION_TIMEOUT_S,
     UNEXPECTED_ROLE,
+    KeyNeeded,
     Session,
     SubscriptionTable,
     error_for,
@@ -123,25 +139,34 @@ __all__ = [
     "UDP_SUBSCRIPTION_TIMEOUT_S",
     "UNEXPECTED_ROLE",
     "Ack",
+    "Admit",
     "AuthError",
     "AuthFailed",
     "AuthRequired",
+    "BadFrame",
+    "Closed",
     "CodecLimits",
     "Command",
+    "Connection",
+    "ConnectionState",
     "DecoderClosed",
     "Error",
     "FrameDecoder",
     "FrameTooLarge",
     "FramingError",
     "Halt",
+    "HandshakeFailed",
     "Hello",
+    "HelloAccepted",
     "KeyFileError",
+    "KeyNeeded",
     "Kick",
     "LinkState",
     "LinkUrl",
     "LoopStats",
     "MalformedPayload",
     "Message",
+    "MessageReceived",
     "MissingField",
     "Mode",
     "NonFiniteNumber",
@@ -149,6 +174,7 @@ __all__ = [
     "Observation",
     "OutOfRange",
     "PayloadError",
+    "PeerRefused",
     "Point",
     "Pose",
     "ProtocolError",
@@ -159,6 +185,7 @@ __all__ = [
     "SetVelocity",
     "Status",
     "StatusRequest",
+    "StreamEvent",
     "SubscriptionTable",
     "Telemetry",
     "TooManyItems",
@@ -170,6 +197,7 @@ __all__ = [
     "ValidationFailed",
     "VisionFrame",
     "Waypoint",
+    "WeRefused",
     "WrongType",
     "decode_datagram",
     "decode_payload",

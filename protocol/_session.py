@@ -47,6 +47,15 @@ UDP_SUBSCRIPTION_TIMEOUT_S = 3.0
 # --- sans-IO: handshake and sequence numbers --------------------------------------------------
 
 
+class KeyNeeded(MalformedPayload):
+    """The peer's Hello ends with a tag (it holds a key) and this side has none.
+
+    On the wire still ``malformed_payload`` (PROTOCOL.md §9: a receiver without a key meets
+    a tagged Hello so); the subclass lets a caller tell a missing key from garbage without
+    matching the reason's text.
+    """
+
+
 class Session:
     """One connection's Hello exchange and outgoing seq counter (PROTOCOL.md §5, §6).
 
@@ -138,7 +147,7 @@ class Session:
                 return decode_payload(payload, limits)
             except MalformedPayload as exc:
                 if self.peer is None and _looks_tagged_hello(payload, limits):
-                    raise MalformedPayload(
+                    raise KeyNeeded(
                         f"{exc.reason}; the peer authenticates its frames (a 32-byte tag "
                         "follows its Hello, PROTOCOL.md §9) but this side has no key"
                     ) from None

@@ -2,15 +2,15 @@
 
 The generic asyncio helpers (:class:`StreamMessages`, :class:`LatestQueue`,
 :func:`close_writer`, :func:`first_completed`, :func:`peer_name`) live in
-:mod:`racbotd.daemon.streams`, shared with the daemon's outgoing links; the server side of
-the Hello exchange (:func:`server_handshake`) and :class:`StreamServer`, which tracks a
-server's connections, live in :mod:`racbotd.brain.server`, shared with the brain library.
+:mod:`racbotd.daemon.streams`, shared with the daemon's outgoing links; the Hello exchange
+(:func:`server_handshake`) and :class:`StreamServer`, which tracks a server's connections,
+live in :mod:`racbotd.connection`, shared with the daemon, racbotctl and the brain library.
 Both are re-exported here so the services' imports stay short. This module adds
 :func:`drain_input`, which reads what a subscriber sends after its Hello. UDP uses a
 ``DatagramProtocol`` (asyncio has no datagram streams).
 
-The sans-IO session rules (Hello exchange, seq counters, UDP subscriptions, session error
-codes) live in ``protocol`` (``protocol._session``), shared with the daemon.
+The sans-IO rules (the Hello exchange as ``protocol.Connection``, seq counters, UDP
+subscriptions, session error codes) live in ``protocol``, shared with the daemon.
 """
 
 from __future__ import annotations
@@ -18,9 +18,8 @@ from __future__ import annotations
 import asyncio
 import logging
 
-import protocol
 from protocol import ProtocolError, Session, error_for
-from racbotd.brain.server import (
+from racbotd.connection import (
     HELLO_TIMEOUT_S,
     Handler,
     StreamServer,
@@ -58,14 +57,14 @@ async def drain_input(
 ) -> None:
     """Read what a subscriber sends after its Hello until it closes: nothing is expected.
 
-    Bad frames are answered with ``Error`` (the stream ends on a fatal one); well-formed
-    messages are ignored.
+    Bad frames are answered with ``Error`` (tagged on an authenticated link, PROTOCOL.md
+    §9; the stream ends on a fatal one); well-formed messages are ignored.
     """
     while True:
         try:
             message = await messages.next()
         except ProtocolError as exc:
-            writer.write(protocol.encode_frame(error_for(session, exc)))
+            writer.write(session.frame(error_for(session, exc)))
             if exc.fatal:
                 return
             continue

@@ -35,6 +35,9 @@ process is the brain (a TCP server the daemon connects to). In this order:
    the card running: the median over every daemon start of the run (the ones above and a
    few more).
 
+The brain side is the brain library (:class:`racbotd.brain.Brain`), the project's one fake
+brain: it stamps each command with ``time.monotonic()`` just before its write.
+
 Percentiles come from the daemon's own loop statistics (the soft side's
 :class:`~racbotd.daemon.timer.LoopStatistics` over the control loop's tick records), which
 cannot be reset remotely: each daemon is configured with ``scheduler.stats_window_ticks`` =
@@ -65,13 +68,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import tomli_w
 
 import protocol
-from protocol import Message, ProtocolError, Session
-from racbotd.daemon.streams import StreamMessages, close_writer
+from protocol import ProtocolError, Session
+from racbotd.brain import Brain, CommandRefused, NotConnected, ReplyTimeout, Request, RobotHandle
+from racbotd.daemon.streams import close_writer
 from racbotd.fpga.simcard import SimCardError, SimCardFile
+from racbotd.stats import summarize, table_figures
 from sim import procstat
 from sim._procs import child_env, free_port, stop_process
 from sim.card import spawn_card
@@ -191,10 +195,8 @@ def _plan(
 
 
 def _pcts(values: Sequence[float]) -> dict[str, float]:
-    """{p50, p99, max} of a sample."""
-    array = np.asarray(values, dtype=float)
-    p50, p99 = np.percentile(array, (50.0, 99.0))
-    return {"p50": float(p50), "p99": float(p99), "max": float(array.max())}
+    """{p50, p99, max} of a sample (racbotd.stats: one percentile definition everywhere)."""
+    return table_figures(summarize(values))
 
 
 # --- processes --------------------------------------------------------------------------------
@@ -327,76 +329,68 @@ class _Notify:
 # --- the brain ----------------------------------------------------------------------------------
 
 
-class _Brain:
-    """The bench as the daemon's brain: a TCP server taking one daemon connection.
+def _velocity(now: float, t0: float) -> protocol.SetVelocity:
+    """The streamed SetVelocity at ``now`` (seq and stamp filled in when sent), its direction
+    turning with time."""
+    angle = math.remainder(ANGLE_RATE_RADPS * (now - t0), math.tau)
+    return protocol.SetVelocity(seq=0, stamp_s=now, angle_rad=angle, speed_mps=SPEED_MPS)
 
-    Counts Acks and Errors; replies to registered seqs (Halt, StatusRequest)
-    resolve futures. :meth:`stream` sends SetVelocity at a given rate.
+
+def _retrieve(future: asyncio.Future[Any]) -> None:
+    """Mark a streamed command's outcome as seen (nobody awaits it; no asyncio warning)."""
+    if not future.cancelled():
+        future.exception()
+
+
+class _Brain:
+    """The bench as the daemon's brain, on the brain library (:class:`racbotd.brain.Brain`).
+
+    The library runs the Hello exchange, numbers and stamps every request
+    (``stamp_s`` = ``time.monotonic()`` just before the write) and matches each answer;
+    the Acks and Errors are its robot's counters. :meth:`stream` sends SetVelocity at a
+    given rate, in batches of one write each.
     """
 
     def __init__(self) -> None:
-        self.server: asyncio.Server | None = None
+        # No reply timeout of its own that matters (a Status may take STATUS_TIMEOUT_S),
+        # and room for every command of an ingest step awaiting its Ack.
+        self.brain = Brain(HOST, 0, reply_timeout_s=STATUS_TIMEOUT_S, max_pending=1 << 20)
         self.port = 0
-        self.writer: asyncio.StreamWriter | None = None
-        self.session = Session("brain", 0, accept_roles=("robot",))
-        self.connected = asyncio.Event()
-        self.acks = 0
-        self.errors = 0
-        self.error_codes: collections.Counter[str] = collections.Counter()
         self.status_retries = 0
-        self._replies: dict[int, asyncio.Future[Message]] = {}
-        self._handlers: set[asyncio.Task[Any]] = set()
 
     async def start(self) -> int:
         """Listen on a free loopback port; returns it."""
-        self.server = await asyncio.start_server(self._handle, HOST, 0)
-        self.port = int(self.server.sockets[0].getsockname()[1])
+        self.port = (await self.brain.start())[1]
         return self.port
 
-    async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        task = asyncio.current_task()
-        if task is not None:
-            self._handlers.add(task)
-        session = Session("brain", 0, accept_roles=("robot",))
-        messages = StreamMessages(reader)
-        try:
-            writer.write(protocol.encode_frame(session.hello()))
-            async with asyncio.timeout(REPLY_TIMEOUT_S):
-                hello = await messages.next()
-            if hello is None or session.check_hello(hello) is not None:
-                return
-            self.session, self.writer = session, writer
-            self.connected.set()
-            while (message := await messages.next()) is not None:
-                self._on_message(message)
-        except (ConnectionError, ProtocolError, TimeoutError, asyncio.CancelledError):
-            pass
-        finally:
-            if self.writer is writer:
-                self.writer = None
-                self.connected.clear()
-            await close_writer(writer)
-            if task is not None:
-                self._handlers.discard(task)
+    @property
+    def robot(self) -> RobotHandle:
+        """The daemon's handle (RuntimeError when its brain link is down)."""
+        connected = self.brain.connected
+        if not connected:
+            raise RuntimeError("the daemon's brain link went down during the bench")
+        return next(iter(connected.values()))
 
-    def _on_message(self, message: Message) -> None:
-        if isinstance(message, protocol.Ack):
-            self.acks += 1
-        elif isinstance(message, protocol.Error):
-            self.errors += 1
-            self.error_codes[message.code] += 1
-        elif isinstance(message, protocol.Telemetry):
-            return
-        reply_to = getattr(message, "in_reply_to", None)
-        if reply_to is not None:
-            future = self._replies.pop(reply_to, None)
-            if future is not None and not future.done():
-                future.set_result(message)
+    @property
+    def acks(self) -> int:
+        handles = self.brain.robots.values()
+        return sum(handle.stats.acked for handle in handles)
+
+    @property
+    def errors(self) -> int:
+        return sum(self.error_codes.values())
+
+    @property
+    def error_codes(self) -> collections.Counter[str]:
+        codes: collections.Counter[str] = collections.Counter()
+        for handle in self.brain.robots.values():
+            codes.update(handle.stats.errors)
+        return codes
 
     async def wait_connected(self, daemon: _Proc) -> None:
         """Until the daemon's brain link is up (bounded)."""
         deadline = time.monotonic() + START_TIMEOUT_S
-        while not self.connected.is_set():
+        while not self.brain.connected:
             daemon.check_alive("its brain connection")
             if time.monotonic() > deadline:
                 raise RuntimeError(
@@ -405,50 +399,38 @@ class _Brain:
                 )
             await asyncio.sleep(0.01)
 
-    def _live_writer(self) -> asyncio.StreamWriter:
-        if self.writer is None:
-            raise RuntimeError("the daemon's brain link went down during the bench")
-        return self.writer
-
-    def write(self, frames: bytes) -> float:
-        """Write frames now; returns time.monotonic() just before the write."""
-        writer = self._live_writer()
-        stamp = time.monotonic()
-        writer.write(frames)
-        return stamp
-
-    def expect(self, seq: int) -> asyncio.Future[Message]:
-        """A future for the reply to ``seq`` (register before sending)."""
-        future: asyncio.Future[Message] = asyncio.get_running_loop().create_future()
-        self._replies[seq] = future
-        return future
+    def send(self, message: protocol.Message) -> Request:
+        """Send one request now; its Request (``sent_s``: just before the write)."""
+        try:
+            return self.robot.send_nowait(message)
+        except NotConnected:
+            raise RuntimeError("the daemon's brain link went down during the bench") from None
 
     async def reply(
-        self,
-        future: asyncio.Future[Message],
-        seq: int,
-        what: str,
-        timeout_s: float = REPLY_TIMEOUT_S,
-    ) -> Message:
-        """Wait (bounded) for a registered reply."""
+        self, request: Request, what: str, timeout_s: float = REPLY_TIMEOUT_S
+    ) -> protocol.Message:
+        """Wait (bounded) for a request's answer: its Ack or Status, or the daemon's Error."""
         try:
             async with asyncio.timeout(timeout_s):
-                return await future
-        except TimeoutError:
+                return await request
+        except CommandRefused as refused:
+            return protocol.Error(
+                seq=0, in_reply_to=request.message.seq, code=refused.code, reason=refused.reason
+            )
+        except (TimeoutError, ReplyTimeout):
             raise RuntimeError(
-                f"racbotd did not answer the {what} (seq {seq}) within {timeout_s:g} s"
+                f"racbotd did not answer the {what} (seq {request.message.seq}) within "
+                f"{timeout_s:g} s"
             ) from None
-        finally:
-            self._replies.pop(seq, None)
+        except NotConnected:
+            raise RuntimeError("the daemon's brain link went down during the bench") from None
 
     async def status(self) -> protocol.Status:
         """Ask the daemon for a Status and return it (a ``rate_limited`` refusal is asked
         again, counted in ``status_retries``; the reply may take up to STATUS_TIMEOUT_S)."""
         for _attempt in range(STATUS_ATTEMPTS):
-            seq = self.session.next_seq()
-            future = self.expect(seq)
-            self.write(protocol.encode_frame(protocol.StatusRequest(seq=seq)))
-            message = await self.reply(future, seq, "StatusRequest", STATUS_TIMEOUT_S)
+            request = self.send(protocol.StatusRequest(seq=0))
+            message = await self.reply(request, "StatusRequest", STATUS_TIMEOUT_S)
             if isinstance(message, protocol.Error) and message.code == "rate_limited":
                 self.status_retries += 1
                 await asyncio.sleep(0.1)  # links.max_status_per_s
@@ -457,18 +439,6 @@ class _Brain:
                 raise RuntimeError(f"racbotd answered a StatusRequest with {message.type}")
             return message
         raise RuntimeError(f"racbotd refused {STATUS_ATTEMPTS} StatusRequests: rate_limited")
-
-    def velocity_frame(self, now: float, t0: float, seq: int | None = None) -> bytes:
-        """One SetVelocity frame (next seq unless given), its direction turning with time."""
-        angle = math.remainder(ANGLE_RATE_RADPS * (now - t0), math.tau)
-        return protocol.encode_frame(
-            protocol.SetVelocity(
-                seq=self.session.next_seq() if seq is None else seq,
-                stamp_s=now,
-                angle_rad=angle,
-                speed_mps=SPEED_MPS,
-            )
-        )
 
     async def stream(self, rate_hz: float, duration_s: float) -> int:
         """SetVelocity at ``rate_hz`` for ``duration_s`` (batched every >= 2 ms); returns sent."""
@@ -480,28 +450,24 @@ class _Brain:
             now = time.monotonic()
             due = min(int((now - t0) * rate_hz) + 1, total) - sent
             if due > 0:
-                frames = b"".join(self.velocity_frame(now, t0) for _ in range(due))
-                writer = self._live_writer()
-                writer.write(frames)
-                sent += due
-                await writer.drain()
+                robot = self.robot
+                try:
+                    batch = robot.send_all_nowait([_velocity(now, t0) for _ in range(due)])
+                    for request in batch:
+                        request.reply.add_done_callback(_retrieve)
+                    sent += due
+                    await robot.drain()
+                except NotConnected:
+                    raise RuntimeError(
+                        "the daemon's brain link went down during the bench"
+                    ) from None
             k += 1
             await asyncio.sleep(max(t0 + k * period_s - time.monotonic(), 0.0))
         return sent
 
     async def stop(self) -> None:
         """Close the connection and the server (bounded)."""
-        if self.writer is not None:
-            self.writer.close()
-        for task in list(self._handlers):
-            task.cancel()
-        if self._handlers:
-            await asyncio.wait(self._handlers, timeout=2.0)
-        if self.server is not None:
-            self.server.close()
-            with contextlib.suppress(TimeoutError):
-                async with asyncio.timeout(2.0):
-                    await self.server.wait_closed()
+        await self.brain.stop()
 
 
 # --- the run --------------------------------------------------------------------------------------
@@ -904,10 +870,8 @@ async def _halts_and_loopback(run: _Run, live: _Daemon, count: int) -> dict[str,
 
             async def halt_daemon() -> None:
                 nonlocal last_us
-                seq = brain.session.next_seq()
-                future = brain.expect(seq)
-                stamp = time.monotonic()
-                brain.write(protocol.encode_frame(protocol.Halt(seq=seq, stamp_s=stamp)))
+                request = brain.send(protocol.Halt(seq=0, stamp_s=0.0))
+                stamp = request.sent_s  # its stamp_s: time.monotonic() just before the write
                 out["stamps"].append(stamp)
                 # The card sees the clear if one of its steps samples the registers at 0
                 # before the next tick writes the braking PWM (a Halt is a controlled stop):
@@ -923,7 +887,7 @@ async def _halts_and_loopback(run: _Run, live: _Daemon, count: int) -> dict[str,
                     out["card"].append(card_ms)
                 else:
                     missing["card"] += 1
-                reply = await brain.reply(future, seq, "Halt")
+                reply = await brain.reply(request, "Halt")
                 if not isinstance(reply, protocol.Ack):
                     code = getattr(reply, "code", reply.type)
                     raise RuntimeError(f"racbotd refused a Halt: {code}")
@@ -950,12 +914,12 @@ async def _halts_and_loopback(run: _Run, live: _Daemon, count: int) -> dict[str,
                 out["loopback"].append((await receiver.receipt_s(proc) - stamp) * 1000.0)
 
             for round_ in range(count):
-                seq = brain.session.next_seq()
-                future = brain.expect(seq)
                 now = time.monotonic()
-                brain.write(brain.velocity_frame(now, now, seq))
-                await brain.reply(future, seq, "SetVelocity")
-                receiver.writer.write(brain.velocity_frame(now, now, receiver.session.next_seq()))
+                await brain.reply(brain.send(_velocity(now, now)), "SetVelocity")
+                velocity = _velocity(now, now).model_copy(
+                    update={"seq": receiver.session.next_seq()}
+                )
+                receiver.writer.write(protocol.encode_frame(velocity))
                 await receiver.receipt_s(proc)
                 await asyncio.sleep(HALT_LEAD_S)
                 first, second = (

@@ -32,9 +32,10 @@ per connection (a robot that stops reading is disconnected), connections (twice
 ``max_robots``, for handshakes and half-open old links).
 
 :class:`SyncBrain` runs a Brain's loop in a background thread for plain scripts; its
-:class:`SyncRobotHandle` methods block and raise the same exceptions. The Hello exchange and
-the connection tracking of a server are :mod:`racbotd.brain.server` (shared with the
-simulator's fake services); the sans-IO rules are ``racbotd.brain._core``.
+:class:`SyncRobotHandle` methods block and raise the same exceptions. The Hello exchange is
+``protocol.Connection`` driven by :mod:`racbotd.connection`, with the connection tracking
+of a server (shared with the daemon, racbotctl and the simulator's fake services); the
+brain's own sans-IO rules are ``racbotd.brain._core``.
 """
 
 from racbotd.brain._brain import (

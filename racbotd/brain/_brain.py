@@ -1,6 +1,8 @@
 """The asyncio shell of the brain library: the server, one handle per robot, one link per
 connection. The rules it applies (reply matching, admission, counters) are the sans-IO
-:mod:`racbotd.brain._core`; the Hello exchange is :func:`racbotd.brain.server.accept_hello`.
+:mod:`racbotd.brain._core`; the Hello exchange and the answers to bad frames are a
+:class:`protocol.Connection` (echoing the robot's id, admission by :func:`admit`) run by
+:mod:`racbotd.connection`.
 """
 
 from __future__ import annotations
@@ -8,7 +10,6 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
-import functools
 import logging
 import time
 from collections.abc import Callable, Generator, Iterable, Sequence
@@ -18,11 +19,15 @@ from typing import Any, Literal
 import protocol
 from protocol import (
     Ack,
+    BadFrame,
+    Closed,
+    Connection,
     Error,
     Halt,
     Hello,
     Kick,
     Message,
+    MessageReceived,
     ProtocolError,
     Session,
     SetPoint,
@@ -32,11 +37,10 @@ from protocol import (
     StatusRequest,
     Telemetry,
     Waypoint,
-    error_for,
 )
 from racbotd.brain._core import MAX_PENDING, ReplyBook, RobotStats, admit
 from racbotd.brain._errors import BrainError, CommandRefused, NotConnected, ReplyTimeout
-from racbotd.brain.server import HELLO_TIMEOUT_S, StreamServer, accept_hello
+from racbotd.connection import HELLO_TIMEOUT_S, StreamServer, exchange_hello, read_events
 from racbotd.daemon.streams import StreamMessages, peer_name
 
 __all__ = [
@@ -174,12 +178,30 @@ class RobotHandle:
         retrieve ``reply``'s outcome, asyncio logs an exception nobody retrieved).
         Raises NotConnected when the robot is not connected, TypeError for another
         message, protocol.FrameTooLarge beyond the frame size."""
-        if not isinstance(message, REQUEST_TYPES):
-            raise TypeError(f"{message.type} is not a command or StatusRequest")
+        return self.send_all_nowait([message])[0]
+
+    def send_all_nowait(self, messages: Sequence[Message]) -> list[Request]:
+        """Several requests at once, in one write to the robot (a burst, a stream's batch);
+        their Requests in order. Raises as :meth:`send_nowait`, before anything is sent."""
+        for message in messages:
+            if not isinstance(message, REQUEST_TYPES):
+                raise TypeError(f"{message.type} is not a command or StatusRequest")
         link = self._link
         if link is None:
-            raise NotConnected(self.robot_id, f"{message.type} not sent: not connected")
-        return link.request(message)
+            kinds = ", ".join(dict.fromkeys(m.type for m in messages))
+            raise NotConnected(self.robot_id, f"{kinds} not sent: not connected")
+        return link.requests(messages)
+
+    async def drain(self) -> None:
+        """Wait until what was sent has left for the robot (back-pressure for a program
+        that streams commands); NotConnected when the connection is gone."""
+        link = self._link
+        if link is None:
+            raise NotConnected(self.robot_id, "not connected")
+        try:
+            await link.writer.drain()
+        except OSError as exc:
+            raise NotConnected(self.robot_id, f"connection lost: {exc}") from None
 
     async def send(self, message: Message) -> Ack | Status:
         """Send a command (answered by Ack) or StatusRequest (Status) and await the answer."""
@@ -257,19 +279,21 @@ class RobotHandle:
 
 
 class _Link:
-    """One accepted connection of a robot: its session, writer and requests awaiting answers."""
+    """One accepted connection of a robot: its connection, writer and requests awaiting
+    answers."""
 
     def __init__(
         self,
         brain: Brain,
         handle: RobotHandle,
-        session: Session,
+        conn: Connection,
         writer: asyncio.StreamWriter,
         peer: str,
     ) -> None:
         self.brain = brain
         self.handle = handle
-        self.session = session
+        self.conn = conn
+        self.session: Session = conn.session
         self.writer = writer
         self.peer = peer
         self.book: ReplyBook[Request] = ReplyBook(
@@ -291,28 +315,35 @@ class _Link:
             raise NotConnected(self.handle.robot_id, reason)
         self.writer.write(frame)
 
-    def request(self, message: Message) -> Request:
-        clock = self.brain._clock
-        now_s = clock()
-        update: dict[str, Any] = {"seq": self.session.next_seq()}
-        if "stamp_s" in type(message).model_fields:
-            update["stamp_s"] = now_s
-        numbered = message.model_copy(update=update)
-        self.write(self.session.frame(numbered))  # a seq lost to an error is a gap (§5)
-        request = Request(numbered, now_s, asyncio.get_running_loop().create_future())
-        for old in self.book.sent(numbered.seq, numbered.type, now_s, request):
-            _fail(
-                old.token,
-                ReplyTimeout(
-                    self.handle.robot_id,
-                    f"{old.kind} seq {old.seq} given up: more than {self.book.max_pending} "
-                    "requests awaiting an answer",
-                    old.token.message,
-                ),
-            )
-        log.debug("robot %d: sent %s seq=%d", self.handle.robot_id, numbered.type, numbered.seq)
+    def requests(self, messages: Sequence[Message]) -> list[Request]:
+        """Number, stamp and send ``messages`` in one write; their Requests, in order."""
+        now_s = self.brain._clock()
+        numbered = [self._numbered(message, now_s) for message in messages]
+        self.write(b"".join(self.conn.frame(m) for m in numbered))  # a lost seq is a gap (§5)
+        loop = asyncio.get_running_loop()
+        out = []
+        for message in numbered:
+            request = Request(message, now_s, loop.create_future())
+            for old in self.book.sent(message.seq, message.type, now_s, request):
+                _fail(
+                    old.token,
+                    ReplyTimeout(
+                        self.handle.robot_id,
+                        f"{old.kind} seq {old.seq} given up: more than {self.book.max_pending} "
+                        "requests awaiting an answer",
+                        old.token.message,
+                    ),
+                )
+            log.debug("robot %d: sent %s seq=%d", self.handle.robot_id, message.type, message.seq)
+            out.append(request)
         self._schedule()
-        return request
+        return out
+
+    def _numbered(self, message: Message, now_s: float) -> Message:
+        numbered = self.conn.numbered(message)
+        if "stamp_s" in type(message).model_fields:
+            numbered = numbered.model_copy(update={"stamp_s": now_s})
+        return numbered
 
     def receive(self, message: Message, now_s: float) -> None:
         """Account for one message from the robot."""
@@ -361,7 +392,7 @@ class _Link:
             in_reply_to=message.seq,
         )
         with contextlib.suppress(NotConnected):
-            self.write(self.session.frame(error))
+            self.write(self.conn.frame(error))
 
     def close(self, reason: str, *, abort: bool = False) -> None:
         """End the link: every request awaiting an answer fails with NotConnected."""
@@ -573,24 +604,19 @@ class Brain:
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         peer = peer_name(writer)
         session = Session("brain", 0, accept_roles={"robot"}, key=self.auth_key)
+        conn = Connection(session, echo_robot_id=True, admit=self._admit)
         messages = StreamMessages(reader, session=session, frame_timeout_s=FRAME_TIMEOUT_S)
-        outcome = await accept_hello(
-            messages,
-            writer,
-            session,
-            timeout_s=HELLO_TIMEOUT_S,
-            on_error=self._count_auth_failure,
-            echo_robot_id=True,
-            judge=functools.partial(self._judge, session),
-        )
-        if not outcome.up:
-            if outcome.refusal is not None:
+        handshake = await exchange_hello(conn, messages, writer, timeout_s=HELLO_TIMEOUT_S)
+        if handshake.bad_frame is not None:
+            self._count_auth_failure(handshake.bad_frame)
+        if not handshake.up:
+            if handshake.failure is not None:
                 self.stats.refused += 1
-                robot_id = outcome.hello.robot_id if outcome.hello is not None else None
-                self._event("refused", robot_id, peer, outcome.reason)
+                hello = handshake.hello
+                self._event("refused", hello.robot_id if hello else None, peer, handshake.reason)
             return
         assert session.peer is not None
-        link = _Link(self, self._handle(session.peer.robot_id), session, writer, peer)
+        link = _Link(self, self._handle(session.peer.robot_id), conn, writer, peer)
         self._attach(link)  # no await since the judgement: admission still holds
         reason = "closed by the robot"
         try:
@@ -601,20 +627,17 @@ class Brain:
         finally:
             self._detach(link, "disconnected", reason)
 
-    def _judge(self, session: Session, message: Message) -> Error | None:
-        """The robot's first message: a Hello of a robot this brain takes (then the
-        session's own checks, in the protocol's order: role before robot id)."""
-        if isinstance(message, Hello) and message.role in session.accept_roles:
-            connected = [i for i, h in self._handles.items() if h._link is not None]
-            reason = admit(
-                message.robot_id,
-                accepted=self.robot_ids,
-                connected=connected,
-                max_robots=self.max_robots,
-            )
-            if reason is not None:
-                return session.error("out_of_range", reason, in_reply_to=message.seq)
-        return session.check_hello(message)
+    def _admit(self, hello: Hello) -> tuple[str, str] | None:
+        """Admission of a robot's Hello (its role accepted): a robot this brain takes, with
+        room for it; else ``out_of_range`` (the session's own checks follow)."""
+        connected = [i for i, h in self._handles.items() if h._link is not None]
+        reason = admit(
+            hello.robot_id,
+            accepted=self.robot_ids,
+            connected=connected,
+            max_robots=self.max_robots,
+        )
+        return None if reason is None else ("out_of_range", reason)
 
     def _handle(self, robot_id: int) -> RobotHandle:
         handle = self._handles.get(robot_id)
@@ -649,33 +672,29 @@ class Brain:
         """Read the robot's messages until its connection ends; returns why it ended."""
         stats = link.handle.stats
         while True:
-            try:
-                message = await messages.next()
-            except ProtocolError as exc:
-                stats.bad_frames += 1
-                self._count_auth_failure(exc)
-                if stats.bad_frames <= LOGGED_BAD_FRAMES or stats.bad_frames % 1000 == 0:
-                    log.warning(
-                        "robot %d: bad frame (%d so far): %s: %s",
-                        link.handle.robot_id,
-                        stats.bad_frames,
-                        exc.code,
-                        exc,
-                    )
-                try:
-                    link.write(link.session.frame(error_for(link.session, exc)))
-                except NotConnected as gone:
-                    return str(gone)
-                if exc.fatal:
-                    return f"fatal protocol error from the robot: {exc.code}: {exc}"
-                continue
-            except OSError as exc:
-                return f"connection lost: {exc}"
-            if message is None:
-                return "closed by the robot"
-            if link.closed:  # replaced or given up meanwhile
-                return "closed"
-            link.receive(message, self._clock())
+            for event in await read_events(link.conn, messages):
+                if isinstance(event, MessageReceived):
+                    if link.closed:  # replaced or given up meanwhile
+                        return "closed"
+                    link.receive(event.message, self._clock())
+                elif isinstance(event, BadFrame):
+                    exc = event.exc
+                    stats.bad_frames += 1
+                    self._count_auth_failure(exc)
+                    if stats.bad_frames <= LOGGED_BAD_FRAMES or stats.bad_frames % 1000 == 0:
+                        log.warning(
+                            "robot %d: bad frame (%d so far): %s: %s",
+                            link.handle.robot_id,
+                            stats.bad_frames,
+                            exc.code,
+                            exc,
+                        )
+                    try:
+                        link.write(link.conn.data_to_send())  # the Error answering it
+                    except NotConnected as gone:
+                        return str(gone)
+                elif isinstance(event, Closed):
+                    return event.reason
 
     def _count_auth_failure(self, exc: ProtocolError) -> None:
         if isinstance(exc, protocol.AuthError):

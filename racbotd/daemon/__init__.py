@@ -1,1 +1,1 @@
-"""The asyncio daemon: racbotd as a service (issue 6)."""
+"""The asyncio daemon: racbotd as a service."""

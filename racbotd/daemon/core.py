@@ -11,7 +11,7 @@ only through :attr:`SoftCore.outbox` (messages for it) and :meth:`SoftCore.on_ti
 reads a clock, sleeps or touches a socket, so the asyncio shell, the lock-step simulator
 and replay drive the same code.
 
-Rules implemented here (README, "Safety"); the control loop owns the others (Halt on the
+Rules implemented here (DAEMON.md, "Safety"); the control loop owns the others (Halt on the
 card, deadman, soft-side timeout, faults):
 
 - **Halt**: a ``halt`` message at once (the control loop clears the PWM when it reads it,
@@ -40,8 +40,7 @@ import protocol
 from protocol._messages import MAX_FIELD_COORD_M
 from racbotd.config import RacbotdConfig
 from racbotd.control import Pose, StepOutput, VisionSample
-from racbotd.control.interfaces import ORIGIN
-from racbotd.control.interfaces import Mode as StepMode
+from racbotd.control.interfaces import ORIGIN, StepMode
 from racbotd.estimation import OdometryVisionEKF, VisionClock, vision_sample
 from racbotd.motion import Accepted, Kicker, KickPulse, MotionPlanner, PlanJob, Refused
 from racbotd.motion.plan import encode_plan

@@ -4,8 +4,9 @@ racbotd connects *out* to both peers (PROTOCOL.md §1). One :class:`ClientLink` 
 forever: connect, Hello exchange (§6), read messages, and on any failure back off
 (:class:`Backoff`) and try again, so either side may restart at any time.
 
-- **TCP** (brain, vision): our Hello is sent at once; the peer's first message, within
-  ``hello_timeout_s``, is judged by :meth:`protocol.Session.check_hello`. Each message is then
+- **TCP** (brain, vision): connect and the Hello exchange are :func:`racbotd.connection.connect`
+  running a :class:`protocol.Connection`: our Hello at once, the peer's first message,
+  within ``hello_timeout_s``, judged by the session (§6). Each message is then
   handed to ``on_message`` *synchronously in the reader task* (a Halt is acted on with no
   queue hop). A bad frame is answered with an ``Error``; a fatal one (broken framing) also
   ends the connection. Outgoing messages go through a bounded drop-oldest queue drained by a
@@ -55,31 +56,35 @@ from dataclasses import asdict, dataclass
 
 from protocol import (
     DEFAULT_LIMITS,
-    HELLO_EXPECTED,
     TAG_BYTES,
     UDP_SUBSCRIPTION_TIMEOUT_S,
     AuthError,
     AuthFailed,
+    BadFrame,
+    Closed,
     CodecLimits,
+    Connection,
     Error,
     FrameTooLarge,
     Hello,
     LinkState,
     LinkUrl,
     Message,
+    MessageReceived,
+    PeerRefused,
     ProtocolError,
     Session,
+    WeRefused,
     decode_payload,
     encode_frame,
     encode_payload,
-    error_for,
     parse_link_url,
 )
 from protocol._codec import datagram_payload, frame_of
 from protocol._stream_auth import StreamSubscriber
+from racbotd.connection import Opened, connect, drain_bounded, read_events
 from racbotd.daemon.netopts import join_multicast_group, multicast_sender, tune_tcp_socket
 from racbotd.daemon.streams import (
-    CLOSE_TIMEOUT_S,
     FrameTimeout,
     LatestQueue,
     StreamMessages,
@@ -493,152 +498,95 @@ class ClientLink:
         self.stats.attempts += 1
         self._set_state("connecting")
         log.info("%s: connecting to %s", self.name, self.url)
+        session = Session(
+            "robot", self.robot_id, accept_roles={self.accept_role}, key=self.auth_key
+        )
+        conn = Connection(session, limits=self.limits)
         try:
-            async with asyncio.timeout(self.connect_timeout_s):
-                reader, writer = await asyncio.open_connection(self.url.host, self.url.port)
+            opened = await connect(
+                (self.url.host, self.url.port),
+                conn,
+                connect_timeout_s=self.connect_timeout_s,
+                hello_timeout_s=self.hello_timeout_s,
+                frame_timeout_s=self.frame_timeout_s,
+                on_connected=self._tcp_connected,
+            )
         except OSError as exc:  # refused, unreachable, unknown name, or TimeoutError
             self._went_down(f"connect failed: {_describe(exc)}", was_up=False)
             return None
-        self.stats.connects += 1
-        tune_tcp_socket(writer.get_extra_info("socket"), self.peer_timeout_s)
-        up_since_s: float | None = None
         try:
-            reason, up_since_s = await self._tcp_session(reader, writer)
+            reason, up_since_s = await self._tcp_session(conn, opened)
             up_for_s = None if up_since_s is None else self._clock() - up_since_s
             self._went_down(reason, was_up=up_since_s is not None)
             return up_for_s
         finally:
             self._session = None
             self._queue = None
-            await close_writer(writer)
+            await close_writer(opened.writer)
 
-    async def _tcp_session(
-        self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
-    ) -> tuple[str, float | None]:
-        """Hello exchange then serving; returns (why it ended, when it came up or None)."""
+    def _tcp_connected(self, writer: asyncio.StreamWriter) -> None:
+        """Connected, before the Hello exchange: counted, socket options set."""
+        self.stats.connects += 1
+        tune_tcp_socket(writer.get_extra_info("socket"), self.peer_timeout_s)
         self._set_state("handshake")
-        session = Session(
-            "robot", self.robot_id, accept_roles={self.accept_role}, key=self.auth_key
-        )
-        messages = StreamMessages(
-            reader, self.limits, session, frame_timeout_s=self.frame_timeout_s
-        )
-        hello = session.hello()
-        writer.write(session.frame(hello, self.limits))
-        self.stats.frames_out += 1
-        error: Error | None = None
-        try:
-            async with asyncio.timeout(self.hello_timeout_s):
-                first = await messages.next()
-        except TimeoutError:
-            error = session.error(HELLO_EXPECTED, f"no Hello within {self.hello_timeout_s:g} s")
-            first = None
-        except ProtocolError as exc:
-            self.stats.bad_frame(exc)
-            refusal = _peer_refusal(exc)
-            if refusal is not None:  # the peer's untagged refusal: close, nothing to answer
-                self.stats.handshake_failures += 1
-                return f"refused by the peer (untagged): {refusal.code}: {refusal.reason}", None
-            self._count_auth_failure(exc)
-            error = error_for(session, exc)
-            first = None
-        except OSError as exc:
+
+    async def _tcp_session(self, conn: Connection, opened: Opened) -> tuple[str, float | None]:
+        """After the Hello exchange: serving; returns (why it ended, when it came up or None)."""
+        handshake = opened.handshake
+        self.stats.frames_out += handshake.frames_sent
+        if not handshake.up:
             self.stats.handshake_failures += 1
-            return f"connection lost during the handshake: {_describe(exc)}", None
-        if error is None:
-            if first is None:
-                self.stats.handshake_failures += 1
-                return "closed by the peer during the handshake", None
-            if isinstance(first, Error):  # the peer refused us before saying Hello
-                self.stats.handshake_failures += 1
-                self._deliver(first, self._clock())
-                return f"refused by the peer: {first.code}: {first.reason}", None
-            error = session.check_hello(first)
-        if error is not None:
-            self.stats.handshake_failures += 1
-            await self._send_final(writer, session, error)
-            return f"refused the peer: {error.code}: {error.reason}", None
-        assert first is not None and session.peer is not None
+            failure = handshake.failure
+            if failure is not None and failure.cause is not None:
+                self.stats.bad_frame(failure.cause)
+                if isinstance(failure, WeRefused):
+                    self._count_auth_failure(failure.cause)
+            if isinstance(failure, PeerRefused) and not failure.untagged:
+                self._deliver(failure.error, self._clock())  # its refusal, never answered
+            closed = handshake.closed
+            return closed.reason if closed is not None else "not up", None
+        peer = conn.peer
+        assert peer is not None
         self.stats.frames_in += 1
         self.stats.last_message_s = self._clock()
         queue: LatestQueue[bytes] = LatestQueue(self.send_queue_frames)
-        self._session = session
+        self._session = conn.session
         self._queue = queue
         up_since_s = self._clock()
         self.stats.ups += 1
         self._set_state("up")
-        log.info(
-            "%s: up (%s, peer %s robot %d)",
-            self.name,
-            self.url,
-            session.peer.role,
-            session.peer.robot_id,
-        )
-        reason = await self._serve(messages, writer, session, queue, hello.seq)
+        log.info("%s: up (%s, peer %s robot %d)", self.name, self.url, peer.role, peer.robot_id)
+        reason = await self._serve(conn, opened.messages, opened.writer, queue)
         return reason, up_since_s
 
     async def _serve(
         self,
+        conn: Connection,
         messages: StreamMessages,
         writer: asyncio.StreamWriter,
-        session: Session,
         queue: LatestQueue[bytes],
-        hello_seq: int,
     ) -> str:
         """Run the reader and the writer until one ends; returns why."""
         outcome = ["closed"]
-        refusal: list[str] = []
 
         async def read() -> None:
-            try:
-                while True:
-                    try:
-                        message = await messages.next()
-                    except ProtocolError as exc:
-                        self.stats.bad_frame(exc)
-                        untagged = _peer_refusal(exc)
-                        if untagged is not None and untagged.in_reply_to == hello_seq:
-                            # The peer judged our Hello after sending its own and refused
-                            # it, untagged (PROTOCOL.md §9): it closes; so do we.
-                            self.stats.handshake_failures += 1
-                            outcome[0] = (
-                                f"refused by the peer (untagged): {untagged.code}: "
-                                f"{untagged.reason}"
-                            )
-                            return
-                        self._count_auth_failure(exc)
-                        if self.stats.log_bad_frame():
-                            log.warning(
-                                "%s: bad frame from the peer (%d so far): %s: %s",
-                                self.name,
-                                self.stats.decode_errors,
-                                exc.code,
-                                exc,
-                            )
-                        error = error_for(session, exc)
-                        if exc.fatal:
-                            await self._send_final(writer, session, error)
-                            outcome[0] = f"fatal protocol error from the peer: {exc.code}: {exc}"
-                            return
-                        self._enqueue(queue, session.frame(error, self.limits))
-                        continue
-                    if message is None:
-                        outcome[0] = refusal[0] if refusal else "closed by the peer"
+            while True:
+                for event in await read_events(conn, messages):
+                    if isinstance(event, MessageReceived):
+                        self._received(event.message)
+                    elif isinstance(event, BadFrame):
+                        await self._answer_bad_frame(event, conn, writer, queue)
+                    elif isinstance(event, PeerRefused):
+                        # The peer judged our Hello after sending its own and refused it
+                        # (untagged on an authenticated link, PROTOCOL.md §9): it closes.
+                        self.stats.handshake_failures += 1
+                        if event.cause is not None:
+                            self.stats.bad_frame(event.cause)
+                        else:
+                            self._received(event.error)
+                    elif isinstance(event, Closed):
+                        outcome[0] = event.reason
                         return
-                    if isinstance(message, Error):
-                        if message.in_reply_to == hello_seq:  # our Hello was refused
-                            self.stats.handshake_failures += 1
-                            refusal.append(f"refused by the peer: {message.code}: {message.reason}")
-                        log.warning(
-                            "%s: error from the peer (in_reply_to=%s): %s: %s",
-                            self.name,
-                            message.in_reply_to,
-                            message.code,
-                            message.reason,
-                        )
-                    self._deliver(message, self._clock())
-            except OSError as exc:
-                outcome[0] = f"connection lost: {_describe(exc)}"
 
         async def write() -> None:
             try:
@@ -653,22 +601,53 @@ class ClientLink:
         await first_completed(read(), write())
         return outcome[0]
 
+    def _received(self, message: Message) -> None:
+        """A message from the peer, to ``on_message`` (an Error logged first)."""
+        if isinstance(message, Error):
+            log.warning(
+                "%s: error from the peer (in_reply_to=%s): %s: %s",
+                self.name,
+                message.in_reply_to,
+                message.code,
+                message.reason,
+            )
+        self._deliver(message, self._clock())
+
+    async def _answer_bad_frame(
+        self,
+        event: BadFrame,
+        conn: Connection,
+        writer: asyncio.StreamWriter,
+        queue: LatestQueue[bytes],
+    ) -> None:
+        """Count and log a bad frame, send the Error the connection answers it with (last,
+        at once, for a fatal one; else queued)."""
+        exc = event.exc
+        self.stats.bad_frame(exc)
+        self._count_auth_failure(exc)
+        if self.stats.log_bad_frame():
+            log.warning(
+                "%s: bad frame from the peer (%d so far): %s: %s",
+                self.name,
+                self.stats.decode_errors,
+                exc.code,
+                exc,
+            )
+        answer = conn.data_to_send()
+        if not exc.fatal:
+            self._enqueue(queue, answer)
+            return
+        try:  # the last frame: sent at once, a bounded wait for it to leave
+            writer.write(answer)
+            self.stats.frames_out += 1
+        except OSError:
+            return
+        await drain_bounded(writer)
+
     def _count_auth_failure(self, exc: ProtocolError) -> None:
         if isinstance(exc, AuthError):
             self.stats.auth_failures += 1
             log.warning("%s: authentication failed: %s", self.name, exc)
-
-    async def _send_final(
-        self, writer: asyncio.StreamWriter, session: Session, error: Error
-    ) -> None:
-        """Send a last Error before closing, waiting a bounded time for it to leave."""
-        try:
-            writer.write(session.frame(error, self.limits))
-            self.stats.frames_out += 1
-            async with asyncio.timeout(CLOSE_TIMEOUT_S):
-                await writer.drain()
-        except OSError:  # the peer is gone (or never reads: TimeoutError): closing anyway
-            pass
 
     # --- UDP ----------------------------------------------------------------------------------
 
@@ -937,11 +916,6 @@ def _is_robot_hello(payload: memoryview | bytes, limits: CodecLimits) -> bool:
     except ProtocolError:
         return False
     return isinstance(message, Hello) and message.role == "robot"
-
-
-def _peer_refusal(exc: ProtocolError) -> Error | None:
-    """The peer's untagged Error behind an AuthFailed (its refusal of us), else None."""
-    return exc.peer_error if isinstance(exc, AuthFailed) else None
 
 
 def _describe(exc: BaseException) -> str:

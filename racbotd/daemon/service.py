@@ -10,7 +10,13 @@ pair: tick records and events in, plans, corrections, kicks and Halts out.
 Message handlers are synchronous: a Halt is sent to the control loop in the callback that
 decoded it (the control loop clears the PWM when it reads it, between ticks). A
 setTrajectory with many waypoints is compiled one segment at a time between other
-callbacks (:class:`_Commands`), so a Halt behind it still acts at once.
+callbacks (:class:`~racbotd.daemon.commands.CommandQueue`), so a Halt behind it still acts
+at once.
+
+This module is the service itself (its life, the records, the message handlers); beside it:
+:mod:`~racbotd.daemon.control_socket` (racbotctl's server), :mod:`~racbotd.daemon.status`
+(Status, its counters, the STATUS= line), :mod:`~racbotd.daemon.commands` (command order)
+and :mod:`~racbotd.daemon.os_tuning` (the frozen start-up heap).
 
 Start-up order (a bad step stops the start before anything moves):
   [auth] key file read -> control socket checked and bound -> the card's window mapped (the
@@ -27,26 +33,19 @@ restarts the service).
 from __future__ import annotations
 
 import asyncio
-import collections
-import contextlib
-import ctypes
-import gc
 import logging
 import math
-import os
 import random
-import socket
-import stat
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Any
 
 import protocol
-from protocol import Error, Message, ProtocolError, Session, error_for
-from racbotd import __version__
+from protocol import Error, Message, Session
 from racbotd.config import RacbotdConfig
 from racbotd.daemon.backend import Backend, open_backend
+from racbotd.daemon.commands import CommandQueue, Pending
+from racbotd.daemon.control_socket import ControlConnection, ControlSocket
 from racbotd.daemon.core import (
     COMMAND_TYPES,
     RATE_LIMITED,
@@ -58,17 +57,13 @@ from racbotd.daemon.hard import ControlLoop
 from racbotd.daemon.limits import ConnectionLimits
 from racbotd.daemon.links import Backoff, ClientLink, LinkStats, parse_link_url
 from racbotd.daemon.notify import Notifier
-from racbotd.daemon.security import (
-    check_control_directory,
-    check_control_socket,
-    exposure_warnings,
-    load_auth_key,
-)
-from racbotd.daemon.streams import LatestQueue, StreamMessages, close_writer
-from racbotd.daemon.timer import LoopSnapshot, LoopStatistics
+from racbotd.daemon.os_tuning import freeze_startup_heap
+from racbotd.daemon.security import exposure_warnings, load_auth_key
+from racbotd.daemon.status import LoopReport, build_status, link_states, status_line
+from racbotd.daemon.timer import LoopStatistics
 from racbotd.flight.recorder import FlightRecorder
 from racbotd.flight.writer import RecordingWriter, default_directory
-from racbotd.motion import PlanJob, Refused
+from racbotd.motion import Refused
 from racbotd.paths import control_socket_path
 from racbotd.realtime.records import TickRecord
 
@@ -76,44 +71,10 @@ __all__ = ["Daemon", "control_socket_path"]
 
 log = logging.getLogger("racbotd")
 
-CONTROL_QUEUE_FRAMES = 64
-"""Frames queued towards one racbotctl client (beyond it Telemetry goes first, then the
-oldest answers: ClientLink.queue_frame)."""
 STATUS_PERIOD_S = 1.0
 """How often the systemd STATUS= line is refreshed [s]."""
-LOOP_STATS_MAX_AGE_S = 0.5
-"""Loop statistics are recomputed at most this often [s] (a snapshot sorts the window)."""
 START_TIMEOUT_S = 10.0
 """The control loop must report its first tick within this [s]."""
-PLAN_SLICE_S = 0.0005
-"""A setTrajectory is compiled in slices of about this much time (whole segments, ~0.5 ms
-each) before other callbacks run [s]."""
-MAX_QUEUED_COMMANDS = 64
-"""Commands waiting behind one being compiled (more are refused rate_limited)."""
-
-
-@dataclass(eq=False)  # hashed by identity: kept in a set
-class _ControlClient:
-    """One racbotctl connection: its session and its bounded outgoing queue."""
-
-    session: Session
-    writer: asyncio.StreamWriter
-    queue: LatestQueue[bytes] = field(default_factory=lambda: LatestQueue(CONTROL_QUEUE_FRAMES))
-    limits: ConnectionLimits | None = None
-    halt_generation: int = 0
-    """The daemon's operator-halt generation this client has seen: when it connected, or
-    of the Halt it sent. Only a client that has seen the latest Halt may release it."""
-
-
-@dataclass
-class _Pending:
-    """A command waiting behind one being compiled, with what answering it needs."""
-
-    message: protocol.Command
-    source: CommandSource
-    session: Session
-    send: Callable[[Message], object]
-    client: _ControlClient | None
 
 
 class Daemon:
@@ -153,31 +114,30 @@ class Daemon:
         self.exit_status = 0
         self._stop = asyncio.Event()
         self._tasks: list[asyncio.Task[None]] = []
-        self._control_server: asyncio.AbstractServer | None = None
-        self._control_clients: set[_ControlClient] = set()
-        self._control_tasks: set[asyncio.Task[None]] = set()
-        self.control_stats = LinkStats()
-        """The control socket's counters over all its connections (bad frames, connects)."""
-        self.control_refused = 0
-        """Control connections refused: links.max_control_clients already connected."""
+        self.control = ControlSocket(
+            config,
+            self.control_path,
+            self._on_control_message,
+            lambda: self._halt_generation,
+            clock,
+        )
+        """The control socket: racbotctl's connections and their counters."""
         self.rate_limited = 0
         """Messages refused with rate_limited, every connection (racbotd.daemon.limits)."""
         self._brain_limits: ConnectionLimits | None = None  # renewed on every brain connection
-        self._commands = _Commands(self)
+        self._commands = CommandQueue(self)
         self._watchdog_due_s = 0.0
         self._exceptions_at_watchdog = 0
         self._ticks_at_watchdog = 0
         self._status_due_s = 0.0
         self._auth_key: bytes | None = None
-        self.control_auth_failures = 0
-        """Control-socket connections or frames that failed authentication (PROTOCOL.md §9)."""
         rate = config.telemetry.rate_hz
         self._telemetry_period_s = 1.0 / rate if rate > 0.0 else math.inf
         self._telemetry_due_s = math.inf if rate <= 0.0 else 0.0
-        self._loop_stats_cache: tuple[float, protocol.LoopStats] | None = None
-        self._loop_snapshot: LoopSnapshot | None = None  # the one behind the cache
+        self.loop_report = LoopReport(self.stats)
+        """The loop statistics as the wire's LoopStats (cached: racbotd.daemon.status)."""
         self._brain_scratch = Session("robot", config.robot.id, accept_roles=())
-        self._halt_generation = 0  # operator Halts so far (see _ControlClient)
+        self._halt_generation = 0  # operator Halts so far (see ControlConnection)
         self._halt_stamps: dict[int, float] = {}  # halt id -> the Halt message's stamp_s
         self.halt_latency_us: int | None = None
         """Last Halt's stamp_s -> the control loop clearing the PWM [us], when the stamp is
@@ -261,12 +221,7 @@ class Daemon:
         )
         for link in (self.brain, self.vision):
             self._tasks.append(asyncio.create_task(link.run(), name=f"link-{link.name}"))
-        # Everything built so far (modules, models, configuration) lives as long as the
-        # process: a full collection scanning it took 60-75 ms here. Frozen, the collector
-        # never looks at it again.
-        gc.collect()
-        gc.freeze()
-        _release_free_heap()
+        freeze_startup_heap()  # start-up's objects live as long as the process (os_tuning)
         if self.loop is None:
             self.loop = ControlLoop(config, backend.window)
             self.loop.bind(self._on_tick, self._on_event, self._on_loop_exit, self.clock)
@@ -537,7 +492,7 @@ class Daemon:
         session: Session,
         send: Callable[[Message], object],
         limits: ConnectionLimits | None = None,
-        client: _ControlClient | None = None,
+        client: ControlConnection | None = None,
     ) -> None:
         """Answer one message from a commander (the brain or a control client); ``limits``:
         that connection's rate limits (a message over them gets ``rate_limited``);
@@ -549,7 +504,7 @@ class Daemon:
             send(session.error(RATE_LIMITED, over, in_reply_to=message.seq))
             return
         if isinstance(message, COMMAND_TYPES):
-            self._commands.take(_Pending(message, source, session, send, client))
+            self._commands.take(Pending(message, source, session, send, client))
         elif isinstance(message, protocol.StatusRequest):
             send(self.status(session.next_seq(), message.seq))
         elif isinstance(message, protocol.Error):
@@ -559,7 +514,7 @@ class Daemon:
         else:  # a report (VisionFrame, Telemetry, Status) or a late Hello: not taken here
             send(_unexpected(message, source, session.next_seq()))
 
-    def _execute(self, pending: _Pending) -> Any:
+    def _execute(self, pending: Pending) -> Any:
         """Run one command through the soft core now: a result, or a PlanJob to run."""
         message, client = pending.message, pending.client
         now = self.clock()
@@ -583,7 +538,7 @@ class Daemon:
             self._drain_events()
         return result
 
-    def _answer(self, pending: _Pending, result: Any) -> None:
+    def _answer(self, pending: Pending, result: Any) -> None:
         """Send the Ack or Error of a finished command."""
         message, session, send = pending.message, pending.session, pending.send
         if self.recorder is not None:
@@ -603,124 +558,22 @@ class Daemon:
             log.info("%s Halt seq %d: sent to the control loop", pending.source, message.seq)
         send(protocol.Ack(seq=session.next_seq(), in_reply_to=message.seq))
 
-    # --- reports -------------------------------------------------------------------------------
+    # --- reports (assembled in racbotd.daemon.status) -------------------------------------------
     def loop_stats(self, fresh: bool = False) -> protocol.LoopStats | None:
         """The control loop's statistics as the wire's LoopStats (None before its first
         tick); at most LOOP_STATS_MAX_AGE_S old unless ``fresh`` (a Status always is)."""
-        if not len(self.stats):
-            return None
-        now = self.clock()
-        cached = self._loop_stats_cache
-        if not fresh and cached is not None and now - cached[0] < LOOP_STATS_MAX_AGE_S:
-            return cached[1]
-        snap = self.stats.snapshot()  # percentiles over the window
-        self._loop_snapshot = snap
-
-        def f(value: float) -> float:
-            return value if value == value and value >= 0.0 else 0.0
-
-        stats = protocol.LoopStats(
-            rate_hz=f(snap.rate_hz),
-            ticks=snap.ticks,
-            overruns=snap.overruns,
-            jitter_p50_us=f(snap.jitter_p50_us),
-            jitter_p99_us=f(snap.jitter_p99_us),
-            jitter_max_us=f(snap.jitter_max_us),
-        )
-        self._loop_stats_cache = (now, stats)
-        return stats
+        return self.loop_report.loop_stats(self.clock(), fresh)
 
     def link_states(self) -> dict[str, protocol.LinkState]:
         """State of every link, the control socket's as "up" while a client is connected."""
-        states: dict[str, protocol.LinkState] = {}
-        for link in (self.brain, self.vision):
-            if link is not None:
-                states[link.name] = link.state
-        states["control"] = "up" if self._control_clients else "down"
-        return states
+        return link_states((self.brain, self.vision), bool(self.control.clients))
 
     def status(self, seq: int, in_reply_to: int) -> protocol.Status:
         """The Status answering a StatusRequest."""
-        core = self.core
-        counters = {k: v for k, v in vars(core.counters).items() if isinstance(v, int)}
-        loop = self.loop_stats(fresh=True)  # one snapshot (a sort of the window) per Status
-        counters["loop_overruns"] = self.stats.overruns
-        snap = self._loop_snapshot
-        if snap is not None:
-            for name in ("tick_p50_us", "tick_p99_us", "tick_max_us"):
-                value = getattr(snap, name)
-                if math.isfinite(value):
-                    counters[name] = round(value)
-        est = core.estimator.status()
-        if est.last_vision_age_s < 1e9:
-            counters["vision_age_ms"] = round(est.last_vision_age_s * 1000.0)
-        if self.halt_latency_us is not None:
-            counters["halt_latency_us_last"] = self.halt_latency_us
-        counters["vision_frames_accepted"] = est.frames_accepted
-        counters["vision_frames_rejected"] = est.frames_rejected_outlier
-        for link in (self.brain, self.vision):
-            if link is not None:
-                counters[f"{link.name}_connects"] = link.stats.connects
-        counters.update(self._reliability_counters())
-        brain_auth = self.brain.stats.auth_failures if self.brain is not None else 0
-        vision_auth = self.vision.stats.auth_failures if self.vision is not None else 0
-        counters["brain_auth_failures"] = brain_auth
-        counters["vision_auth_failures"] = vision_auth
-        counters["control_auth_failures"] = self.control_auth_failures
-        counters["auth_failures"] = brain_auth + vision_auth + self.control_auth_failures
-        if self.loop is not None:
-            counters["loop_records_in"] = self.loop.records_in
-            counters["loop_sends_dropped"] = self.loop.sends_dropped
-        if self.recording is not None:
-            for name, value in vars(self.recording.stats).items():
-                counters[f"recorder_{name}"] = value
-        return protocol.Status(
-            seq=seq,
-            in_reply_to=in_reply_to,
-            daemon_version=__version__,
-            uptime_s=max(self.clock() - self.started_s, 0.0),
-            mode=core.mode,
-            localised=est.localised,
-            pose=core.pose_message(),
-            links=self.link_states(),
-            loop=loop,
-            faults=core.faults + ([] if est.localised else [est.reason]),
-            counters=counters,
-            recording=self.recording.current_path if self.recording is not None else None,
-        )
-
-    def _reliability_counters(self) -> dict[str, int]:
-        """Limits and rejected input, every link together (RELIABILITY.md)."""
-        core = self.core
-        streams = [self.control_stats] + [
-            link.stats for link in (self.brain, self.vision) if link is not None
-        ]
-        est = core.estimator.status()
-        return {
-            "frames_rejected": sum(s.decode_errors for s in streams),
-            "frames_too_large": sum(s.frames_too_large for s in streams),
-            "frame_timeouts": sum(s.frame_timeouts for s in streams),
-            "rate_limited": self.rate_limited,
-            "control_connects": self.control_stats.connects,
-            "control_refused": self.control_refused,
-            "encoder_glitches": core.encoder_glitches,
-            "vision_frames_dropped": est.frames_dropped_too_old
-            + est.frames_dropped_future
-            + est.frames_dropped_not_finite,
-            "vision_clock_rejected": core.vision_clock.samples_rejected,
-        }
+        return build_status(self, seq, in_reply_to, self.clock())
 
     def _status_line(self) -> str:
-        core = self.core
-        links = " ".join(f"{k}={v}" for k, v in self.link_states().items())
-        loop = self.loop_stats()
-        timing = (
-            f"loop {loop.rate_hz:.0f} Hz p99 {loop.jitter_p99_us:.0f} us, {loop.overruns} overruns"
-            if loop is not None
-            else "loop starting"
-        )
-        est = core.estimator.status().mode
-        return f"{core.mode}; {timing}; {links}; estimator {est}"
+        return status_line(self)
 
     def _send_telemetry(self, now: float) -> None:
         """One Telemetry to the brain (if enabled) and to every control client."""
@@ -731,268 +584,47 @@ class Daemon:
         brain = self.brain
         if self.config.telemetry.to_brain and brain is not None and brain.state == "up":
             brain.send(telemetry)
-        for client in self._control_clients:
-            message = telemetry.model_copy(update={"seq": client.session.next_seq()})
-            ClientLink.queue_frame(client.queue, client.session.frame(message), report=True)
+        self.control.broadcast(telemetry)
 
     def _on_link_state(self, name: str, state: protocol.LinkState) -> None:
         log.info("link %s %s", name, state)
         if name == "brain" and state == "up":  # rate limits are per connection
             self._brain_limits = ConnectionLimits(self.config.links, self.clock())
 
-    # --- the control socket ------------------------------------------------------------------
+    # --- the control socket (racbotd.daemon.control_socket) ----------------------------------
     async def _start_control_socket(self) -> None:
-        path = self.control_path
-        with contextlib.suppress(FileNotFoundError):
-            if stat.S_ISSOCK(os.lstat(path).st_mode):
-                if _socket_in_use(path):
-                    raise OSError(f"control socket {path} is in use: is racbotd already running?")
-                os.unlink(path)
-        directory = os.path.dirname(path) or "."
-        os.makedirs(directory, exist_ok=True)
-        for warning in check_control_directory(directory):  # InsecureControlSocket: refused
-            log.warning("%s", warning)
-        # Bound owner-only, then opened up to the configured mode: no moment when the
-        # umask's mode lets others connect.
-        umask = os.umask(0o177)
-        try:
-            self._control_server = await asyncio.start_unix_server(self._serve_control, path)
-        finally:
-            os.umask(umask)
-        os.chmod(path, self.config.links.control_socket_mode)
-        check_control_socket(path, self.config.links.control_socket_mode)
+        await self.control.start(self._auth_key if self.config.auth.control else None)
 
     async def _stop_control_socket(self) -> None:
-        server = self._control_server
-        if server is None:
-            return
-        server.close()
-        for task in list(self._control_tasks):
-            task.cancel()
-        if self._control_tasks:
-            await asyncio.wait(self._control_tasks, timeout=2.0)
-        with contextlib.suppress(TimeoutError):
-            async with asyncio.timeout(2.0):
-                await server.wait_closed()
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(self.control_path)
-        self._control_server = None
+        await self.control.stop()
 
-    async def _serve_control(
-        self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
-    ) -> None:
-        task = asyncio.current_task()
-        assert task is not None
-        # Connections still in their handshake count too: otherwise any number of them could
-        # sit there for hello_timeout_s each (tasks, file descriptors).
-        if len(self._control_tasks) >= self.config.links.max_control_clients:
-            self.control_refused += 1
-            if self.control_refused == 1 or self.control_refused % 1000 == 0:
-                log.warning(
-                    "control socket: refusing a client: %d connections already (%d refused)",
-                    len(self._control_tasks),
-                    self.control_refused,
-                )
-            writer.transport.abort()
-            return
-        self._control_tasks.add(task)
-        self.control_stats.connects += 1
-        key = self._auth_key if self.config.auth.control else None
-        session = Session("robot", self.config.robot.id, accept_roles=("control",), key=key)
-        messages = StreamMessages(
-            reader,
-            self.config.protocol.codec_limits(),
-            session,
-            frame_timeout_s=self.config.links.frame_timeout_s,
+    def _on_control_message(self, message: Message, client: ControlConnection) -> None:
+        self._dispatch(
+            message, "control", self.clock(), client.session, client.send, client.limits, client
         )
-        limits = ConnectionLimits(self.config.links, self.clock())
-        client = _ControlClient(
-            session, writer, limits=limits, halt_generation=self._halt_generation
-        )
-        writer_task: asyncio.Task[None] | None = None
-        try:
-            writer.write(session.frame(session.hello()))
-            if not await self._control_handshake(messages, writer, session):
-                return
-            self._control_clients.add(client)
-            log.info("control client connected (%d)", len(self._control_clients))
-            writer_task = asyncio.create_task(self._control_writer(client))
 
-            def send(message: Message) -> None:
-                # An answer: a full queue drops Telemetry first (PROTOCOL.md §5).
-                ClientLink.queue_frame(client.queue, session.frame(message), report=False)
+    @property
+    def control_stats(self) -> LinkStats:
+        """The control socket's counters over all its connections (bad frames, connects)."""
+        return self.control.stats
 
-            while True:
-                try:
-                    message = await messages.next()
-                except ProtocolError as exc:
-                    self._count_control_auth(exc)
-                    self.control_stats.bad_frame(exc)
-                    send(error_for(session, exc))
-                    if exc.fatal:
-                        break
-                    continue
-                if message is None:
-                    break
-                self.control_stats.frames_in += 1
-                self._dispatch(
-                    message, "control", self.clock(), session, send, client.limits, client
-                )
-        except (asyncio.CancelledError, ConnectionError):
-            pass
-        except Exception:
-            log.exception("control client failed")
-        finally:
-            if writer_task is not None:
-                await _flush_then_cancel(writer_task, client)
-            if client in self._control_clients:
-                self._control_clients.discard(client)
-                log.info("control client disconnected (%d)", len(self._control_clients))
-            self._control_tasks.discard(task)
-            await close_writer(writer)
+    @property
+    def control_refused(self) -> int:
+        """Control connections refused: links.max_control_clients already connected."""
+        return self.control.refused
 
-    async def _control_handshake(
-        self, messages: StreamMessages, writer: asyncio.StreamWriter, session: Session
-    ) -> bool:
-        timeout_s = self.config.links.hello_timeout_s
-        error: Error | None
-        try:
-            async with asyncio.timeout(timeout_s):
-                first = await messages.next()
-        except TimeoutError:
-            error = session.error("hello_expected", f"no Hello within {timeout_s:g} s")
-        except ProtocolError as exc:
-            self._count_control_auth(exc)
-            self.control_stats.bad_frame(exc)
-            error = error_for(session, exc)
-        else:
-            if first is None:
-                return False
-            error = session.check_hello(first)
-        if error is None:
-            return True
-        log.info("control socket: refusing a client: %s: %s", error.code, error.reason)
-        writer.write(session.frame(error))  # untagged: the client may not have the key
-        with contextlib.suppress(TimeoutError, OSError):
-            async with asyncio.timeout(1.0):
-                await writer.drain()
-        return False
+    @property
+    def control_auth_failures(self) -> int:
+        """Control-socket connections or frames that failed authentication (PROTOCOL.md §9)."""
+        return self.control.auth_failures
 
-    def _count_control_auth(self, exc: ProtocolError) -> None:
-        if isinstance(exc, protocol.AuthError):
-            self.control_auth_failures += 1
-            log.warning("control socket: authentication failed: %s", exc)
+    @property
+    def _control_clients(self) -> set[ControlConnection]:
+        return self.control.clients
 
-    async def _control_writer(self, client: _ControlClient) -> None:
-        writer = client.writer
-        while True:
-            frame = await client.queue.get()
-            # Everything queued in one write: a burst of replies (a peer's burst of bad
-            # frames, each answered) costs one system call, not one each.
-            writer.write(b"".join((frame, *client.queue.take_all())))
-            await writer.drain()
-
-
-class _Commands:
-    """Commands in arrival order, with a Halt that never waits.
-
-    Most commands are executed in the callback that decoded them. A setTrajectory that does
-    not compile in one step (many waypoints: ~0.5 ms a segment) runs as a task, one
-    :data:`PLAN_SLICE_S` slice of segments at a time, and the commands that arrive meanwhile
-    (from any connection) wait behind it, in order, so that a later command never takes
-    effect before an earlier one. A Halt does not wait: it acts at once, the job being
-    compiled and everything waiting are dropped and answered ``superseded``, then the
-    Halt's own Ack.
-    """
-
-    def __init__(self, daemon: Daemon) -> None:
-        self._daemon = daemon
-        self._waiting: collections.deque[_Pending] = collections.deque()
-        self._job: tuple[PlanJob, _Pending] | None = None
-        self._task: asyncio.Task[None] | None = None
-
-    def take(self, pending: _Pending) -> None:
-        """A command arrived (see the class docstring)."""
-        daemon = self._daemon
-        if isinstance(pending.message, protocol.Halt):
-            # The Halt acts first (it reaches the control loop in _execute), then what it
-            # supersedes is dropped and answered, then the Halt itself: answers stay in order.
-            halted = daemon._execute(pending)
-            self.drop_all("a Halt arrived while this command was being planned")
-            daemon._answer(pending, halted)
-            return
-        if self._job is not None or self._waiting:
-            if len(self._waiting) >= MAX_QUEUED_COMMANDS:
-                daemon.rate_limited += 1
-                pending.send(
-                    pending.session.error(
-                        RATE_LIMITED,
-                        f"{MAX_QUEUED_COMMANDS} commands already wait behind a setTrajectory "
-                        "being planned",
-                        in_reply_to=pending.message.seq,
-                    )
-                )
-                return
-            self._waiting.append(pending)
-            return
-        self._run(pending)
-
-    def _run(self, pending: _Pending) -> None:
-        daemon = self._daemon
-        result = daemon._execute(pending)
-        if not isinstance(result, PlanJob):
-            daemon._answer(pending, result)
-            return
-        if not isinstance(pending.message, protocol.SetTrajectory) and result.advance():
-            daemon._answer(pending, daemon.core.finish(result))  # compiled in one step
-            daemon._flush_outbox()
-            return
-        self._job = (result, pending)
-        self._task = asyncio.create_task(self._compile(), name="plan")
-
-    async def _compile(self) -> None:
-        daemon = self._daemon
-        clock = time.perf_counter
-        while self._job is not None:
-            # Yield first: what is already waiting (the rest of a burst of frames: a Halt
-            # behind the trajectory) runs before the next slice.
-            await asyncio.sleep(0)
-            if self._job is None:
-                return
-            job, pending = self._job
-            end = clock() + PLAN_SLICE_S
-            finished = False
-            while True:
-                if job.advance():
-                    finished = True
-                    break
-                if clock() >= end:
-                    break
-            if finished:
-                self._job = None
-                self._task = None
-                daemon._answer(pending, daemon.core.finish(job))
-                daemon._flush_outbox()
-                # The commands that waited, in order; a new job gets a task of its own.
-                while self._waiting and self._job is None:
-                    self._run(self._waiting.popleft())
-                return
-
-    def drop_all(self, why: str) -> None:
-        """Drop the job being compiled and every waiting command; each answered
-        ``superseded``."""
-        daemon = self._daemon
-        if self._job is not None:
-            job, pending = self._job
-            self._job = None
-            job.drop()
-            daemon._answer(pending, daemon.core.finish(job))
-        if self._task is not None:
-            self._task.cancel()
-            self._task = None
-        while self._waiting:
-            pending = self._waiting.popleft()
-            daemon._answer(pending, daemon.core.superseded(why))
+    @property
+    def _control_tasks(self) -> frozenset[asyncio.Task[None]]:
+        return self.control.tasks
 
 
 def _foreign_vision_decoder(config: RacbotdConfig) -> Callable[[bytes], Message | None] | None:
@@ -1016,33 +648,3 @@ def _unexpected(message: Message, link: str, seq: int = 0) -> Error:
         code=UNEXPECTED_MESSAGE,
         reason=f"{message.type} is not taken on the {link} link; nothing happened",
     )
-
-
-async def _flush_then_cancel(task: asyncio.Task[None], client: _ControlClient) -> None:
-    """Give the writer a moment to send what is queued (the last Ack), then stop it."""
-    with contextlib.suppress(TimeoutError):
-        async with asyncio.timeout(0.5):
-            while len(client.queue) and not task.done():
-                await asyncio.sleep(0.005)
-    task.cancel()
-    await asyncio.gather(task, return_exceptions=True)
-
-
-def _release_free_heap() -> None:
-    """Give the heap pages freed by start-up (import-time garbage) back to the OS (glibc's
-    malloc_trim; about 1 MiB of RSS here). A no-op where there is no glibc."""
-    with contextlib.suppress(OSError, AttributeError):
-        ctypes.CDLL(None).malloc_trim(0)  # the process's own symbols: libc's on Linux
-
-
-def _socket_in_use(path: str) -> bool:
-    """True when something accepts connections on the Unix socket ``path``."""
-    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    probe.settimeout(0.5)
-    try:
-        probe.connect(path)
-    except OSError:
-        return False
-    finally:
-        probe.close()
-    return True

@@ -178,3 +178,56 @@ def telemetry_message(client: RobotClient) -> protocol.Telemetry:
         pwm=[0, 0],
         faults=[],
     )
+
+
+@pytest.mark.asyncio
+async def test_a_batch_goes_in_one_write_in_order_and_each_gets_its_own_answer():
+    async with Brain(port=0, reply_timeout_s=WAIT_S) as brain:
+        robot = brain.robot(3)
+        with pytest.raises(NotConnected, match="SetVelocity not sent"):
+            robot.send_all_nowait(
+                [protocol.SetVelocity(seq=0, stamp_s=0.0, angle_rad=0.0, speed_mps=0.1)]
+            )
+        client = await RobotClient.connect(brain.address, robot_id=3)
+        try:
+            await brain.wait_for_robots([3], WAIT_S)
+            batch = [
+                protocol.SetVelocity(seq=0, stamp_s=0.0, angle_rad=0.1 * i, speed_mps=0.1)
+                for i in range(5)
+            ]
+            requests = robot.send_all_nowait(batch)
+            await asyncio.wait_for(robot.drain(), WAIT_S)
+            got = [await client.next() for _ in batch]
+            assert [m.seq for m in got] == [1, 2, 3, 4, 5]  # after the brain's Hello (seq 0)
+            assert [m.angle_rad for m in got] == [b.angle_rad for b in batch]
+            assert all(r.message.stamp_s == requests[0].sent_s for r in requests)
+            for command in reversed(got):  # answered out of order: matched by in_reply_to
+                answer(client, command)
+            acks = [await asyncio.wait_for(r, WAIT_S) for r in requests]
+            assert [a.in_reply_to for a in acks] == [1, 2, 3, 4, 5]
+            with pytest.raises(TypeError, match="not a command"):
+                robot.send_all_nowait([protocol.Ack(seq=0, in_reply_to=0)])
+        finally:
+            await client.close()
+    assert robot.stats.acked == 5 and robot.stats.commands_sent == 5
+
+
+@pytest.mark.asyncio
+async def test_the_robots_refusal_of_our_hello_after_its_own_ends_the_link():
+    async with Brain(port=0, reply_timeout_s=WAIT_S) as brain:
+        client = await RobotClient.connect(brain.address, robot_id=3)
+        try:
+            robot = (await brain.wait_for_robots([3], WAIT_S))[3]
+            hello_seq = client.peer_hello.seq
+            refusal = protocol.Error(
+                seq=client.session.next_seq(),
+                in_reply_to=hello_seq,
+                code="out_of_range",
+                reason="no",
+            )
+            client.send(refusal)
+            await wait_until(lambda: not robot.connected)
+        finally:
+            await client.close()
+    [*_, gone] = [e for e in brain.events if e.kind == "disconnected"]
+    assert gone.reason == "refused by the peer: out_of_range: no"

@@ -108,6 +108,7 @@ OPS = st.lists(
 
 @settings(max_examples=300, deadline=None)
 @given(OPS, st.integers(1, 6))
+@pytest.mark.slow
 def test_every_request_leaves_the_book_exactly_once_and_the_counts_add_up(ops, max_pending):
     """Whatever the robot answers (or not) and whenever: each request is resolved once
     (answer, timeout, eviction or close), the book never exceeds its bound, and

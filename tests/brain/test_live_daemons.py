@@ -14,6 +14,8 @@ import protocol
 from racbotd.brain import Brain, CommandRefused, NotConnected, RobotHandle, SyncBrain
 from tests.daemon.harness import WAIT_S, running_stack, wait_until
 
+pytestmark = pytest.mark.slow  # live processes or long runs: not in the fast lane
+
 OTHER_KEY = bytes(range(1, 33))
 
 

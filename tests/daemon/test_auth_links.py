@@ -66,6 +66,7 @@ async def status_over_control(path: str, **kwargs: Any) -> p.Status:
 
 
 @pytest.mark.asyncio
+@pytest.mark.slow
 async def test_a_brain_with_the_key_is_obeyed_and_a_control_client_with_a_key_is_not(tmp_path):
     path, key = key_file(tmp_path)
     async with brain_service(key) as (brain, port):
@@ -88,6 +89,7 @@ async def test_a_brain_with_the_key_is_obeyed_and_a_control_client_with_a_key_is
 
 @pytest.mark.asyncio
 @pytest.mark.parametrize("brain_key", [OTHER_KEY, None], ids=["wrong-key", "no-key"])
+@pytest.mark.slow
 async def test_a_brain_without_the_key_is_refused_and_the_daemon_runs_on(tmp_path, brain_key):
     path, _ = key_file(tmp_path)
     async with brain_service(brain_key) as (brain, port):
@@ -148,6 +150,7 @@ async def next_reply(messages: StreamMessages) -> p.Message | None:
 
 
 @pytest.mark.asyncio
+@pytest.mark.slow
 async def test_a_replayed_frame_is_refused_in_its_connection_and_over_a_new_one(tmp_path):
     path, key = key_file(tmp_path)
     capture = CaptureBrain()
@@ -210,6 +213,7 @@ async def racbotctl(*args: str) -> tuple[int, str, str]:
 
 
 @pytest.mark.asyncio
+@pytest.mark.slow
 async def test_the_control_socket_needs_the_key_when_authenticated(tmp_path):
     path, _ = key_file(tmp_path)
     async with running_stack(auth(path, control=True)) as stack:
@@ -268,6 +272,7 @@ async def test_a_world_readable_key_file_stops_the_start_before_anything_runs(tm
     assert not (tmp_path / "ctl").exists()
 
 
+@pytest.mark.slow
 def test_load_config_and_racbotd_refuse_a_bad_key_file_with_exit_2(tmp_path):
     config_path = tmp_path / "racbotd.toml"
     missing = tmp_path / "missing.key"
@@ -305,6 +310,7 @@ async def test_a_world_writable_socket_directory_is_refused(tmp_path):
 
 
 @pytest.mark.asyncio
+@pytest.mark.slow
 async def test_a_sticky_directory_and_an_open_socket_mode_are_warned_about(tmp_path, caplog):
     directory = tmp_path / "shared"
     directory.mkdir()

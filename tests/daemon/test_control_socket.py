@@ -15,7 +15,7 @@ from racbotd.control_client import ControlClient, ControlSocketError
 from racbotd.daemon.streams import StreamMessages
 from tests.daemon.harness import WAIT_S, running_stack, velocity, wait_until
 
-pytestmark = pytest.mark.asyncio
+pytestmark = [pytest.mark.asyncio, pytest.mark.slow]  # live daemons: not in the fast lane
 
 
 async def test_socket_has_mode_0660_and_answers_status() -> None:

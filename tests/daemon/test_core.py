@@ -182,6 +182,7 @@ def _status_frames(core: SoftCore) -> int:
 # --- 1. setVelocity -----------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_set_velocity_drives_the_true_robot_along_x_at_the_commanded_speed():
     rig = Rig()
     rig.localise()
@@ -200,6 +201,7 @@ def test_set_velocity_drives_the_true_robot_along_x_at_the_commanded_speed():
 # --- 2. Halt ------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_halt_clears_the_pwm_before_any_tick_and_the_robot_comes_to_rest():
     rig = Rig()
     rig.drive(1.0)
@@ -608,6 +610,7 @@ _action = st.one_of(
     suppress_health_check=[HealthCheck.too_slow],
 )
 @given(st.lists(_action, min_size=8, max_size=30))
+@pytest.mark.slow
 def test_random_command_sequences_never_leave_pwm_on_in_fault_or_after_halt(actions):
     rig = Rig()
     rig.localise()

@@ -264,6 +264,7 @@ def assert_ready_watchdog_and_clean_stop(
 
 # --- the daemon under a fake systemd ------------------------------------------------------------
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+@pytest.mark.slow
 def test_ready_watchdog_then_a_clean_stop_on_a_signal(workdir, notify, processes, signum):
     config, control = write_config(workdir)
     start_card(processes, workdir, config)
@@ -286,6 +287,7 @@ def test_ready_watchdog_then_a_clean_stop_on_a_signal(workdir, notify, processes
 
 
 # --- the control socket -------------------------------------------------------------------------
+@pytest.mark.slow
 def test_control_socket_mode_status_and_second_daemon_refused(workdir, notify, processes):
     config, control = write_config(workdir)
     start_card(processes, workdir, config)
@@ -326,6 +328,7 @@ def test_control_socket_mode_status_and_second_daemon_refused(workdir, notify, p
     assert not control.exists()
 
 
+@pytest.mark.slow
 def test_stale_control_socket_of_a_killed_daemon_is_taken_over(workdir, notify, processes):
     config, control = write_config(workdir)
     start_card(processes, workdir, config)
@@ -364,6 +367,7 @@ def _missing_fpga(workdir: Path) -> tuple[Path, Path, Path]:
     return config, control, device
 
 
+@pytest.mark.slow
 def test_missing_fpga_device_exits_1_before_anything_starts(workdir, processes):
     config, control, device = _missing_fpga(workdir)
     process = racbotd(processes, workdir, "--config", str(config))
@@ -376,6 +380,7 @@ def test_missing_fpga_device_exits_1_before_anything_starts(workdir, processes):
 
 
 @pytest.mark.parametrize("journald", [False, True], ids=["terminal", "journald"])
+@pytest.mark.slow
 def test_log_lines_are_timestamped_except_under_journald(workdir, processes, journald):
     config, _control, _device = _missing_fpga(workdir)  # logs a few lines, exits at once
     env = {"JOURNAL_STREAM": "8:123456"} if journald else {}
@@ -390,6 +395,7 @@ def test_log_lines_are_timestamped_except_under_journald(workdir, processes, jou
 
 
 # --- racbot-sim ---------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_sim_robot_forces_the_sim_backend(workdir, notify, processes):
     config, control, _device = _missing_fpga(workdir)
     process = Process(
@@ -433,6 +439,7 @@ def _demo(*args: str) -> tuple[int, str, str]:
     return popen.returncode, out, err
 
 
+@pytest.mark.slow
 def test_live_demo_json(workdir):
     started = time.monotonic()
     code, out, err = _demo("--json")
@@ -461,6 +468,7 @@ def test_live_demo_json(workdir):
     assert summary["logs_dir"] is None  # a run that passed leaves nothing behind
 
 
+@pytest.mark.slow
 def test_a_failed_demo_run_says_why_exits_1_and_keeps_its_logs(workdir):
     # 5 s: the scenario's final setPoint (at 8 s) is never sent, so the robot ends far off.
     code, out, err = _demo("--duration", "5", "--json")

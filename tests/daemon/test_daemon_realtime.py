@@ -1,4 +1,4 @@
-"""The daemon in real time on the sim backend, with real sockets on 127.0.0.1 (issue 6).
+"""The daemon in real time on the sim backend, with real sockets on 127.0.0.1.
 
 Each test runs the fake vision, a brain and the real :class:`Daemon` in this event loop
 (tests/daemon/harness.py) and checks what the *true* simulated robot does. Bounds are
@@ -16,7 +16,7 @@ import pytest
 import protocol
 from tests.daemon.harness import WAIT_S, running_stack, velocity, wait_until
 
-pytestmark = pytest.mark.asyncio
+pytestmark = [pytest.mark.asyncio, pytest.mark.slow]  # live daemons: not in the fast lane
 
 
 def _true_speed(plant, duration_s: float):

@@ -357,6 +357,7 @@ async def test_vision_link_gets_frames_over_tcp():
 
 
 @pytest.mark.asyncio
+@pytest.mark.slow
 async def test_vision_link_over_udp_subscribes_goes_connecting_on_silence_and_resubscribes():
     recorder = Recorder()
     settings = VisionSettings(rate_hz=100.0, latency_s=0.0)

@@ -25,7 +25,7 @@ from racbotd.motion import Accepted, PlanJob
 from sim.vision_service import VisionSettings
 from tests.daemon.harness import WAIT_S, running_stack, velocity, wait_until
 
-pytestmark = pytest.mark.asyncio
+pytestmark = [pytest.mark.asyncio, pytest.mark.slow]  # live daemons: not in the fast lane
 
 HALT_WITHIN_S = 0.005
 """The issue's bound: brain sends a Halt -> PWM zero on the card."""

@@ -117,42 +117,58 @@ def test_exec_start_pre_checks_the_config_exec_start_uses(unit):
     assert pre[2] == start[2] == "/etc/racbotd/racbotd.toml"
 
 
-@pytest.mark.parametrize(
-    ("key", "expected"),
-    [
-        ("Type", "notify"),
-        ("NotifyAccess", "main"),
-        ("WatchdogSec", "2s"),
-        ("Restart", "on-failure"),
-        ("RestartSec", "1s"),
-        ("TimeoutStopSec", "5s"),
-        ("KillSignal", "SIGTERM"),
-        ("KillMode", "mixed"),
-        ("LimitRTPRIO", "50"),
-        ("LimitMEMLOCK", "infinity"),
-        ("User", "racbotd"),
-        ("Group", "racbotd"),
-        ("SupplementaryGroups", "racbot-fpga"),
-        ("RuntimeDirectory", "racbotd"),
-        ("RuntimeDirectoryMode", "0750"),
-        ("NoNewPrivileges", "yes"),
-        ("ProtectSystem", "strict"),
-        ("ProtectHome", "yes"),
-        ("PrivateTmp", "yes"),
-        ("PrivateDevices", "no"),
-        ("ProtectKernelTunables", "no"),
-        ("ProtectKernelModules", "yes"),
-        ("ProtectControlGroups", "yes"),
-        ("RestrictAddressFamilies", "AF_UNIX AF_INET AF_INET6"),
-        ("RestrictNamespaces", "yes"),
-        ("LockPersonality", "yes"),
-        ("MemoryDenyWriteExecute", "no"),
-        ("SystemCallArchitectures", "native"),
-        ("CapabilityBoundingSet", ""),
-    ],
-)
-def test_unit_has_required_setting(unit, key, expected):
-    assert last(unit["Service"], key) == expected
+def _seconds(value: str | None) -> float:
+    assert value is not None and value.endswith("s"), value
+    return float(value[:-1])
+
+
+def test_systemd_supervises_the_daemon_the_way_it_notifies_and_stops(unit):
+    """racbotd sends READY=1 and WATCHDOG=1 from its main process, exits 1 when its control
+    loop dies (restart it), and stops cleanly on SIGTERM, stopping its loop itself."""
+    from racbotd.daemon.hard import STOP_TIMEOUT_S
+
+    service = unit["Service"]
+    assert last(service, "Type") == "notify" and last(service, "NotifyAccess") == "main"
+    assert _seconds(last(service, "WatchdogSec")) >= 1.0  # pinged every half of it
+    assert last(service, "Restart") == "on-failure" and _seconds(last(service, "RestartSec")) > 0
+    assert last(service, "KillSignal") == "SIGTERM" and last(service, "KillMode") == "mixed"
+    # The loop gets STOP_TIMEOUT_S to stop before the daemon kills it; systemd waits longer.
+    assert _seconds(last(service, "TimeoutStopSec")) > STOP_TIMEOUT_S
+
+
+def test_the_control_loop_may_lock_its_memory_without_root(unit):
+    from racbotd.config import RacbotdConfig
+
+    assert RacbotdConfig().scheduler.lock_memory
+    assert last(unit["Service"], "LimitMEMLOCK") == "infinity"
+
+
+def test_the_service_runs_unprivileged_in_a_sandbox(unit):
+    """No capability, its own user, the card through a group; the rest of the system read-only
+    and out of reach. The few holes are what the daemon needs, each said below."""
+    service = unit["Service"]
+    sandbox = {
+        "User": "racbotd",
+        "Group": "racbotd",
+        "SupplementaryGroups": "racbot-fpga",  # the card's resource file (udev rule)
+        "CapabilityBoundingSet": "",
+        "NoNewPrivileges": "yes",
+        "RuntimeDirectory": "racbotd",  # the control socket
+        "RuntimeDirectoryMode": "0750",
+        "ProtectSystem": "strict",
+        "ProtectHome": "yes",
+        "PrivateTmp": "yes",
+        "PrivateDevices": "no",  # would deny /dev/mem (the unit says why)
+        "ProtectKernelTunables": "no",  # would make the card's resource file under /sys ro
+        "ProtectKernelModules": "yes",
+        "ProtectControlGroups": "yes",
+        "RestrictAddressFamilies": "AF_UNIX AF_INET AF_INET6",  # control socket, links
+        "RestrictNamespaces": "yes",
+        "LockPersonality": "yes",
+        "MemoryDenyWriteExecute": "no",  # not verified with the robot's numpy/uvloop builds
+        "SystemCallArchitectures": "native",
+    }
+    assert {key: last(service, key) for key in sandbox} == sandbox
 
 
 def test_only_the_control_loop_is_real_time(unit):

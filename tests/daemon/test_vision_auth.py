@@ -52,6 +52,7 @@ async def test_with_the_key_frames_arrive_and_the_link_is_up(scheme):
 
 @pytest.mark.asyncio
 @pytest.mark.parametrize(("service_key", "link_key"), [(None, KEY), (OTHER_KEY, KEY)])
+@pytest.mark.slow
 async def test_a_vision_without_our_key_is_never_subscribed(service_key, link_key):
     recorder = Recorder()
     async with VisionService(

@@ -58,7 +58,7 @@ heading_rad = 0.0
 """
 
 _reason = namespaces_available()
-pytestmark = pytest.mark.skipif(_reason is not None, reason=_reason or "")
+pytestmark = [pytest.mark.skipif(_reason is not None, reason=_reason or ""), pytest.mark.slow]
 
 
 def test_a_plaintext_off_host_config_is_refused_naming_the_field(tmp_path):

@@ -7,6 +7,7 @@ import itertools
 import struct
 
 import msgpack
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -123,6 +124,7 @@ def test_random_bytes_raise_only_protocol_errors(data, cuts):
     messages=st.lists(valid_messages, max_size=12),
     cuts=st.lists(st.integers(0, 10_000), max_size=30),
 )
+@pytest.mark.slow
 def test_random_chunking_never_loses_duplicates_or_reorders(messages, cuts):
     stream = b"".join(p.encode_frame(m) for m in messages)
     decoded, errors = drain(p.FrameDecoder(), chunked(stream, cuts))
@@ -136,6 +138,7 @@ def test_random_chunking_never_loses_duplicates_or_reorders(messages, cuts):
     garbage=st.lists(st.binary(max_size=40), min_size=1, max_size=8),
     cuts=st.lists(st.integers(0, 10_000), max_size=20),
 )
+@pytest.mark.slow
 def test_well_framed_garbage_costs_one_error_each_and_no_valid_message(messages, garbage, cuts):
     stream = b""
     for index, message in enumerate(messages):
@@ -198,6 +201,7 @@ def test_mutated_frames_decode_or_raise_a_protocol_error(message, flips):
         max_size=8,
     ),
 )
+@pytest.mark.slow
 def test_random_maps_under_a_real_type_validate_or_raise_a_validation_error(type_name, fields):
     payload = msgpack.packb({"type": type_name, **fields}, use_bin_type=True)
     try:
