@@ -80,7 +80,7 @@ def _record(args: argparse.Namespace) -> int:
     # racbotd.ctl imports this module: its helpers are imported here, when a command runs.
     import protocol
     from racbotd.control_client import ControlClient
-    from racbotd.ctl import Target, request, run_online
+    from racbotd.ctl.connect import Target, request, run_online
 
     async def current(client: ControlClient, target: Target) -> str | None:
         status = await request(client, protocol.StatusRequest(seq=0), target.timeout_s)

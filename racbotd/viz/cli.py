@@ -8,7 +8,7 @@
     racbotctl viz --png FILE RECORDING                      a flight recording, headless
 
 ``--socket``, ``--config``, ``--timeout`` and ``--key-file`` are racbotctl's global options,
-resolved by ``racbotd.ctl.resolve_target`` as for every other command; ``--socket`` may be
+resolved by ``racbotd.ctl.connect.resolve_target`` as for every other command; ``--socket`` may be
 repeated (:class:`SocketOption`: every other command takes the last one), and with several
 the view is :mod:`racbotd.viz.team`'s, one connection per socket, each robot keyed by the id
 its daemon's Hello announces. matplotlib is imported only inside the handlers: racbotctl's
@@ -32,7 +32,7 @@ if TYPE_CHECKING:  # racbotd.ctl imports this module
     from collections.abc import Sequence
 
     from racbotd.control_client import ControlClient
-    from racbotd.ctl import Target
+    from racbotd.ctl.connect import Target
     from racbotd.viz.history import TelemetryHistory
 
 __all__ = ["SocketOption", "add_commands", "run"]
@@ -97,6 +97,11 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     """The ``viz`` handler: its exit status; failures raise CtlError (one line, printed by
     racbotctl's entry point, as for every command)."""
+    from racbotd.viz import matplotlib_missing
+
+    missing = matplotlib_missing()  # the viz extra: not on the robot unless asked for
+    if missing is not None:
+        raise CtlError(missing)
     png = getattr(args, "png", None)
     recording = getattr(args, "recording", None)
     if recording is not None:
@@ -119,12 +124,12 @@ def run(args: argparse.Namespace) -> int:
         reason = gui_unavailable()
         if reason is not None:
             raise CtlError(f"cannot open a window: {reason}; use --png FILE for a headless view")
-    from racbotd.ctl import resolve_target  # the other commands' rule (ctl imports us)
+    from racbotd.ctl.connect import resolve_target  # the other commands' rule (ctl imports us)
 
     target = resolve_target(args)
     sockets = list(dict.fromkeys(getattr(args, "sockets", None) or ()))  # in order, once each
     if len(sockets) > 1:
-        from racbotd.ctl import Target
+        from racbotd.ctl.connect import Target
 
         team = [Target(path, target.timeout_s, key_file=target.key_file) for path in sockets]
         if png is not None:
@@ -166,7 +171,7 @@ def _snapshot(target: Target, png: str, duration_s: float, full_field: bool) -> 
             collect_telemetry(path, duration_s, target.timeout_s, target.robot_id, target.key_file)
         )
     except ControlSocketError as exc:
-        from racbotd.ctl import connect_problem
+        from racbotd.ctl.connect import connect_problem
 
         raise CtlError(connect_problem(target, exc)) from None
     if not telemetry:
@@ -212,7 +217,7 @@ async def _connect_all(targets: list[Target]) -> list[ControlClient]:
     """One connection per target (Hello exchanged, the robot id learnt), in order; CtlError
     naming the first that failed (the others closed), or two sockets of one robot."""
     from racbotd.control_client import ControlClient, ControlSocketError
-    from racbotd.ctl import connect_problem
+    from racbotd.ctl.connect import connect_problem
 
     results = await asyncio.gather(
         *(ControlClient.connect(t.path, t.timeout_s, key_file=t.key_file) for t in targets),

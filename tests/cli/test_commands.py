@@ -34,6 +34,7 @@ def run(
 
 
 @pytest.mark.parametrize("command", sorted(ENTRY_POINTS))
+@pytest.mark.slow
 def test_every_command_answers_version_and_help_with_subcommands(command):
     version = run(command, "--version")
     assert version.returncode == 0
@@ -72,6 +73,7 @@ def test_encode_then_decode_round_trips_a_message():
         (["decode", "0000002183a4"], 1, "truncated_frame"),
     ],
 )
+@pytest.mark.slow
 def test_bad_input_gets_one_clear_line_and_a_nonzero_exit(args, status, needle):
     result = run("racbotctl", *args)
     assert result.returncode == status
@@ -79,6 +81,7 @@ def test_bad_input_gets_one_clear_line_and_a_nonzero_exit(args, status, needle):
     assert len(result.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_lockstep_demo_drives_the_robot_to_its_setpoint_and_answers_every_command():
     result = run("racbot-sim", "demo", "--lockstep", "--json")
     assert result.returncode == 0, result.stderr
@@ -124,6 +127,7 @@ BENCH_TARGETS = {
 }
 
 
+@pytest.mark.slow
 def test_bench_json_emits_every_figure_and_target():
     # --smoke: every part of --quick and of the full bench, with the fewest repetitions.
     result = run("racbot-sim", "bench", "--smoke", "--json", timeout_s=400.0)
@@ -131,7 +135,6 @@ def test_bench_json_emits_every_figure_and_target():
     figures = json.loads(result.stdout)
     for key in (
         "decode_msgs_per_s",
-        "ingest_msgs_per_s",
         "sim_speed_x",
         "rss_mb",
         "hard_rss_mb",
@@ -140,7 +143,17 @@ def test_bench_json_emits_every_figure_and_target():
         "card_cpu_percent",
         "startup_s",
     ):
-        assert figures[key] >= 0, key
+        assert figures[key] > 0, key  # each was measured: a process that ran, a rate
+    # The ingest figure is the highest rate of the leading steps that held (0: none held,
+    # a verdict a loaded machine may give); every step sent its commands.
+    steps = figures["ingest_steps"]
+    assert steps and all(step["sent"] > 0 and step["acked"] <= step["sent"] for step in steps)
+    leading = []
+    for step in steps:
+        if not step["held"]:
+            break
+        leading.append(step["rate"])
+    assert figures["ingest_msgs_per_s"] == (leading[-1] if leading else 0), steps
     for key in BENCH_FIGURES:
         value = figures[key]
         assert 0 <= value["p50"] <= value["p99"] <= value["max"], (key, value)

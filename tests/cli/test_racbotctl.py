@@ -117,6 +117,7 @@ def speed(stack: Stack) -> float:
 # --- motion ----------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 async def test_set_velocity_drives_along_x_then_sends_speed_zero() -> None:
     async with running_stack() as stack:
         await wait_until(lambda: stack.core.localised)
@@ -161,6 +162,7 @@ async def test_set_velocity_drives_along_x_then_sends_speed_zero() -> None:
         assert isinstance(seen[-1], protocol.SetVelocity) and seen[-1].speed_mps == 0.0
 
 
+@pytest.mark.slow
 async def test_set_point_and_set_trajectory_from_arguments_and_files(tmp_path) -> None:
     async with running_stack() as stack:
         await wait_until(lambda: stack.core.localised)
@@ -215,6 +217,7 @@ async def test_set_point_and_set_trajectory_from_arguments_and_files(tmp_path) -
         assert len(seen) == count + 1
 
 
+@pytest.mark.slow
 async def test_halt_kick_and_a_refused_kick() -> None:
     async with running_stack({"kicker": {"recharge_s": 60.0}}) as stack:
         await wait_until(lambda: stack.core.localised)
@@ -235,6 +238,7 @@ async def test_halt_kick_and_a_refused_kick() -> None:
         assert stack.core.mode == "halted" or not had_no_fault(stack)
 
 
+@pytest.mark.slow
 async def test_motion_before_localisation_is_refused_with_its_code() -> None:
     blind = VisionSettings(drop_probability=1.0)  # the camera never sees the robot
     async with running_stack(vision_settings=blind) as stack:
@@ -251,6 +255,7 @@ async def test_motion_before_localisation_is_refused_with_its_code() -> None:
 # --- status and watch ------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 async def test_status_table_json_and_the_socket_from_a_config(tmp_path) -> None:
     async with running_stack() as stack:
         await wait_until(lambda: stack.core.localised)
@@ -299,6 +304,7 @@ async def test_status_table_json_and_the_socket_from_a_config(tmp_path) -> None:
         assert bad.status == 2 and "control_socket_pth" in bad.one_error_line()
 
 
+@pytest.mark.slow
 async def test_watch_json_text_and_ctrl_c() -> None:
     async with running_stack() as stack:
         run = await racbotctl("watch", "--json", "--count", "3", socket_path=stack.control_path)
@@ -376,6 +382,7 @@ async def watch_on_a_terminal(socket_path: str, *args: str) -> str:
 # --- errors ----------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 async def test_no_daemon_is_one_line_naming_the_path(tmp_path) -> None:
     missing = str(tmp_path / "nothing.sock")
     stale = str(tmp_path / "stale.sock")
@@ -424,6 +431,7 @@ could not even start this interpreter (it lives under /root, mode 0700); this ru
 code and the connect() is refused by the kernel all the same."""
 
 
+@pytest.mark.slow
 async def test_permission_denied_is_one_line_naming_the_path() -> None:
     async with running_stack() as stack:
         if os.geteuid() == 0:
@@ -477,6 +485,7 @@ BAD_ARGUMENTS = [
 ]
 
 
+@pytest.mark.slow
 async def test_bad_arguments_exit_2_with_what_and_why(tmp_path) -> None:
     # Checked before connecting: the socket does not need to exist. Run side by side (each
     # is an interpreter start-up), at most four at a time.
@@ -495,6 +504,7 @@ async def test_bad_arguments_exit_2_with_what_and_why(tmp_path) -> None:
     assert [p for p in problems if p] == []
 
 
+@pytest.mark.slow
 async def test_bad_waypoint_file_names_the_line(tmp_path) -> None:
     path = tmp_path / "path.csv"
     path.write_text("x,y\n0.5,0\n0.5,zero\n")

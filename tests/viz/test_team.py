@@ -75,6 +75,7 @@ def _same(a, b) -> bool:
     return np.allclose(to_rgba(a), to_rgba(b))
 
 
+@pytest.mark.slow
 def test_the_snapshot_png_is_written_and_shows_every_robot_in_its_colour(tmp_path) -> None:
     ids = [0, 1, 2, 3]
     out = render_team_snapshot(_histories(ids), tmp_path / "sub" / "team.png", title="t")
@@ -139,6 +140,7 @@ def test_the_table_has_one_row_per_robot_with_its_numbers() -> None:
     assert empty.waiting.get_visible()
 
 
+@pytest.mark.slow
 def test_a_robot_that_stopped_sending_is_greyed_and_marked_silent(tmp_path) -> None:
     # Robot 2 stopped after 1 s of a 6 s run (one clock: a simulation).
     histories = _histories([0, 1, 2], n=60, short={2: 10})
@@ -283,6 +285,7 @@ async def _racbotctl(*args: str) -> tuple[int, str, str]:
 
 
 @pytest.mark.asyncio
+@pytest.mark.slow
 async def test_viz_with_two_sockets_draws_the_team_and_one_socket_the_robot(tmp_path) -> None:
     a, b, c = (str(tmp_path / f"{name}.sock") for name in "abc")
     out, single = tmp_path / "team.png", tmp_path / "one.png"
@@ -311,6 +314,7 @@ async def test_viz_with_two_sockets_draws_the_team_and_one_socket_the_robot(tmp_
 
 
 @pytest.mark.asyncio
+@pytest.mark.slow
 async def test_viz_with_an_unreachable_socket_is_one_line_naming_it(tmp_path) -> None:
     a, missing = str(tmp_path / "a.sock"), str(tmp_path / "missing.sock")
     async with fake_robot(a, 1, team_telemetry(1, n=400)):
@@ -328,7 +332,7 @@ async def test_the_team_window_feeds_each_robot_from_its_own_socket(tmp_path, mo
     # No display here: racbotctl's window path with run_team_window standing in for the GUI.
     import time
 
-    from racbotd.ctl import Target
+    from racbotd.ctl.connect import Target
     from racbotd.viz import cli
 
     a, b = str(tmp_path / "a.sock"), str(tmp_path / "b.sock")
