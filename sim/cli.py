@@ -896,7 +896,7 @@ def _add_scenario_parsers(commands: argparse._SubParsersAction) -> None:
         commands.add_parser(
             "scenario",
             help="run one of the paper's experiments in lock-step simulation",
-            description="Runs one paper-reproduction scenario (issue 8) with the daemon's "
+            description="Runs one paper-reproduction scenario with the daemon's "
             "planner, control step, EKF and HOSTMOT-4 driver on the simulated robot; prints "
             "its metrics, writes its figures (PNG) under --out. Scenarios: "
             + ", ".join(SCENARIO_NAMES),
@@ -1022,11 +1022,11 @@ def build_parser() -> argparse.ArgumentParser:
     soak = commands.add_parser(
         "soak",
         help="the live stack under a random command stream and injected faults, then checks",
-        description="Vision, racbotd (sim backend) and the brain as processes on loopback, "
-        "driven by a seeded random command stream (brain and control socket) with faults "
-        "injected at random times; then checks: no crash, daemon RSS drift < 5 MiB after "
-        "warm-up, loop statistics against a timer floor, every command answered, recovered "
-        "(sim/soak.py). Exit status 1 if a check fails.",
+        description="The card, vision and racbotd (sim backend) as processes on loopback and "
+        "the fake brain in this one, driven by a seeded random command stream (brain and "
+        "control socket) with faults injected at random times; then checks: no crash, daemon "
+        "RSS drift < 5 MiB after warm-up, loop statistics against a timer floor, every "
+        "command answered, recovered (sim/soak/). Exit status 1 if a check fails.",
     )
     soak.add_argument(
         "--minutes", type=_number(0.05, 1440.0, " min"), default=10.0, help="default 10"

@@ -1,32 +1,29 @@
-"""``racbot-sim soak``: the plan, the brain's command lines, and a short soak as a process.
+"""``racbot-sim soak``: the fault plan, and a short soak of the live stack as a process.
 
-The short soak (18 s, a fault every ~3 s; ~35 s with the card, the floors and the start)
-asserts what 18 s on a loaded machine can show: the JSON's shape, no crash and clean exits
-(the simulated card's and the restarted services' included), every command answered on both
-sources (the brain's re-sends after a fault counted), faults of several kinds injected,
-recovery at the end, both processes of the daemon sampled, the floor run under the control
-loop's scheduling. RSS drift, the loop's figures and the card's watchdog trips are printed,
-not asserted: a leak needs minutes to show, and the loop statistics of 18 s on a shared
-2-core machine say more about the neighbours than about the daemon (`racbot-sim soak
---minutes 10`, DAEMON.md, is the documented run).
+The short soak (18 s, a fault every ~3 s; ~40 s with the card, the floors and the start)
+must pass every check a run that short can decide: no crash and clean exits (the simulated
+card's and the restarted cameras' included), every command answered on both sources (the
+brain's re-sends after a fault counted), the daemon back after each fault and recovered at
+the end, hostile connections refused, no memory growth. The loop check is decided too, but
+its verdict on 18 s of a shared 2-core machine says more about the neighbours than about the
+daemon, so only its rule is held to (the documented run is ``racbot-sim soak --minutes 10``,
+DAEMON.md). That the checks fail when they should is tests/sim/test_soak_report.py.
 """
 
 from __future__ import annotations
 
 import json
-import random
 import subprocess
 import sys
 
 import pytest
 
-from sim.scenario import parse_operator_line
-from sim.soak import FAULT_KINDS, MAX_FAULTS, SETTLE_S, _Commands, operator_line, plan_faults
+from sim.soak import FAULT_KINDS, MAX_FAULTS, SETTLE_S, plan_faults
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="Linux only")
 
 SOAK_TIMEOUT_S = 240.0
-"""Bound on the short soak's process (it takes ~35 s; far more on a loaded machine)."""
+"""Bound on the short soak's process (it takes ~40 s; far more on a loaded machine)."""
 
 
 def test_plan_is_seeded_bounded_and_covers_every_kind() -> None:
@@ -43,70 +40,52 @@ def test_plan_is_seeded_bounded_and_covers_every_kind() -> None:
     assert plan_faults(4.0, seed=3).faults == ()
 
 
-def test_brain_lines_parse_back_to_the_same_commands() -> None:
-    commands = _Commands(random.Random(7), lambda: (1.5, -0.5))
-    messages = [
-        commands.velocity(commands.velocity_heading(), 0.25),
-        commands.setpoint(),
-        commands.trajectory(),
-        commands.kick(),
-        commands.halt(),
-        commands.status(),
-    ]
-    for message in messages:
-        parsed = parse_operator_line(operator_line(message)).message
-        assert parsed.model_dump(exclude={"seq", "stamp_s"}) == message.model_dump(
-            exclude={"seq", "stamp_s"}
-        )
-
-
-def test_short_soak_answers_every_command_and_crashes_nothing() -> None:
+@pytest.mark.slow
+def test_short_soak_passes_and_the_daemon_survives_every_fault() -> None:
     argv = [sys.executable, "-m", "sim.cli", "soak", "--minutes", "0.3", "--fault-every", "3"]
     done = subprocess.run([*argv, "--json"], capture_output=True, text=True, timeout=SOAK_TIMEOUT_S)
     assert done.stdout.strip(), f"no report; stderr:\n{done.stderr[-3000:]}"
     report = json.loads(done.stdout)
-    for key in (
-        "passed",
-        "failed",
-        "checks",
-        "rss",
-        "rss_hard",
-        "loop",
-        "card",
-        "commands",
-        "faults",
-        "hostile",
-    ):
-        assert key in report
-    checks = report["checks"]
-    assert set(checks) == {"no_crash", "rss_drift", "loop", "commands_answered", "recovered"}
     shown = ("failed", "rss", "rss_hard", "loop", "card")
     print(json.dumps({k: report[k] for k in shown}, indent=1))
     assert done.returncode == (0 if report["passed"] else 1)
+    checks = report["checks"]
+    assert set(report["failed"]) <= {"loop"}, {k: checks[k] for k in report["failed"]}
 
-    assert checks["no_crash"]["passed"], checks["no_crash"]
     codes = checks["no_crash"]["exit_codes"]
-    assert {"card", "racbotd", "vision", "brain"} <= set(codes) and set(codes.values()) == {0}
-    assert checks["commands_answered"]["passed"], report["commands"]
+    assert {"card", "racbotd", "vision", "vision#2"} <= set(codes) and set(codes.values()) == {0}
     for source in ("brain", "control"):
         counts = report["commands"][source]
         assert counts["sent"] > 0 and counts["answered"] == counts["sent"], counts
-        assert counts["unanswered"] == 0 and counts["pending"] == 0, counts
     brain = report["commands"]["brain"]
     assert brain["sent"] == brain["written"] + brain["resent"], brain
-    assert checks["recovered"]["passed"], checks["recovered"]
     faults = report["faults"]
     assert faults["done"] == faults["planned"] >= 3
     assert len(faults["by_kind"]) >= 3 and "vision_restart" in faults["by_kind"]
-    # Both processes of the daemon sampled; drift measured (printed above).
+    # After each fault the daemon came back: it fused camera frames again, took the new
+    # brain's connection, refused the hostile one.
+    for fault in faults["log"]:
+        if fault["kind"].startswith("vision"):
+            assert fault["vision_back_s"] is not None, fault
+        elif fault["kind"] == "brain_reconnect":
+            assert fault["reconnected_s"] is not None, fault
+        else:
+            assert fault["errors_received"] > 0 or fault["closed_by_daemon"], fault
+    reconnects = faults["by_kind"].get("brain_reconnect", 0)
+    assert brain["instances"] == brain["summaries"] == 1 + reconnects, brain
+    assert brain["connections"] >= brain["instances"], brain  # the daemon found each brain
+    assert checks["recovered"]["links"]["brain"] == "up"
+    # Memory: both processes of the daemon sampled, neither grew.
     assert report["rss"]["samples"] >= 10 and report["rss_hard"]["samples"] >= 10
-    assert checks["rss_drift"]["passed"] in (True, False)
     assert 5.0 < report["rss_hard"]["max_mb"] < report["rss"]["max_mb"]
-    # The loop's rule is measured against floors taken before and after, under the control
-    # loop's own scheduling (SCHED_FIFO where permitted: the same policy either way).
+    # The loop: against floors taken before and after under the control loop's own
+    # scheduling (one policy), its verdict the conjunction of its two targets.
     floors = report["loop"]["floor"]
     assert set(floors) == {"before", "after"}
     assert len({f["policy"] for f in floors.values()}) == 1
-    assert set(checks["loop"]["targets"]) == {"overruns", "tick_p99"}
-    assert checks["loop"]["passed"] in (True, False)
-    assert report["card"]["watchdog_trips"] >= 0 and report["card"]["steps"] > 0
+    targets = checks["loop"]["targets"]
+    assert set(targets) == {"overruns", "tick_p99"}
+    assert checks["loop"]["passed"] == all(t["met"] for t in targets.values())
+    worst_floor = max(f["overrun_fraction"] for f in floors.values())
+    assert targets["overruns"]["limit"] == pytest.approx(worst_floor + 0.001, abs=1e-5)
+    assert report["card"]["steps"] > 0
