@@ -13,8 +13,10 @@ checked in ``targets``. Benchmarks are not tests: nothing here asserts a speed
 
 from __future__ import annotations
 
+import math
 import platform
-import statistics
+import re
+import textwrap
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -23,6 +25,7 @@ from typing import Any
 import msgpack
 
 import protocol
+from racbotd.stats import percentile, summarize, table_figures
 
 
 def _velocity_stream(count: int) -> bytes:
@@ -65,9 +68,9 @@ def decode_rate(frames_per_batch: int = 20_000, batches: int = 7) -> dict[str, f
             msgpack.unpackb(payload)
         floors.append(frames_per_batch / (time.perf_counter() - start))
     return {
-        "decode_msgs_per_s": statistics.median(rates),
+        "decode_msgs_per_s": percentile(rates, 50.0),
         "decode_msgs_per_s_min": min(rates),
-        "unpack_floor_msgs_per_s": statistics.median(floors),
+        "unpack_floor_msgs_per_s": percentile(floors, 50.0),
     }
 
 
@@ -153,13 +156,8 @@ def daemon_tick_us(ticks: int = 20_000, latency_s: float = 0.08) -> dict[str, di
 
 
 def _percentiles_us(samples_ns: list[int]) -> dict[str, float]:
-    ordered = sorted(samples_ns)
-    n = len(ordered)
-    return {
-        "p50": ordered[n // 2] / 1000.0,
-        "p99": ordered[min(n - 1, int(0.99 * n))] / 1000.0,
-        "max": ordered[-1] / 1000.0,
-    }
+    """``{p50, p99, max}`` [us] of wall times [ns] (racbotd.stats: linear interpolation)."""
+    return table_figures(summarize(samples_ns, 1e-3))
 
 
 def run_bench(
@@ -168,15 +166,12 @@ def run_bench(
     """Every figure of ``racbot-sim bench`` in one run (``quick``: shorter, ~100 s;
     ``smoke``: the fewest repetitions, ~30 s, to check that the bench works: its figures
     are too few to report)."""
-    from racbotd.estimation._timing import measure_estimator_us
+    from sim.bench_blocks import measure_estimator_us
     from sim.bench_live import measure_live
     from sim.lockstep import measure_sim_speed_x
     from sim.netns import measure_network
 
     say = progress or (lambda _text: None)
-
-    def percentiles(figures: dict[str, float]) -> dict[str, float]:
-        return {"p50": figures["median_us"], "p99": figures["p99_us"], "max": figures["max_us"]}
 
     started = time.monotonic()
     say("in-process: decoder, the daemon's tick (lock-step), EKF, lock-step speed ...")
@@ -189,10 +184,10 @@ def run_bench(
         "machine": _machine(),
         **decode_rate(frames_per_batch=frames, batches=batches),
         **daemon_tick_us((60_000, 10_000, 3_000)[size]),
-        "ekf_floor_us": percentiles(ekf["filterpy_floor"]),
-        "ekf_predict_us": percentiles(ekf["predict"]),
-        "ekf_update_us": percentiles(ekf["update"]),
-        "ekf_late_frame_us": percentiles(ekf["frame_latent"]),
+        "ekf_floor_us": table_figures(ekf["filterpy_floor"]),
+        "ekf_predict_us": table_figures(ekf["predict"]),
+        "ekf_update_us": table_figures(ekf["update"]),
+        "ekf_late_frame_us": table_figures(ekf["frame_latent"]),
         "sim_speed_x": measure_sim_speed_x((10.0, 3.0, 1.0)[size]),
         **tick_after_sleep_us((3000, 1000, 300)[size]),
     }
@@ -429,8 +424,8 @@ def format_markdown(r: dict[str, object], command: str) -> str:
         "rerun it to refresh this file. Machine: "
         f"{machine.get('processor')}, {machine.get('cores')} cores, Python "
         f"{machine.get('python')}, Linux {machine.get('kernel')} (preemption model "
-        f"`{machine.get('preempt')}`, RT runtime {machine.get('sched_rt_runtime_us')} us/s): a "
-        "shared, noisy 2-core VM, so figures move between runs; each live one is measured next "
+        f"`{machine.get('preempt')}`, RT runtime {machine.get('sched_rt_runtime_us')} us/s). "
+        "Figures move between runs on a shared, noisy machine; each live one is measured next "
         "to its floor in the same run, under the same load and scheduling policy.",
         "",
         ARCHITECTURE,
@@ -451,9 +446,11 @@ def format_markdown(r: dict[str, object], command: str) -> str:
     if isinstance(targets, dict):
         lines += ["", "| target | measured | limit | met |", "| --- | --- | --- | --- |"]
         for name, t in targets.items():
-            met = "yes" if t["met"] else "**no**"
+            met = "yes" if t.get("met") else "**no**"
+            value, limit = (_num(t.get(key)) for key in ("value", "limit"))
             lines.append(
-                f"| {name}: {t['rule']} | {_fmt(t['value'])} | {_fmt(t['limit'])} | {met} |"
+                f"| {name}: {t.get('rule', '')} | {'' if value is None else _fmt(value)} | "
+                f"{'' if limit is None else _fmt(limit)} | {met} |"
             )
     health = r.get("phase_health")
     if isinstance(health, dict):
@@ -485,13 +482,15 @@ def format_markdown(r: dict[str, object], command: str) -> str:
                 f"{'-' if jitter is None else format(jitter, ',.0f')} | "
                 f"{'-' if step.get('overruns') is None else step.get('overruns')} |"
             )
-    lines += ["", ANALYSIS]
+    lines += ["", *_analysis(r)]
     return "\n".join(lines) + "\n"
 
 
 def _fmt(value: float) -> str:
     """A figure for a table: thousands separated, three significant digits, no exponent."""
     v = float(value)
+    if not math.isfinite(v):  # a figure the run could not read (math.nan)
+        return "n/a"
     if v == int(v) and abs(v) >= 1.0:
         return f"{int(v):,}"
     if abs(v) >= 100.0:
@@ -514,55 +513,637 @@ hard side's snapshot is an event between ticks), the 500 Hz phase, the control s
 EKF (the tick has no EKF any more: `step_us` is it)."""
 
 
-ANALYSIS = """## What holds the missed targets back
+FLOOR_CHANGE_FACTOR = 1.25
+"""The bare floor's p99 after the daemon's phases vs before (or the reverse) beyond which the
+analysis says that the machine changed speed during the run."""
 
-Read with the JSON of the same run (`racbot-sim bench --json`): `phase_health` (CPU of each
-process, hypervisor steal, faults per phase), `floor_runs`, `startup_parts_s`,
-`halt_samples` / `halt_soft_ms` / `halt_loop_ms`, `command_delay_ms`, `command_ack_runs`.
-Figures in brackets: the `racbot-sim bench --json` of 2026-12-17 19:30 UTC on this VM, the
-one above.
+TARGET_UNITS: dict[str, str] = {
+    "command_ack_netns_p99": " ms",
+    "jitter_p99": " us",
+    "load_overruns": " ticks",
+    "hard_tick_p99": " us",
+    "halt_p99": " ms",
+    "hard_rss_mb": " MiB",
+    "pss_total_mb": " MiB",
+    "hard_cpu_percent": " %",
+    "startup_s": " s",
+    "sim_speed_x": "x",
+}
+"""The unit a target's value and limit are printed with in the analysis."""
 
-- **This machine.** A shared 2-vCPU VM: its kernel runs with preemption model `none` (a
-  SCHED_FIFO task that wakes waits until a busy kernel path of another task ends), the
-  hypervisor steals CPU time (`steal_ms`: 60-580 ms per 30 s phase in this run), other
-  people's processes run on it, and the simulated card is a process here (~30 % of a core
-  at 2 kHz, SCHED_FIFO like the control loop; on the robot it is the FPGA). The bare floor
-  at the control loop's priority missed 24 ticks of 30 000 before the daemon's phases and
-  237 after them, with a p99 of 216 and 322 us (`floor_runs`): the machine slowed during
-  this run, which is why the daemon's own tick p99 missed its 250 us here.
-- **`hard_tick_p99`** [376 us vs 250 us]: `hard_tick_us` is the control loop's own work
-  from wake-up to record sent; its p50 is 109 us, and the p99
-  follows the machine: the floor's p99 rose by half between its runs before and after, and
-  the same tick beside a CPU-bound process, a few minutes apart, had a p99 of
-  236 us (`load_hard_tick_us`).
-- **`hard_cpu_percent`** [13.5 % vs 8 %]: the tick is `HardCore.tick` in CPython: 60 us
-  p50 warm in process (`step_us`), 100 us right after a sleep (`tick_after_sleep_us`), and
-  the epoll wake-up, the timer read and the send come on top. About 60 % of a tick is
-  `ControlStep.step` (the paper's blocks: ~110 Python calls per tick in all, a profile shows
-  no single hot spot), the rest the driver's six register accesses, the plan sample,
-  odometry and the record. 8 % needs the whole period's work under ~80 us on this machine;
-  lever: a leaner step (fewer calls and tuples per tick) or a compiled one.
-- **`halt_p99`** [14.4 ms vs 2 x 2.56 ms; p50 1.23 ms]: a Halt wakes two processes (the
-  soft side: p50 0.94 ms from the brain's stamp to executing it; then the control loop:
-  p50 0.20 ms, p99 1.49 ms to the PWM clear) where the loopback floor wakes one. The p99 is
-  the soft side's: 1 of the 40 Halts waited 18 ms and 2 more 7-8 ms for it
-  (`halt_samples`), stalls of the soft process at normal priority on this VM. Levers: the
-  soft side at a low SCHED_FIFO priority or a higher CFS weight; a preemptible kernel on
-  the robot.
-- **`command_ack_netns_p99`** [8.9 ms vs 2 x 9.8 ms, met]: a setVelocity from the brain to
-  its Ack through the whole daemon, authenticated, 50 Hz, in three alternating rounds each
-  (`command_ack_runs`): across the namespace pair the p50 is 2.48 ms against 2.34 ms on
-  loopback; the veth and the multicast vision add nothing that the machine's noise does not
-  hide (per-round p99s 8.0-12.2 ms on loopback, 8.4-15.9 ms across).
-- **The soft side under load.** It handles every tick record (`soft_tick_us`,
-  `recorder_tick_us`), vision, commands (~70 us each in process for a setVelocity) and
-  Telemetry; short of CPU it falls behind: brain commands wait (`load_command_delay_ms`, p99
-  23 ms here), and at 2000 commands a second it acked 1358 of them a second
-  (`ingest_steps`). The same limits `ingest_msgs_per_s`.
-- **`sim_speed_x`** [9.5 vs 20]: mostly the machine (the pre-split runner made 10-12x on
-  it); the split costs ~20 % (both cores, plans and corrections as records). The lock-step
-  run is the hard tick (~60 % of it), the plant (~25 %), the soft side (~10 %).
-"""
+_Parts = list[str | None]
+"""The sentences of one paragraph of the analysis; a None (a figure the run lacks) drops."""
+
+
+def _num(value: object) -> float | None:
+    """``value`` as a finite float; None when absent, not a number or NaN."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return None
+    number = float(value)
+    return number if math.isfinite(number) else None
+
+
+def _at(node: object, *path: str) -> float | None:
+    """The number at ``path`` down the nested dicts of the results, or None."""
+    for key in path:
+        if not isinstance(node, dict):
+            return None
+        node = node.get(key)
+    return _num(node)
+
+
+def _says(text: str, *values: float | None) -> str | None:
+    """``text`` with ``values`` formatted in (``_fmt``); None when one of them is missing, so
+    that no sentence is written with a figure the run did not measure."""
+    figures = [_fmt(value) for value in values if value is not None]
+    return text.format(*figures) if len(figures) == len(values) else None
+
+
+def _span(values: list[float], unit: str) -> str:
+    """``lo-hi unit`` of some figures (one figure when they are all equal)."""
+    lo, hi = min(values), max(values)
+    return f"{_fmt(lo)} {unit}" if lo == hi else f"{_fmt(lo)}-{_fmt(hi)} {unit}"
+
+
+_FIGURE_AND_UNIT = re.compile(r"(\d) (%|ms|us|s|MiB|kHz|Hz|ticks|steps|starts)(?!\w)")
+"""A figure and its unit, kept on one line by :func:`_wrap`."""
+
+
+def _wrap(text: str, first: str = "", rest: str = "") -> list[str]:
+    """Prose lines as wide as the rest of BENCHMARKS.md's (a figure stays with its unit)."""
+    glued = _FIGURE_AND_UNIT.sub("\\1\u00a0\\2", text)
+    lines = textwrap.wrap(
+        glued,
+        width=92,
+        initial_indent=first,
+        subsequent_indent=rest,
+        break_long_words=False,
+        break_on_hyphens=False,
+    )
+    return [line.replace("\u00a0", " ") for line in lines]
+
+
+def _paragraph(title: str, parts: _Parts) -> list[str]:
+    """A list item of the analysis: its title, then the sentences whose figures exist."""
+    return _wrap(" ".join([title, *(part for part in parts if part)]), "- ", "  ")
+
+
+def _floor_ratio(r: dict[str, object], phase: str = "alone") -> float | None:
+    """The bare floor's p99 after the daemon's phases / before them (``floor_runs``)."""
+    before = _at(r, "floor_runs", phase, "before", "p99")
+    after = _at(r, "floor_runs", phase, "after", "p99")
+    if before is None or after is None or before <= 0.0:
+        return None
+    return after / before
+
+
+def _floor_changed(ratio: float | None) -> bool:
+    """Whether the floor moved by more than FLOOR_CHANGE_FACTOR, either way, during the run."""
+    return ratio is not None and not 1.0 / FLOOR_CHANGE_FACTOR < ratio < FLOOR_CHANGE_FACTOR
+
+
+def _change(ratio: float) -> str:
+    """A ratio as a change: "rose by 49 %", "fell by 20 %"."""
+    return f"{'rose' if ratio >= 1.0 else 'fell'} by {abs(ratio - 1.0) * 100.0:.0f} %"
+
+
+def _steals_ms(r: dict[str, object]) -> list[float]:
+    """Hypervisor steal [ms] of every phase that measured it (the daemon's and the floors)."""
+    found: list[float] = []
+    health = r.get("phase_health")
+    if isinstance(health, dict):
+        found += [v for h in health.values() if (v := _at(h, "steal_ms")) is not None]
+    runs = r.get("floor_runs")
+    if isinstance(runs, dict):
+        for pair in runs.values():
+            if isinstance(pair, dict):
+                found += [v for f in pair.values() if (v := _at(f, "steal_ms")) is not None]
+    return found
+
+
+def _beside(r: dict[str, object], phase: str) -> str | None:
+    """The sentence on the CPU of each process but the control loop in a daemon phase
+    (``phase_health``): "soft 25.7 %, card 31 %, ..."; None when the run lacks it."""
+    health = r.get("phase_health")
+    cpu = health.get(phase, {}) if isinstance(health, dict) else None
+    cpu = cpu.get("cpu_percent") if isinstance(cpu, dict) else None
+    if not isinstance(cpu, dict):
+        return None
+    shares = [
+        f"{name} {_fmt(share)} %"
+        for name, value in cpu.items()
+        if name != "hard" and (share := _num(value)) is not None
+    ]
+    if not shares:
+        return None
+    listed = ", ".join(shares)
+    return f"Beside the control loop in the {phase} phase: {listed} of a core (`phase_health`)."
+
+
+def _steps_behind(r: dict[str, object]) -> dict[str, Any] | None:
+    """The first ingest step whose commands were not all acked (the soft side fell behind)."""
+    steps = r.get("ingest_steps")
+    for step in steps if isinstance(steps, list) else []:
+        if not isinstance(step, dict):
+            continue
+        sent, acked = _num(step.get("sent")), _num(step.get("acked"))
+        if sent is not None and acked is not None and acked < sent:
+            return step
+    return None
+
+
+_PREEMPTION = {
+    "none": "a SCHED_FIFO task that wakes waits until a busy kernel path of another task ends",
+    "voluntary": "a SCHED_FIFO task that wakes waits for the next preemption point of a busy "
+    "kernel path of another task",
+}
+"""What a preemption model means for the control loop's wake-up (the models that delay it)."""
+
+_LEVERS_WAKE = (
+    "Levers: on the robot, a core of the control loop's own (isolcpus) and a preemptible "
+    "kernel; there the card is the FPGA, not a process beside the control loop."
+)
+
+
+def _machine_paragraph(r: dict[str, object]) -> list[str]:
+    """The machine of the run: its cores, kernel, steal, the card, the floor's drift."""
+    from racbotd.config import SimBackendConfig
+
+    machine = r.get("machine")
+    machine = machine if isinstance(machine, dict) else {}
+    cores = _num(machine.get("cores"))
+    processes = (
+        "the control loop, the soft side, the simulated card, vision, this process as the "
+        "brain and, in the load phases, a CPU-bound process"
+    )
+    parts: _Parts = [
+        f"{_fmt(cores)} cores for every process of the bench ({processes})."
+        if cores is not None
+        else f"Every process of the bench shares the machine ({processes})."
+    ]
+    steals = _steals_ms(r)
+    phase_s = _num(r.get("phase_s"))
+    per_phase = f" per {_fmt(phase_s)} s phase" if phase_s is not None else " per phase"
+    if steals and max(steals) > 0.0:
+        parts.append(
+            f"A VM: the hypervisor stole {_span(steals, 'ms')} of CPU time{per_phase} "
+            "(`steal_ms` of `phase_health` and `floor_runs`); on a shared VM other people's "
+            "processes may run beside the bench too."
+        )
+    elif steals:
+        parts.append("The hypervisor stole no CPU time in any phase (`steal_ms`).")
+    preempt = machine.get("preempt")
+    if isinstance(preempt, str) and preempt != "unknown":
+        meaning = _PREEMPTION.get(preempt)
+        parts.append(
+            f"Its kernel runs with preemption model `{preempt}`"
+            + (f" ({meaning})." if meaning else ".")
+        )
+    card_cpu = _says(
+        " ({} % of a core at {} kHz, `card_cpu_percent`)",
+        _num(r.get("card_cpu_percent")),
+        SimBackendConfig().card_rate_hz / 1000.0,
+    )
+    parts.append(
+        f"The simulated card is a process here{card_cpu or ''}, SCHED_FIFO like the control "
+        "loop; on the robot it is the FPGA."
+    )
+    parts.append(
+        _says(
+            "The card stepped later than two of its periods {} times in {} steps, its longest "
+            "gap {} ms (`card`).",
+            _at(r, "card", "late_steps"),
+            _at(r, "card", "steps"),
+            _at(r, "card", "max_step_gap_ms"),
+        )
+    )
+    before, after = ("floor_runs", "alone", "before"), ("floor_runs", "alone", "after")
+    floor = _says(
+        "The bare floor at the control loop's priority missed {} ticks of {} before the "
+        "daemon's phases and {} of {} after them, with a p99 of {} and {} us (`floor_runs`)",
+        _at(r, *before, "overruns"),
+        _at(r, *before, "ticks"),
+        _at(r, *after, "overruns"),
+        _at(r, *after, "ticks"),
+        _at(r, *before, "p99"),
+        _at(r, *after, "p99"),
+    )
+    ratio = _floor_ratio(r)
+    if floor is not None and ratio is not None:
+        if ratio >= FLOOR_CHANGE_FACTOR:
+            floor += f": the machine slowed during this run (the floor's p99 {_change(ratio)})"
+        elif ratio <= 1.0 / FLOOR_CHANGE_FACTOR:
+            floor += (
+                ": the machine was slower at the start of this run (the floor's p99 "
+                f"{_change(ratio)})"
+            )
+        else:
+            floor += (
+                f": the machine held its pace through this run (the floor's p99 {_change(ratio)})"
+            )
+    parts.append(floor + "." if floor is not None else None)
+    return _paragraph("**This machine.**", parts)
+
+
+def _hard_tick(r: dict[str, object], t: dict[str, Any]) -> _Parts:
+    """``hard_tick_p99``: the control loop's own tick against the machine's state."""
+    value = _num(t.get("value"))
+    p50 = _at(r, "hard_tick_us", "p50")
+    load_p99 = _at(r, "load_hard_tick_us", "p99")
+    parts: _Parts = [
+        "`hard_tick_us` is the control loop's own work from wake-up to record sent"
+        + (f"; its p50 is {_fmt(p50)} us." if p50 is not None else ".")
+    ]
+    parts.append(
+        _says(
+            "In process, `HardCore.tick` alone has a p99 of {} us warm (`step_us`) and {} us "
+            "right after a sleep (`tick_after_sleep_us`).",
+            _at(r, "step_us", "p99"),
+            _at(r, "tick_after_sleep_us", "p99"),
+        )
+    )
+    parts.append(
+        _says(
+            "Beside a CPU-bound process, in the same daemon's load phase, the tick's p99 was "
+            "{} us (`load_hard_tick_us`).",
+            load_p99,
+        )
+    )
+    ratio = _floor_ratio(r)
+    reasons = []
+    if ratio is not None and _floor_changed(ratio):
+        reasons.append(
+            f"the floor's p99 {_change(ratio)} between its runs before and after the daemon's "
+            "phases"
+        )
+    if load_p99 is not None and value is not None and load_p99 < value:
+        reasons.append("the tick was quicker beside the CPU-bound process than without it")
+    if reasons:
+        parts.append(
+            "Its p99 follows the machine more than the daemon's load: " + "; ".join(reasons) + "."
+        )
+    parts.append(
+        "Levers: a leaner tick (as for `hard_cpu_percent`); on the robot, a core of the control "
+        "loop's own and a preemptible kernel."
+    )
+    return parts
+
+
+def _hard_cpu(r: dict[str, object], t: dict[str, Any]) -> _Parts:
+    """``hard_cpu_percent``: the control loop's CPU as time per period, and its tick."""
+    from sim.bench_live import RATE_HZ
+
+    value, limit = _num(t.get("value")), _num(t.get("limit"))
+    period_us = 1e6 / RATE_HZ
+    parts: _Parts = []
+    if value is not None and limit is not None:
+        used_us, budget_us = value / 100.0 * period_us, limit / 100.0 * period_us
+        parts.append(
+            f"At {_fmt(RATE_HZ / 1000.0)} kHz with no peers that is {_fmt(used_us)} us of CPU "
+            f"per {_fmt(period_us)} us period; {_fmt(limit)} % needs the whole period's work "
+            f"under {_fmt(budget_us)} us."
+        )
+    measured = [
+        _says("{} us p50 warm in process (`step_us`)", _at(r, "step_us", "p50")),
+        _says(
+            "{} us right after a sleep (`tick_after_sleep_us`)",
+            _at(r, "tick_after_sleep_us", "p50"),
+        ),
+    ]
+    shown = ", ".join(m for m in measured if m)
+    parts.append(
+        "The tick is `HardCore.tick` in CPython"
+        + (f": {shown}" if shown else "")
+        + "; the epoll wake-up, the timer read and the send come on top. It runs the control "
+        "step (the paper's blocks), the driver's register accesses, the plan sample, odometry "
+        "and the record."
+    )
+    parts.append(
+        _says(
+            "With vision, the brain and Telemetry flowing it took {} % "
+            "(`hard_cpu_loaded_percent`).",
+            _num(r.get("hard_cpu_loaded_percent")),
+        )
+    )
+    parts.append("Lever: a leaner step (fewer calls and tuples per tick) or a compiled one.")
+    return parts
+
+
+def _halt(r: dict[str, object], t: dict[str, Any]) -> _Parts:
+    """``halt_p99``: where a Halt's time goes, the slow Halts, the soft side's stalls."""
+    limit = _num(t.get("limit"))
+    soft_p99 = _at(r, "halt_soft_ms", "p99")
+    loop_p99 = _at(r, "halt_loop_ms", "p99")
+    parts: _Parts = [
+        _says("The loopback floor's p99 is {} ms (`loopback_ms`).", _at(r, "loopback_ms", "p99")),
+        _says("The Halts' p50 is {} ms (`halt_ms`).", _at(r, "halt_ms", "p50")),
+    ]
+    legs = [
+        _says(
+            "the soft side: p50 {} ms, p99 {} ms from the brain's stamp to executing it",
+            _at(r, "halt_soft_ms", "p50"),
+            soft_p99,
+        ),
+        _says(
+            "then the control loop: p50 {} ms, p99 {} ms to the PWM clear",
+            _at(r, "halt_loop_ms", "p50"),
+            loop_p99,
+        ),
+    ]
+    shown = "; ".join(leg for leg in legs if leg)
+    parts.append(
+        "A Halt wakes two processes"
+        + (f" ({shown}; `halt_soft_ms`, `halt_loop_ms`)" if shown else "")
+        + " where the loopback floor wakes one."
+    )
+    soft_led = soft_p99 is None or loop_p99 is None or soft_p99 >= loop_p99
+    if soft_p99 is not None and loop_p99 is not None:
+        parts.append(f"The p99 is the {'soft side' if soft_led else 'control loop'}'s.")
+    samples = r.get("halt_samples")
+    timed = [
+        (ms, _num(s.get("soft_ms")))
+        for s in (samples if isinstance(samples, list) else [])
+        if isinstance(s, dict) and (ms := _num(s.get("ms"))) is not None
+    ]
+    slow = sorted(
+        ((ms, soft) for ms, soft in timed if limit is not None and ms > limit), reverse=True
+    )
+    if slow and limit is not None:
+        shown = ", ".join(_fmt(ms) for ms, _soft in slow[:5]) + (", ..." if len(slow) > 5 else "")
+        by_soft = sum(1 for ms, soft in slow if soft is not None and soft > ms / 2.0)
+        text = (
+            f"{len(slow)} of the {len(timed)} Halts took longer than {_fmt(limit)} ms "
+            f"({shown} ms; `halt_samples`)"
+        )
+        if by_soft:
+            text += f", the soft side's part more than half of it in {by_soft} of them"
+        if by_soft * 2 > len(slow):
+            text += ": stalls of the soft process, which runs at normal priority"
+        parts.append(text + ".")
+    waits = [
+        _says(
+            "`command_delay_ms` p99 {} ms in the loaded phase", _at(r, "command_delay_ms", "p99")
+        ),
+        _says(
+            "`load_command_delay_ms` p99 {} ms beside the CPU-bound process",
+            _at(r, "load_command_delay_ms", "p99"),
+        ),
+    ]
+    if any(waits):
+        parts.append(
+            "The same soft side handles every tick record, vision, the brain's commands and "
+            "Telemetry; the commands waited for it too (" + ", ".join(w for w in waits if w) + ")."
+        )
+    behind = _steps_behind(r)
+    if behind is not None:
+        parts.append(
+            _says(
+                "At {} commands a second it acked {} of them a second (`ingest_steps`).",
+                _num(behind.get("rate")),
+                _num(behind.get("acked_per_s")),
+            )
+        )
+    parts.append(
+        "Levers: the soft side at a low SCHED_FIFO priority or a higher CFS weight; a "
+        "preemptible kernel on the robot."
+        if soft_led
+        else "Lever: a preemptible kernel on the robot (the control loop runs at SCHED_FIFO)."
+    )
+    return parts
+
+
+def _command_ack(r: dict[str, object], _t: dict[str, Any]) -> _Parts:
+    """``command_ack_netns_p99``: the round trip across the namespace pair vs on loopback."""
+    runs = r.get("command_ack_runs")
+    runs = [run for run in runs if isinstance(run, dict)] if isinstance(runs, list) else []
+    p99s = {
+        hosts: [
+            v
+            for run in runs
+            if run.get("hosts") == hosts and (v := _num(run.get("p99"))) is not None
+        ]
+        for hosts in ("loopback", "netns")
+    }
+    rounds = len(p99s["netns"])
+    parts: _Parts = [
+        "A setVelocity from the brain to its Ack through the whole daemon, authenticated, "
+        "50 Hz"
+        + (f", in {rounds} alternating rounds each (`command_ack_runs`)." if rounds else ".")
+    ]
+    parts.append(
+        _says(
+            "Across the namespace pair the p50 is {} ms against {} ms on loopback.",
+            _at(r, "command_ack_netns_ms", "p50"),
+            _at(r, "command_ack_loopback_ms", "p50"),
+        )
+    )
+    loopback, netns = p99s["loopback"], p99s["netns"]
+    if loopback and netns:
+        parts.append(
+            f"Per-round p99s: {_span(loopback, 'ms')} on loopback, {_span(netns, 'ms')} across."
+        )
+        parts.append(
+            "The rounds' p99s overlap: the miss is the machine's noise more than the veth pair's "
+            "or the multicast vision's cost."
+            if min(netns) <= max(loopback)
+            else "Every round across was slower at p99 than every round on loopback: the veth "
+            "pair and the multicast vision cost."
+        )
+    return parts
+
+
+def _sim_speed(r: dict[str, object], t: dict[str, Any]) -> _Parts:
+    """``sim_speed_x``: the lock-step run's wall time per simulated tick, and its parts."""
+    from racbotd.config import SchedulerConfig
+
+    rate_hz = SchedulerConfig().rate_hz
+    value = _num(t.get("value"))
+    parts: _Parts = [
+        "Simulated seconds per wall second of the lock-step run: both cores, the driver on "
+        f"the register model and the plant in this one process at {_fmt(rate_hz / 1000.0)} kHz"
+        + (
+            f", {_fmt(1e6 / (rate_hz * value))} us of wall time per simulated tick."
+            if value
+            else "."
+        )
+    ]
+    step_p50 = _at(r, "step_us", "p50")
+    parts.append(
+        _says(
+            "Of a tick, `HardCore.tick` takes {} us p50 (`step_us`) and `SoftCore.on_tick` {} us "
+            "(`soft_tick_us`); the rest is the plant, the register model and the records "
+            "between the cores.",
+            step_p50,
+            _at(r, "soft_tick_us", "p50"),
+        )
+    )
+    if value and step_p50 is not None and step_p50 * rate_hz * value / 1e6 > 0.5:
+        parts.append("The hard tick is most of it.")
+    parts.append("Levers: the leaner tick of `hard_cpu_percent`; a cheaper plant step.")
+    return parts
+
+
+def _jitter(r: dict[str, object], _t: dict[str, Any]) -> _Parts:
+    """``jitter_p99``: the live loop's wake-up lateness against the bare floor's."""
+    return [
+        "`jitter_us` is the live control loop's wake-up lateness with vision, the brain and "
+        "Telemetry flowing; the floor is the bare timerfd loop's under the same scheduling, "
+        "the worse of its runs before and after the daemon's phases.",
+        _says(
+            "Those runs had a p99 of {} and {} us (`floor_runs`).",
+            _at(r, "floor_runs", "alone", "before", "p99"),
+            _at(r, "floor_runs", "alone", "after", "p99"),
+        ),
+        _beside(r, "loaded"),
+        _says(
+            "It missed {} ticks against the floor's {}.",
+            _num(r.get("overruns")),
+            _num(r.get("timer_floor_overruns")),
+        ),
+        _LEVERS_WAKE,
+    ]
+
+
+def _load_overruns(r: dict[str, object], _t: dict[str, Any]) -> _Parts:
+    """``load_overruns``: missed ticks beside a CPU hog against the floor's beside one."""
+    return [
+        "Missed ticks of the live loop beside one CPU-bound process, against the bare loop's "
+        "beside the same.",
+        _says(
+            "The floor's runs beside it missed {} and {} ticks, before and after the daemon's "
+            "phases (the larger is the floor).",
+            _at(r, "floor_runs", "hog", "before", "overruns"),
+            _at(r, "floor_runs", "hog", "after", "overruns"),
+        ),
+        _beside(r, "load"),
+        _says(
+            "The hypervisor stole {} ms in it (`steal_ms`).",
+            _at(r, "phase_health", "load", "steal_ms"),
+        ),
+        _LEVERS_WAKE,
+    ]
+
+
+def _hard_rss(r: dict[str, object], _t: dict[str, Any]) -> _Parts:
+    """``hard_rss_mb``: the control loop's resident memory under mlockall."""
+    return [
+        "The control loop's VmRSS at the end of the loaded phase; under mlockall every page "
+        "it maps is resident, so what it imports is what it holds.",
+        _says("Its proportional share is {} MiB (`pss_hard_mb`).", _num(r.get("pss_hard_mb"))),
+        "Lever: fewer modules imported in the control-loop process.",
+    ]
+
+
+def _pss_total(r: dict[str, object], _t: dict[str, Any]) -> _Parts:
+    """``pss_total_mb``: the two processes' proportional memory."""
+    return [
+        _says(
+            "The soft side's PSS is {} MiB, the control loop's {} MiB (`smaps_rollup`).",
+            _num(r.get("pss_soft_mb")),
+            _num(r.get("pss_hard_mb")),
+        ),
+        "Lever: fewer modules imported in each process.",
+    ]
+
+
+_STARTUP_PARTS = {
+    "imports_s": "the soft side's imports",
+    "soft_start_s": "the control loop's spawn",
+    "loop_init_s": "the control loop's own start (imports, mlockall)",
+    "first_tick_s": "its first tick",
+}
+"""What each part of ``startup_parts_s`` is (sim.bench_live.STARTUP_MARKS)."""
+
+
+def _startup(r: dict[str, object], _t: dict[str, Any]) -> _Parts:
+    """``startup_s``: the median start, and where it goes (``startup_parts_s``)."""
+    starts = r.get("startup_runs_s")
+    starts = [v for s in starts if (v := _num(s)) is not None] if isinstance(starts, list) else []
+    found = r.get("startup_parts_s")
+    found = found if isinstance(found, dict) else {}
+    known = {key: v for key in _STARTUP_PARTS if (v := _num(found.get(key))) is not None}
+    parts: _Parts = [
+        f"The median of {len(starts)} starts ({_span(starts, 's')}, `startup_runs_s`), Popen "
+        "to READY=1 with the card running."
+        if starts
+        else None
+    ]
+    if known:
+        listed = ", ".join(f"{_STARTUP_PARTS[key]} {_fmt(v)} s" for key, v in known.items())
+        largest = max(known, key=lambda key: known[key])
+        parts.append(
+            f"Its median parts (`startup_parts_s`): {listed}; the largest is "
+            f"{_STARTUP_PARTS[largest]}."
+        )
+    parts.append("Lever: fewer modules imported before READY=1 in each process (lazy imports).")
+    return parts
+
+
+_TARGET_ANALYSES: dict[str, Callable[[dict[str, object], dict[str, Any]], _Parts]] = {
+    "command_ack_netns_p99": _command_ack,
+    "jitter_p99": _jitter,
+    "load_overruns": _load_overruns,
+    "hard_tick_p99": _hard_tick,
+    "halt_p99": _halt,
+    "hard_rss_mb": _hard_rss,
+    "pss_total_mb": _pss_total,
+    "hard_cpu_percent": _hard_cpu,
+    "startup_s": _startup,
+    "sim_speed_x": _sim_speed,
+}
+"""For each target of :func:`check_targets`, the cause and levers of its miss."""
+
+
+def _target_paragraph(r: dict[str, object], name: str, t: dict[str, Any]) -> list[str]:
+    """A missed target's paragraph: measured vs limit, its cause and levers from the run."""
+    unit = TARGET_UNITS.get(name, "")
+    value, limit = _num(t.get("value")), _num(t.get("limit"))
+    bracket = (
+        f" [{_fmt(value)}{unit} vs {_fmt(limit)}{unit}]"
+        if value is not None and limit is not None
+        else ""
+    )
+    analyse = _TARGET_ANALYSES.get(name)
+    if analyse is not None:
+        parts = analyse(r, t)
+    else:
+        parts = [f"{t.get('rule', 'missed')}: missed in this run; no analysis of it is written."]
+    first = next((k for k, part in enumerate(parts) if part), None)
+    if first is not None:  # the title ends with a colon: the prose goes on in lower case
+        text = parts[first]
+        assert text is not None
+        parts[first] = text[0].lower() + text[1:]
+    return _paragraph(f"**`{name}`**{bracket}:", parts)
+
+
+def _analysis(r: dict[str, object]) -> list[str]:
+    """BENCHMARKS.md's last section from the run's own results: the machine, then a paragraph
+    per target this run missed, each figure read from ``r`` (a figure the run lacks drops its
+    sentence), so that the prose never quotes another run."""
+    lines = ["## What holds the missed targets back", ""]
+    lines += _wrap(
+        "Read with the JSON of the same run (`--json` prints it): `phase_health` (CPU of each "
+        "process, hypervisor steal, faults per phase), `floor_runs`, `startup_parts_s`, "
+        "`halt_samples` / `halt_soft_ms` / `halt_loop_ms`, `command_delay_ms`, "
+        "`command_ack_runs`. Every figure below is this run's, of the command named at the "
+        "top; in brackets, a missed target's measured value vs its limit."
+    )
+    lines += ["", *_machine_paragraph(r)]
+    targets = r.get("targets")
+    if not isinstance(targets, dict):
+        return [*lines, "- No target was checked in this run (`targets` absent)."]
+    checked = {name: t for name, t in targets.items() if isinstance(t, dict)}
+    met = [name for name, t in checked.items() if t.get("met") is True]
+    for name, t in checked.items():
+        if t.get("met") is not True:
+            lines += _target_paragraph(r, name, t)
+    if met and len(met) == len(checked):
+        lines.append("- Every target was met in this run.")
+    elif met:
+        lines += _wrap(
+            "Met in this run: " + ", ".join(f"`{name}`" for name in met) + ".", "- ", "  "
+        )
+    return lines
 
 
 def tick_after_sleep_us(ticks: int = 2000, sleep_s: float = 0.0008) -> dict[str, object]:
