@@ -339,11 +339,10 @@ class DynamicsConfig(_Frozen):
         le=0.2,
         description="Low-pass time constant of the feed-forward accelerations dv_d/dt, dw_d/dt "
         "(the backward difference of the rate-limited command) [s]; 0 = unfiltered, as in the "
-        "paper. Source: measured: unfiltered, each camera correction's step in the kinematic "
-        "command makes a one-tick derivative at the acceleration limit and the PWM jumps by "
-        "over half of full scale (test_core.py::test_camera_corrections_do_not_make_the_pwm_"
-        "jump). 20 ms spreads a step over 20 ticks and delays a real ramp's feed-forward by "
-        "20 ms (CONTROL.md).",
+        "paper. Source: design choice (CONTROL.md): unfiltered, a camera correction's step in "
+        "the kinematic command makes a one-tick derivative at the acceleration limit and the "
+        "PWM jumps by over half of full scale; 20 ms spreads it over 20 ticks and delays a "
+        "real ramp's feed-forward by 20 ms.",
     )
 
 
@@ -512,13 +511,13 @@ class VisionNoiseConfig(_Frozen):
         0.003,
         gt=0.0,
         description="Std of x and y of a vision pose [m]. Source: assumption: overhead "
-        "camera, measure on the field (issue 4 range 1-5 mm).",
+        "camera, typically 1-5 mm; measure it on the field.",
     )
     heading_std_rad: float = Field(
         0.0262,
         gt=0.0,
         description="Std of the vision heading [rad] (1.5 deg). Source: assumption: "
-        "overhead camera, measure on the field (issue 4 range 1-2 deg).",
+        "overhead camera, typically 1-2 deg; measure it on the field.",
     )
     min_confidence: float = Field(
         0.0,
@@ -633,7 +632,8 @@ class OdometryCalibrationConfig(_Frozen):
     enabled: bool = Field(
         False,
         description="Augment the state with multiplicative scales k_left, k_right of the wheel "
-        "travels [-]. Source: issue 4: off until the field scenarios show it helps.",
+        "travels [-]. Source: design choice: off until the field shows it helps (ESTIMATION.md, "
+        "auto-calibration).",
     )
     initial_scale_std: float = Field(
         0.05,
@@ -666,7 +666,8 @@ class EstimatorConfig(_Frozen):
         gt=0.0,
         le=5.0,
         description="Odometry and states kept for late vision frames [s]; older frames are "
-        "dropped. Source: issue 4 (about 0.5 s; vision latency is 40-100 ms).",
+        "dropped. Source: assumption: vision latency is 40-100 ms, so 0.5 s keeps every frame a "
+        "working camera sends.",
     )
     max_history_records: int = Field(
         256,
@@ -707,7 +708,7 @@ class EstimatorConfig(_Frozen):
     initial_pose: InitialPoseConfig | None = Field(
         None,
         description="Known start pose; None: not localised until the first vision frame. "
-        "Source: issue 4.",
+        "Source: the operator (where the robot is put down).",
     )
     clock: VisionClockConfig = Field(default_factory=VisionClockConfig)
     calibration: OdometryCalibrationConfig = Field(default_factory=OdometryCalibrationConfig)
@@ -1061,7 +1062,7 @@ class LinksConfig(_Frozen):
         ge=0,
         le=0o777,
         description="File mode of the control socket (TOML: 0o660) [-]: owner and group may "
-        "command the robot, nobody else. Source: issue 6.",
+        "command the robot, nobody else. Source: design choice (least privilege).",
     )
     max_control_clients: int = Field(
         4, ge=1, le=64, description="racbotctl connections served at once [-]. Source: assumption."
@@ -1119,8 +1120,8 @@ class LinksConfig(_Frozen):
         "one brain or control connection, a token bucket refilled at this rate; one above it "
         "gets Error rate_limited (counted in Status `rate_limited`); Halt is never limited "
         "[1/s]; 0 = no limit. Source: a brain streams 10-60 commands/s; the daemon held its "
-        "loop timing at 5000/s (BENCHMARKS.md, ingest steps), so 1000/s leaves a 15x margin "
-        "above a brain and 5x below what the loop absorbs.",
+        "loop timing at 5000/s (`racbot-sim bench`, ingest steps), so 1000/s leaves a 15x "
+        "margin above a brain and 5x below what the loop absorbs.",
     )
     command_burst: int = Field(
         100,
@@ -1167,20 +1168,20 @@ class AuthConfig(_Frozen):
         description="File holding the pre-shared key as hex text, at least 32 bytes (64 hex "
         "digits; `openssl rand -hex 32 > FILE`) [path]. Must not be readable or writable by "
         "other users (mode 0600, or 0640 with a group for racbotctl users); the key itself "
-        "never goes in this configuration. Empty: no key. Source: issue 10, PROTOCOL.md "
-        "section 9.",
+        "never goes in this configuration. Empty: no key. Source: PROTOCOL.md section 9.",
     )
     brain: bool = Field(
         False,
         description="Authenticate the brain link: HMAC-SHA256 on every frame both ways, a "
         "brain without the key (or with another) is refused and counted in Status "
-        "`brain_auth_failures` [-]. Needs key_file. Source: issue 10; off by default.",
+        "`brain_auth_failures` [-]. Needs key_file. Source: PROTOCOL.md section 9; off by "
+        "default.",
     )
     control: bool = Field(
         False,
         description="Authenticate the control socket: racbotctl needs --key-file; refusals "
         "are counted in Status `control_auth_failures` [-]. Needs key_file. On top of the "
-        "socket's file mode, not instead of it. Source: issue 10; off by default.",
+        "socket's file mode, not instead of it. Source: PROTOCOL.md section 9; off by default.",
     )
 
     vision: bool = Field(
@@ -1208,7 +1209,7 @@ class AuthConfig(_Frozen):
 
 
 class SchedulerConfig(_Frozen):
-    """The periodic control task (README, "The control loop")."""
+    """The periodic control task (DAEMON.md, "The control loop")."""
 
     rate_hz: float = Field(
         1000.0,
@@ -1231,9 +1232,9 @@ class SchedulerConfig(_Frozen):
         description="While running, hold a Linux PM QoS request on /dev/cpu_dma_latency for "
         "at most this wake-up latency [us] (0: keep the CPUs out of deep idle states); -1: "
         "no request. Needs write access to the device (root, or a udev rule); without it "
-        "the daemon logs one line and runs on. Source: `racbot-sim bench` and DAEMON.md: "
-        "code right after a sleep ran 1.5-2x slower without it on this machine (the "
-        "practice of cyclictest and LinuxCNC's latency tests); costs idle power.",
+        "the daemon logs one line and runs on. Source: the practice of cyclictest and "
+        "LinuxCNC's latency tests: code right after a wake-up runs slower from a deep idle "
+        "state; costs idle power.",
     )
     realtime_priority: int = Field(
         50,
@@ -1292,7 +1293,7 @@ class SafetyConfig(_Frozen):
         True,
         description="Refuse motion commands (Error not_localised) until the estimator has a "
         "pose [-]: world-frame commands need one. Halt and Kick are always taken. Source: "
-        "issue 4.",
+        "design choice (a world-frame command without a pose would drive blind).",
     )
 
 
@@ -1302,7 +1303,8 @@ class RecorderConfig(_Frozen):
     enabled: bool = Field(
         True,
         description="Record every tick, command and camera frame [-] (racbotctl replay, viz). "
-        "Source: issue 7.",
+        "Source: design choice: on, so every fault can be replayed (DAEMON.md, flight "
+        "recorder).",
     )
     directory: str = Field(
         "",
@@ -1315,8 +1317,8 @@ class RecorderConfig(_Frozen):
         ge=0.1,
         le=4096.0,
         description="A new file is started past this size [MiB]; each file starts with a "
-        "snapshot of the state, so it replays on its own. Source: measured: a tick record is "
-        "~360 bytes, so ~90 s at 1 kHz per file; a snapshot costs ~1-3 ms of one tick.",
+        "snapshot of the state, so it replays on its own. Source: assumption: a file per "
+        "minute or two of 1 kHz ticks, so a fault's file is small to copy.",
     )
     max_total_mb: float = Field(
         512.0,

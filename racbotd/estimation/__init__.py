@@ -1,4 +1,4 @@
-"""State estimation of racbotd: odometry + vision EKF with latency compensation (issue 4).
+"""State estimation of racbotd: odometry + vision EKF with latency compensation.
 
 Public entry points: :class:`OdometryVisionEKF` (a :class:`racbotd.control.PoseEstimator`),
 :class:`VisionClock` (vision host clock -> local clock), :func:`vision_sample` (this robot's

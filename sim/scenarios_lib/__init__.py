@@ -1,4 +1,4 @@
-"""Paper-reproduction scenarios (issue 8): the paper's experiments in lock-step simulation.
+"""Paper-reproduction scenarios: the paper's experiments in lock-step simulation.
 
 Each scenario is a pure function ``run(seed) -> ScenarioResult`` over the daemon's real
 pieces (motion planner, control step, EKF, HOSTMOT-4 driver) on the full simulated robot;

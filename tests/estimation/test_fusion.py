@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+import pytest
+
 from racbotd.config import EstimatorConfig, OdometryCalibrationConfig
 from racbotd.control import Pose, angle_diff, straight_line
 from racbotd.control.interfaces import ReferenceSample, VisionSample
@@ -103,6 +105,7 @@ def test_heading_near_pi_does_not_spin():
     assert any(h > 0 for h in run.est_h[300:]) and any(h < 0 for h in run.est_h[300:])
 
 
+@pytest.mark.slow
 def test_auto_calibration_learns_a_three_percent_wheel_radius_error():
     plant = PlantParameters(wheel_radius_m=0.03 * 1.03)  # the controller believes 0.03
     cfg = EstimatorConfig(calibration=OdometryCalibrationConfig(enabled=True))

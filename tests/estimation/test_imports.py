@@ -32,6 +32,7 @@ print(json.dumps([loaded_before, same_class, everything, norm_cdf, real_stats]))
 """
 
 
+@pytest.mark.slow
 def test_the_estimator_loads_filterpys_ekf_alone_and_filterpy_stays_whole_for_later_imports():
     out = subprocess.run(
         [sys.executable, "-c", PROBE], capture_output=True, text=True, timeout=120, check=True

@@ -196,6 +196,7 @@ def test_every_input_is_recorded_and_the_run_replays_identically(eventful_run, t
     assert report.messages > counters.vision_frames  # a correction per fused frame, and more
 
 
+@pytest.mark.slow
 def test_rotated_files_each_replay_alone_and_as_one(tmp_path):
     max_file = 150_000
     run = _Run(max_file_bytes=max_file)
@@ -249,6 +250,7 @@ def test_a_tampered_counter_read_is_found_at_its_record(eventful_run, tmp_path):
     assert report.diverged_ticks >= 1 and "DIVERGED" in report.summary()
 
 
+@pytest.mark.slow
 def test_a_tampered_message_answer_or_event_is_found(eventful_run, tmp_path):
     [path] = eventful_run.save(tmp_path)
     objects = list(iter_file(str(path)))
@@ -328,6 +330,7 @@ def test_a_restored_estimator_continues_bit_for_bit():
     assert msgpack.packb(a.snapshot()) == msgpack.packb(b.snapshot())
 
 
+@pytest.mark.slow
 def test_version_1_garbage_and_truncated_files(eventful_run, tmp_path, capsys):
     [path] = eventful_run.save(tmp_path / "run")
     objects = list(iter_file(str(path)))

@@ -20,6 +20,7 @@ from tests.daemon.harness import WAIT_S, running_stack, velocity, wait_until
 pytestmark = pytest.mark.asyncio
 
 
+@pytest.mark.slow
 async def test_a_live_run_is_recorded_and_replays_identically(tmp_path) -> None:
     directory = tmp_path / "recordings"
     async with running_stack({"recorder": {"directory": str(directory)}}) as stack:
@@ -68,6 +69,7 @@ async def test_an_unusable_recording_directory_stops_the_start_naming_it(tmp_pat
             pass
 
 
+@pytest.mark.slow
 async def test_racbotctl_record_saves_a_window_that_replay_reproduces(tmp_path) -> None:
     from tests.cli.test_racbotctl import racbotctl
 

@@ -278,6 +278,7 @@ waypoint = st.tuples(
     st.floats(-math.pi, math.pi),
     st.sampled_from([0.0, 0.2, 0.5]),
 )
+@pytest.mark.slow
 def test_planned_references_respect_the_limits_and_are_continuous(points, h0, v0):
     p = planner()
     answer = p.command(traj(*points), Pose(0.0, 0.0, h0), 0.0, (v0, 0.0))

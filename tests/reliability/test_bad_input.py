@@ -1,4 +1,4 @@
-"""Bad input against a live daemon (issue 10): every fault on its own connection while a
+"""Bad input against a live daemon: every fault on its own connection while a
 well-behaved peer keeps commanding; nothing of that peer is lost, the motors stay safe.
 
 Faults: garbage frames and a garbage stream, a 4 GiB length prefix, a 10^6-waypoint
@@ -36,7 +36,7 @@ from tests.reliability._helpers import (
     ready_brain,
 )
 
-pytestmark = pytest.mark.asyncio
+pytestmark = [pytest.mark.asyncio, pytest.mark.slow]  # live daemons: not in the fast lane
 
 FRAME_TIMEOUT_S = 0.5
 """links.frame_timeout_s of these tests (the default is 1 s)."""

@@ -1,4 +1,4 @@
-"""Fault injection against a live daemon on the sim backend (issue 10): a brain that keeps
+"""Fault injection against a live daemon on the sim backend: a brain that keeps
 dropping the connection, a connect storm on the control socket, a vision clock jump, an
 impossible encoder jump, the FPGA register window raising on read or on write. Each test
 checks that the well-behaved peer's commands were all answered, in order, and what the
@@ -32,7 +32,7 @@ from tests.reliability._helpers import (
     ready_brain,
 )
 
-pytestmark = pytest.mark.asyncio
+pytestmark = [pytest.mark.asyncio, pytest.mark.slow]  # live daemons: not in the fast lane
 
 
 def estimate_error_m(stack) -> float:

@@ -1,4 +1,4 @@
-"""Hostile peers in their own processes against a live daemon (issue 10): a control client
+"""Hostile peers in their own processes against a live daemon: a control client
 flooding bad frames, a vision service flooding 10 000 frames a second. Meanwhile the
 well-behaved brain loses nothing and the 1 kHz loop keeps its timing, judged against a quiet
 phase of the same daemon (generous bounds: a loaded 2-core machine).
@@ -23,7 +23,7 @@ from tests.reliability._helpers import (
     ready_brain,
 )
 
-pytestmark = pytest.mark.asyncio
+pytestmark = [pytest.mark.asyncio, pytest.mark.slow]  # live daemons: not in the fast lane
 
 PHASE_S = 1.5
 """Length of each measured phase [s]."""

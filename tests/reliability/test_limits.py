@@ -1,4 +1,4 @@
-"""Limits with counters in Status (issue 10): per-connection command and StatusRequest rates
+"""Limits with counters in Status: per-connection command and StatusRequest rates
 (Error ``rate_limited``; Halt never limited), connections on the control socket
 (``links.max_control_clients``, handshaking connections included), and the counters.
 """
@@ -74,6 +74,7 @@ def _codes(answers: list[protocol.Message]) -> list[str]:
 
 
 @pytest.mark.asyncio
+@pytest.mark.slow
 async def test_commands_and_status_requests_beyond_the_rate_get_rate_limited() -> None:
     async with running_stack(RATES, scripted_brain=True) as stack:
         await ready_brain(stack)
@@ -134,6 +135,7 @@ async def test_the_brain_link_is_rate_limited_per_connection() -> None:
 
 
 @pytest.mark.asyncio
+@pytest.mark.slow
 async def test_max_control_clients_is_enforced_and_counted_handshakes_included() -> None:
     async with running_stack(RATES, scripted_brain=True) as stack:
         path = stack.control_path

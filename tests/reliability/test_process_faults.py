@@ -50,6 +50,7 @@ from tests.reliability._helpers import STREAM_SPEED_MPS, Commander, brain_channe
 
 pytestmark = [
     pytest.mark.asyncio,
+    pytest.mark.slow,  # live daemons in their own processes: not in the fast lane
     pytest.mark.skipif(not sys.platform.startswith("linux"), reason="Linux process signals"),
 ]
 

@@ -32,6 +32,8 @@ from protocol.vectors import EXAMPLES
 from tests.daemon.harness import WAIT_S, running_stack
 from tests.reliability._helpers import Commander, assert_comes_to_rest, brain_channel, ready_brain
 
+pytestmark = pytest.mark.slow  # live processes or long runs: not in the fast lane
+
 SPEC_CODES = {cls.code for cls in p.ALL_ERROR_CLASSES}
 NASTY_FLOATS = st.sampled_from([math.nan, math.inf, -math.inf, 1e308, -0.0, 5e-324])
 values = st.recursive(

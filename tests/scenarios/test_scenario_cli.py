@@ -68,6 +68,7 @@ def test_registry_matches_the_issue_names():
         assert keys <= {m.key for m in SCENARIOS[name].metrics}, name
 
 
+@pytest.mark.slow
 def test_scenario_json_is_one_object_with_the_fixed_keys(scenario_run):
     result = _sim("scenario", "setpoint", "--seed", "2", "--json")
     assert result.returncode == 0, result.stderr
@@ -81,6 +82,7 @@ def test_scenario_json_is_one_object_with_the_fixed_keys(scenario_run):
     assert {k: payload[k] for k in expected} == expected
 
 
+@pytest.mark.slow
 def test_scenario_out_writes_figures_that_are_not_blank(tmp_path):
     result = _sim("scenario", "setvelocity-disturbed", "--out", str(tmp_path), "--json")
     assert result.returncode == 0, result.stderr
@@ -92,6 +94,7 @@ def test_scenario_out_writes_figures_that_are_not_blank(tmp_path):
         assert _ink_fraction(png) > 0.02  # axes, curves and text: not an empty canvas
 
 
+@pytest.mark.slow
 def test_scenario_text_output_lists_metrics():
     result = _sim("scenario", "filter-test")
     assert result.returncode == 0, result.stderr
@@ -106,6 +109,7 @@ def test_unknown_scenario_is_a_one_line_error_with_status_2():
     assert "no-such-scenario" in result.stderr
 
 
+@pytest.mark.slow
 def test_report_has_tables_next_to_the_paper_and_links_existing_figures(tmp_path):
     path = write_report(tmp_path, seeds=(1, 2), names=("setvelocity-disturbed",))
     text = path.read_text()

@@ -1,4 +1,4 @@
-"""Each paper scenario meets its stated bounds, for several seeds (issue 8).
+"""Each paper scenario meets its stated bounds, for several seeds.
 
 The bounds are the goals in each scenario's metric specs (what the report prints as "goal")
 plus the issue's relational claims, asserted explicitly here. Seeds: 3 for the cheap
@@ -12,6 +12,8 @@ import math
 import pytest
 
 from sim.scenarios_lib import SCENARIOS
+
+pytestmark = pytest.mark.slow  # live processes or long runs: not in the fast lane
 
 CHEAP_SEEDS = (1, 2, 3)
 COSTLY_SEEDS = (1, 2)

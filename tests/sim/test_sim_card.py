@@ -130,6 +130,7 @@ def deltas(after: tuple[int, int], before: tuple[int, int]) -> tuple[int, int]:
 
 
 @pytest.mark.asyncio
+@pytest.mark.slow
 async def test_host_drives_the_card_and_a_silent_host_trips_its_watchdog(tmp_path):
     timeout_us = 60000
     config_path = write_config(
@@ -258,6 +259,7 @@ async def test_mailbox_glitches_and_freezes_a_counter(tmp_path):
 
 @pytest.mark.asyncio
 @pytest.mark.parametrize("loop_cpus", [[-1], []], ids=["loop-pinned", "loop-free"])
+@pytest.mark.slow
 async def test_the_card_keeps_off_the_control_loops_cpus(tmp_path, loop_cpus):
     """An FPGA costs the control loop's CPU nothing: the simulated card stays off it."""
     allowed = os.sched_getaffinity(0)
@@ -271,6 +273,7 @@ async def test_the_card_keeps_off_the_control_loops_cpus(tmp_path, loop_cpus):
 
 
 @pytest.mark.asyncio
+@pytest.mark.slow
 async def test_one_card_per_path_stale_files_replaced_sigterm_cleans_up(tmp_path):
     config_path = write_config(tmp_path)
     card_path = tmp_path / "card"

@@ -125,6 +125,7 @@ async def test_brain_process_sends_an_operator_stdin_command_and_exits_0_on_sigi
 
 
 @pytest.mark.parametrize("command", ["vision", "brain"])
+@pytest.mark.slow
 def test_services_stop_by_themselves_after_duration(command):
     ports = ["--tcp-port", "0", "--udp-port", "0"] if command == "vision" else ["--port", "0"]
     result = run(command, "--json", "--duration", "1", *ports)
@@ -156,6 +157,7 @@ BAD_SCENARIO = '[[command]]\nat_s = 1\ntype = "SetVelocity"\nangle_rad = 0.0\nsp
         (["brain", "--scenario", "MISSING"], "missing.toml:0: cannot read"),
     ],
 )
+@pytest.mark.slow
 def test_bad_arguments_host_or_scenario_give_one_line_and_exit_2(tmp_path, args, needle):
     bad = tmp_path / "bad.toml"
     bad.write_text(BAD_SCENARIO)

@@ -44,6 +44,7 @@ async def test_publisher_refuses_a_subscriber_that_is_not_vision():
 
 
 @pytest.mark.asyncio
+@pytest.mark.slow
 async def test_slow_subscriber_loses_old_frames_and_does_not_slow_the_publisher():
     many = scripted_poses("static", tuple(range(64)))
     publisher = TruthPublisher(

@@ -37,6 +37,7 @@ def wrap(angle: float) -> float:
 
 
 @pytest.mark.asyncio
+@pytest.mark.slow
 async def test_truth_feed_to_tcp_client_noise_latency_and_rate_match_settings():
     settings = VisionSettings(
         rate_hz=60.0,
@@ -105,6 +106,7 @@ async def test_truth_feed_to_tcp_client_noise_latency_and_rate_match_settings():
 
 
 @pytest.mark.asyncio
+@pytest.mark.slow
 async def test_dropouts_blackout_and_outliers_remove_and_move_observations():
     settings = VisionSettings(
         rate_hz=100.0,
@@ -176,6 +178,7 @@ async def test_bad_hello_gets_an_error_with_the_stable_code_then_close(payload, 
 
 
 @pytest.mark.asyncio
+@pytest.mark.slow
 async def test_udp_hello_subscribes_and_silence_unsubscribes():
     settings = VisionSettings(rate_hz=100.0, latency_s=0.0)
     service = VisionService(
@@ -225,6 +228,7 @@ async def test_udp_hello_subscribes_and_silence_unsubscribes():
 
 
 @pytest.mark.asyncio
+@pytest.mark.slow
 async def test_slow_tcp_client_is_bounded_gets_drops_counted_and_never_blocks_others():
     many = [
         protocol.Observation(robot_id=r, x_m=0.01 * r, y_m=0.0, heading_rad=0.0) for r in range(64)

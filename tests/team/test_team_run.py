@@ -24,6 +24,8 @@ import protocol
 from sim.team import GOAL_TOLERANCE_M, run_team
 from sim.team_plan import Spot, Stage, lineup
 
+pytestmark = pytest.mark.slow  # live processes or long runs: not in the fast lane
+
 RUN_TIMEOUT_S = 240.0
 """Bound on the 5-robot command (a loaded 2-core machine: ~30-40 s here). The in-process
 runs bound every wait themselves (start-up, each stage, the Halt, each process's stop)."""

@@ -63,6 +63,7 @@ def _colour_pixels_in_field(png: Path, series: RunSeries, colour: str, tol: floa
     return ax.transData.inverted().transform(disp[inside]), int(match.sum())
 
 
+@pytest.mark.slow
 def test_png_of_a_circle_recording_shows_the_circle_in_the_field_panel(tmp_path, capsys):
     rec = write_circle_recording(tmp_path / "circle.rec")
     out = tmp_path / "circle.png"

@@ -6,6 +6,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 TIMEOUT_S = 60.0
 
 
@@ -38,6 +40,7 @@ def test_the_viz_pieces_without_drawing_do_not_import_matplotlib_either():
     assert result.returncode == 0, result.stderr
 
 
+@pytest.mark.slow
 def test_live_window_without_a_display_is_one_line_and_status_1(tmp_path):
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     env.pop("MPLBACKEND", None)

@@ -50,6 +50,7 @@ async def _command(client: ControlClient, message: protocol.Message) -> None:
 
 
 @pytest.mark.asyncio
+@pytest.mark.slow
 async def test_telemetry_carries_truth_vision_virtual_points_and_the_command() -> None:
     async with running_stack({"telemetry": {"rate_hz": 50.0}}) as stack:
         client = await ControlClient.connect(stack.control_path, WAIT_S)
@@ -92,6 +93,7 @@ async def test_telemetry_carries_truth_vision_virtual_points_and_the_command() -
 
 
 @pytest.mark.asyncio
+@pytest.mark.slow
 async def test_viz_png_duration_draws_a_snapshot_of_the_running_daemon(tmp_path) -> None:
     out = tmp_path / "live.png"
     async with running_stack({"telemetry": {"rate_hz": 20.0}}) as stack:
@@ -181,6 +183,7 @@ def test_background_feed_reports_a_missing_socket(tmp_path) -> None:
     assert problem is not None and "no.sock" in problem
 
 
+@pytest.mark.slow
 def test_live_view_draws_every_element_offline(tmp_path) -> None:
     out = render_snapshot(circle_telemetry(), tmp_path / "view.png", "test")
     assert _pixels(out, ESTIMATE_COLOR) > 300

@@ -9,6 +9,7 @@ import subprocess
 import sys
 
 import matplotlib
+import pytest
 
 matplotlib.use("Agg")
 
@@ -28,6 +29,7 @@ SCENARIO = "setvelocity-disturbed"
 """One of the shortest scenarios (a single 10.5 s run) that has an estimate to draw."""
 
 
+@pytest.mark.slow
 def test_scenario_out_writes_a_non_empty_overview_next_to_its_figures(tmp_path):
     result = subprocess.run(
         [sys.executable, "-m", "sim.cli", "scenario", SCENARIO, "--out", str(tmp_path), "--json"],
