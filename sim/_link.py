@@ -26,9 +26,6 @@ from racbotd.connection import (
     server_handshake,
 )
 from racbotd.daemon.streams import (
-    READ_CHUNK_BYTES as READ_CHUNK_BYTES,  # re-exported for old importers
-)
-from racbotd.daemon.streams import (
     LatestQueue,
     StreamMessages,
     close_writer,

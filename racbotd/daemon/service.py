@@ -55,7 +55,7 @@ from racbotd.daemon.core import (
 )
 from racbotd.daemon.hard import ControlLoop
 from racbotd.daemon.limits import ConnectionLimits
-from racbotd.daemon.links import Backoff, ClientLink, LinkStats, parse_link_url
+from racbotd.daemon.links import Backoff, ClientLink, parse_link_url
 from racbotd.daemon.notify import Notifier
 from racbotd.daemon.os_tuning import freeze_startup_heap
 from racbotd.daemon.security import exposure_warnings, load_auth_key
@@ -177,7 +177,7 @@ class Daemon:
         self._auth_key = load_auth_key(config)
         for level, line in exposure_warnings(config):
             log.log(level, "%s", line)
-        await self._start_control_socket()
+        await self.control.start(self._auth_key if self.config.auth.control else None)
         self.backend = backend = open_backend(config)
         log.info("card: %s (%s)", backend.name, backend.window[0])
         if config.recorder.enabled:
@@ -297,7 +297,7 @@ class Daemon:
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
         self._tasks.clear()
-        await self._stop_control_socket()
+        await self.control.stop()
         if self.backend is not None:
             self.backend.close()
         self.notifier.close()
@@ -592,39 +592,10 @@ class Daemon:
             self._brain_limits = ConnectionLimits(self.config.links, self.clock())
 
     # --- the control socket (racbotd.daemon.control_socket) ----------------------------------
-    async def _start_control_socket(self) -> None:
-        await self.control.start(self._auth_key if self.config.auth.control else None)
-
-    async def _stop_control_socket(self) -> None:
-        await self.control.stop()
-
     def _on_control_message(self, message: Message, client: ControlConnection) -> None:
         self._dispatch(
             message, "control", self.clock(), client.session, client.send, client.limits, client
         )
-
-    @property
-    def control_stats(self) -> LinkStats:
-        """The control socket's counters over all its connections (bad frames, connects)."""
-        return self.control.stats
-
-    @property
-    def control_refused(self) -> int:
-        """Control connections refused: links.max_control_clients already connected."""
-        return self.control.refused
-
-    @property
-    def control_auth_failures(self) -> int:
-        """Control-socket connections or frames that failed authentication (PROTOCOL.md §9)."""
-        return self.control.auth_failures
-
-    @property
-    def _control_clients(self) -> set[ControlConnection]:
-        return self.control.clients
-
-    @property
-    def _control_tasks(self) -> frozenset[asyncio.Task[None]]:
-        return self.control.tasks
 
 
 def _foreign_vision_decoder(config: RacbotdConfig) -> Callable[[bytes], Message | None] | None:

@@ -223,7 +223,7 @@ async def test_the_control_socket_needs_the_key_when_authenticated(tmp_path):
                 await ControlClient.connect(stack.control_path)  # no key
             with pytest.raises(ControlSocketError, match="auth_failed"):
                 await ControlClient.connect(stack.control_path, key=OTHER_KEY)
-            await wait_until(lambda: stack.daemon.control_auth_failures == 2)
+            await wait_until(lambda: stack.daemon.control.auth_failures == 2)
             socket_option = ("--socket", stack.control_path)
             (good, out, _), (bad, _, err) = await asyncio.gather(
                 racbotctl(*socket_option, "--key-file", str(path), "status"),
@@ -232,7 +232,7 @@ async def test_the_control_socket_needs_the_key_when_authenticated(tmp_path):
             assert good == 0 and out.strip(), out
             assert bad != 0 and "auth_required" in err, err
             assert len(err.strip().splitlines()) == 1, err  # one clear line, no traceback
-            await wait_until(lambda: stack.daemon.control_auth_failures == 3)
+            await wait_until(lambda: stack.daemon.control.auth_failures == 3)
             # The keyed client was served all along: commands, Status, Telemetry.
             halt = client.send(p.Halt(seq=0, stamp_s=0.0))
             assert isinstance(await client.reply(halt, WAIT_S), p.Ack)

@@ -146,7 +146,7 @@ async def test_the_brain_link_refuses_a_brain_for_another_robot() -> None:
 async def test_the_control_socket_checks_robot_id_and_racbotctl_may_learn_it() -> None:
     with tempfile.TemporaryDirectory(prefix="racbotd-") as tmp:
         robot = daemon(f"{tmp}/ctl.sock")
-        await robot._start_control_socket()
+        await robot.control.start(None)
         try:
             wrong = await ControlClient.connect(robot.control_path, WAIT_S, ROBOT_ID + 1)
             try:
@@ -168,7 +168,7 @@ async def test_the_control_socket_checks_robot_id_and_racbotctl_may_learn_it() -
                 finally:
                     await client.close()
         finally:
-            await robot._stop_control_socket()
+            await robot.control.stop()
 
 
 # --- §6: the Hello timeout --------------------------------------------------------------------

@@ -147,8 +147,8 @@ async def test_a_connect_storm_on_the_control_socket_leaks_nothing(caplog) -> No
 
         for _ in range(30):
             await asyncio.gather(*(cycle() for _ in range(10)))
-        await wait_until(lambda: not stack.daemon._control_tasks)
-        assert not stack.daemon._control_clients
+        await wait_until(lambda: not stack.daemon.control.tasks)
+        assert not stack.daemon.control.clients
         assert served["status"] + served["refused"] == 300
         counters = stack.daemon.status(0, 0).counters
         assert counters["control_connects"] == served["status"]

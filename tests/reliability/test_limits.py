@@ -144,15 +144,15 @@ async def test_max_control_clients_is_enforced_and_counted_handshakes_included()
         try:
             with pytest.raises(ControlSocketError):
                 await ControlClient.connect(path, timeout_s=2.0)
-            assert stack.daemon.control_refused == 1
+            assert stack.daemon.control.refused == 1
         finally:
             await first.close()
             await second.close()
-        await wait_until(lambda: not stack.daemon._control_tasks)
+        await wait_until(lambda: not stack.daemon.control.tasks)
 
         # Two connections that never say Hello hold both places until hello_timeout_s ...
         silent = [await RawPeer.control(path, hello=False) for _ in range(2)]
-        await wait_until(lambda: len(stack.daemon._control_tasks) == 2)
+        await wait_until(lambda: len(stack.daemon.control.tasks) == 2)
         with pytest.raises(ControlSocketError):
             await ControlClient.connect(path, timeout_s=2.0)
         # ... then they are dropped and an operator gets in.

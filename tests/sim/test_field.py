@@ -7,9 +7,7 @@ bounded, every process stopped in a finally.
 
 from __future__ import annotations
 
-import asyncio
 import math
-import time
 from pathlib import Path
 
 import pytest
@@ -31,6 +29,7 @@ from sim.field import (
 )
 from sim.plant import Plant
 from sim.truth import TruthSubscriber
+from tests.sim.test_sim_card import wait_for
 
 DT = 0.0005
 """The card's step at 2 kHz [s]."""
@@ -341,17 +340,6 @@ def write_config(tmp_path: Path, name: str, **sections: dict) -> str:
     path = tmp_path / f"{name}.toml"
     path.write_text(tomli_w.dumps(base))
     return str(path)
-
-
-async def wait_for(predicate, what: str, timeout_s: float = WAIT_S):
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-        await asyncio.sleep(0.01)
 
 
 @pytest.mark.asyncio
