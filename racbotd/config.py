@@ -276,7 +276,45 @@ class PointStabilisationConfig(_Frozen):
         "(hysteresis against chattering). Source: assumption.",
     )
     align_gain_per_s: float = Field(
-        4.0, gt=0.0, description="Gain of the final in-place rotation [1/s]. Source: assumption."
+        4.0,
+        gt=0.0,
+        description="k_a, heading gain at the goal, w = k_a * heading error [1/s]. Source: "
+        "assumption: a quarter second time constant, 5x below the velocity loop.",
+    )
+    hold_gain_per_s: float = Field(
+        3.0,
+        gt=0.0,
+        description="k_p, position gain at the goal, v = k_p * (the goal's distance along the "
+        "heading) [1/s]: the robot holds the point against a pull or a push instead of "
+        "stopping its command. Source: assumption: a third of a second time constant, well "
+        "below the 20 /s velocity loop.",
+    )
+    hold_integral_gain_per_s2: float = Field(
+        2.25,
+        ge=0.0,
+        description="k_i, integral gain of the position hold, v += k_i * integral of that "
+        "distance [1/s^2]. Source: design choice: k_p^2 / 4, the critically damped PI on "
+        "the position (CONTROL.md); without it a 0.5 N pull left the robot 8 mm off.",
+    )
+    hold_integral_max_mps: float = Field(
+        0.05,
+        gt=0.0,
+        description="Clamp of the hold's integral term [m/s] (anti-windup). Source: "
+        "assumption: 0.05 m/s balances a pull of m k_v * 0.05 = 1.5 N on the default robot, "
+        "more than the motors hold.",
+    )
+    align_integral_gain_per_s2: float = Field(
+        4.0,
+        ge=0.0,
+        description="k_ia, integral gain of the heading hold [1/s^2]. Source: design choice: "
+        "k_a^2 / 4 (critically damped PI).",
+    )
+    align_integral_max_radps: float = Field(
+        0.5,
+        gt=0.0,
+        description="Clamp of the heading hold's integral term [rad/s] (anti-windup). Source: "
+        "assumption: balances I k_w * 0.5 = 0.06 N*m on the default robot, about the yaw "
+        "torque the wheels produce at I_MAX.",
     )
     heading_tolerance_rad: float = Field(
         0.02, gt=0.0, description="Heading error counted as reached [rad]. Source: assumption."
@@ -347,30 +385,35 @@ class DynamicsConfig(_Frozen):
 
 
 class AdaptiveConfig(_Frozen):
-    """Lyapunov MRAC adaptation rates and projection bounds (replaces eqs. (17)-(20))."""
+    """Lyapunov MRAC adaptation rates, excitation gate and projection bounds (replaces eqs.
+    (17)-(20); CONTROL.md derives the law)."""
 
     enabled: bool = Field(True, description="Adapt the estimates [-]. Off = fixed nominal model.")
     rate_mass: float = Field(
-        60.0,
+        300.0,
         ge=0.0,
-        description="gamma_m in dm/dt = gamma_m * a_v * e_v [kg*s^2/m^2]. "
-        "Source: assumption, tuned in simulation.",
+        description="gamma_m in dm/dt = gamma_m * phi_v * e_v, phi_v the desired acceleration "
+        "[kg*s^2/m^2]. Source: tuned in racbot-sim scenario model-error: m converges with a "
+        "time constant of about m k_v / (gamma_m E[phi_v^2]), 1-2 s on its slalom.",
     )
     rate_inertia: float = Field(
-        0.02,
+        0.01,
         ge=0.0,
-        description="gamma_I in dI/dt = gamma_I * alpha_v * e_w [kg*m^2*s^2/rad^2]. "
-        "Source: assumption, tuned in simulation.",
+        description="gamma_I in dI/dt = gamma_I * phi_w * e_w, phi_w the desired angular "
+        "acceleration [kg*m^2*s^2/rad^2]. Source: tuned in racbot-sim scenario model-error: "
+        "about a 1 s time constant on its slalom; 4x faster rings with the slalom's turns and "
+        "biases I upwards by 10-20 %.",
     )
     rate_friction_linear: float = Field(
         5.0,
         ge=0.0,
-        description="gamma_cv in dc_v/dt = gamma_cv * v * e_v [kg/m^2]. Source: assumption.",
+        description="gamma_cv in dc_v/dt = gamma_cv * v_d * e_v [kg/m^2]. Source: assumption.",
     )
     rate_friction_angular: float = Field(
         0.005,
         ge=0.0,
-        description="gamma_cw in dc_w/dt = gamma_cw * w * e_w [kg*m^2/rad^2]. Source: assumption.",
+        description="gamma_cw in dc_w/dt = gamma_cw * w_d * e_w [kg*m^2/rad^2]. Source: "
+        "assumption.",
     )
     mass_min_kg: float = Field(0.5, gt=0.0, description="Projection lower bound on m [kg].")
     mass_max_kg: float = Field(5.0, gt=0.0, description="Projection upper bound on m [kg].")
@@ -387,21 +430,21 @@ class AdaptiveConfig(_Frozen):
         0.05, gt=0.0, description="Projection upper bound on c_w [N*m/(rad/s)]; lower bound 0."
     )
     rate_bias_force: float = Field(
-        2.0,
+        50.0,
         ge=0.0,
         description="gamma_dv in dd_v/dt = gamma_dv * e_v, the adaptive bias force that "
         "stands for every slowly varying force the model lacks (Coulomb and castor drag, a "
-        "cable, back-EMF shortfall) [N/m]. Source: tuned in the model-error and setpoint "
-        "scenarios: 1 cm/s of persistent error builds 0.02 N/s; faster rates (10) track a bit "
-        "better but bias m further towards nominal. 0 disables it. Without it such a force "
-        "leaves a persistent e_v that dm/dt = gamma_m a_v e_v (a_v contains k_v e_v) turns "
-        "into an upward drift of m (CONTROL.md).",
+        "cable, back-EMF shortfall) [N/m]; it is also the integral action that holds a "
+        "setPoint against a constant pull. Source: tuned in racbot-sim scenario model-error "
+        "and setpoint: 1 cm/s of persistent error builds 0.5 N/s; at 2 the robot held 8 mm "
+        "off against the 0.5 N cable and m ended 5 % lower. 0 disables it.",
     )
     rate_bias_torque: float = Field(
         0.01,
         ge=0.0,
         description="gamma_dw in dd_w/dt = gamma_dw * e_w, the adaptive bias yaw torque "
-        "[N*m*s/rad / s]. Source: assumption, same time scale as the bias force.",
+        "[N*m*s/rad / s]. Source: tuned in racbot-sim scenario model-error: 3x faster biases "
+        "I by a further 2 % on the slalom.",
     )
     bias_force_max_n: float = Field(
         1.0,
@@ -414,6 +457,27 @@ class AdaptiveConfig(_Frozen):
         gt=0.0,
         description="Projection bound |d_w| [N*m]. Source: a third of the 0.15 N*m the wheels "
         "produce at I_MAX.",
+    )
+
+    excitation_window_s: float = Field(
+        0.5,
+        gt=0.0,
+        description="Time constant of the exponentially weighted mean square of the desired "
+        "accelerations that decides whether m and I are being learned [s]. Source: design "
+        "choice (CONTROL.md): about one acceleration phase of a trajectory segment.",
+    )
+    excitation_accel_min_mps2: float = Field(
+        0.05,
+        ge=0.0,
+        description="RMS desired acceleration dv_d/dt over the window below which m is not "
+        "learned [m/s^2]. Source: design choice (CONTROL.md): about 5 % of the acceleration "
+        "limit; below it the error on a 1.5 kg robot is under the speed estimate's noise.",
+    )
+    excitation_angular_accel_min_radps2: float = Field(
+        0.75,
+        ge=0.0,
+        description="RMS desired angular acceleration dw_d/dt over the window below which I "
+        "is not learned [rad/s^2]. Source: design choice: the same 5 % of its limit.",
     )
 
     @model_validator(mode="after")

@@ -228,3 +228,24 @@ def plant_config_from_control(
         counter_bits=control.encoder.counter_bits,
     )
     return PlantConfig.model_validate(data)  # validated: a bad factor fails here
+
+
+def effective_mass_kg(plant: PlantConfig) -> float:
+    """The mass the daemon's model m dv/dt = (tau_l + tau_r) / r - ... stands for: the body's
+    plus the wheels' and rotors' inertia seen at the rims (2 (J_wheel + N^2 J_rotor) / r^2),
+    which the same torques must also accelerate [kg]."""
+    return plant.body.mass_kg + 2.0 * _rim_mass_kg(plant)
+
+
+def effective_inertia_kgm2(plant: PlantConfig) -> float:
+    """The yaw inertia the daemon's model stands for: the body's about the axle midpoint plus
+    each wheel's rim mass at b/2 from it [kg*m^2]."""
+    half_b = 0.5 * plant.body.wheelbase_m
+    return plant.body.inertia_kgm2 + 2.0 * _rim_mass_kg(plant) * half_b * half_b
+
+
+def _rim_mass_kg(plant: PlantConfig) -> float:
+    """One wheel's drivetrain inertia as a mass at its rim, mu_w of the plant's model [kg]."""
+    d = plant.drivetrain
+    j = d.wheel_inertia_kgm2 + d.gear_ratio**2 * plant.motor.rotor_inertia_kgm2
+    return j / d.wheel_radius_m**2

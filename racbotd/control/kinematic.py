@@ -4,7 +4,11 @@ Tracking law (sign of (15) corrected; see CONTROL.md for the Lyapunov proof)::
 
     v = v_r cos(h_e) + K_x x_e
     w = w_r + K_y v_r y_e + K_h sin(h_e)            (printed (16), default)
-    w = w_r + v_r (K_y y_e + K_h sin(h_e))          (Kanayama 1990, config switch)
+    w = w_r + v_r K_y y_e + |v_r| K_h sin(h_e)      (Kanayama 1990, config switch)
+
+Both hold for a reference driving backwards (v_r < 0; CONTROL.md): the printed form as it
+stands, Kanayama's with |v_r| on the heading term (with v_r it would turn the damping into
+anti-damping when reversing).
 
 The :class:`VelocityLimiter` then bounds |v|, |w|, each wheel's rim speed and the
 accelerations, by scaling (v, w) with ONE common factor whenever it can, so the commanded
@@ -45,7 +49,7 @@ def kanayama_law(
     """Return (v, w) of eqs. (15)-(16) (with the corrected sign of the K_x term)."""
     v = v_r * _cos(h_e) + k_x * x_e
     if heading_term_scaled_by_vr:
-        w = w_r + v_r * (k_y * y_e + k_h * _sin(h_e))
+        w = w_r + v_r * k_y * y_e + abs(v_r) * k_h * _sin(h_e)
     else:
         w = w_r + k_y * v_r * y_e + k_h * _sin(h_e)
     return v, w

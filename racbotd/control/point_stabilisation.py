@@ -18,6 +18,18 @@ With the goal at (x_g, y_g, h_g)::
 V = (rho^2 + alpha^2 + h theta^2) / 2 has dV/dt = -gamma cos^2(alpha) rho^2 - k alpha^2
 (CONTROL.md). dV/dt is linear in (v, w), so the curvature-keeping limiter (a common factor
 in (0, 1]) keeps it non-positive. Without a goal heading the theta term is dropped (h = 0).
+
+Both ways: a goal behind the robot (|alpha| > pi/2 when an approach starts) is approached
+backwards: the law runs on the reversed robot (heading + pi, goal heading + pi) and v changes
+sign. Latched per approach, so it never toggles.
+
+Hold: inside the arrive radius the robot holds the goal instead of stopping its command:
+v = k_p e_long + k_i int(e_long) (e_long: the goal's distance along the heading, the only
+direction a unicycle can correct in place) and w = k_a e_h + k_ia int(e_h) with
+e_h = wrap(h_g - h). The integrals make a constant pull (a cable, a push) or a stale bias
+estimate of the dynamic layer leave no steady error: at rest v_d = 0 needs e_long = 0 and
+e_h = 0 (CONTROL.md). Each integral term is clamped (anti-windup) and starts at zero at each
+arrival.
 """
 
 from __future__ import annotations
@@ -40,6 +52,7 @@ _atan2 = math.atan2
 _cos = math.cos
 _sin = math.sin
 _hypot = math.hypot
+_HALF_PI = 0.5 * math.pi
 
 
 def polar_coordinates(
@@ -65,21 +78,30 @@ def aicardi_law(
 
 
 class PointStabiliser(Stateful):
-    """Aicardi approach, then in-place alignment, with hysteresis on both switches."""
+    """Aicardi approach (forwards or backwards), then hold and align, with hysteresis on
+    both switches."""
 
     __slots__ = (
         "_aligned",
         "_arrive",
+        "_direction",
         "_gain_align",
+        "_gain_align_i",
+        "_gain_hold",
+        "_gain_hold_i",
         "_gamma",
         "_h",
+        "_int_h",
+        "_int_h_max",
+        "_int_long",
+        "_int_long_max",
         "_k",
         "_leave",
         "_near",
         "_tol",
         "_tol_leave",
     )
-    _STATE = ("_near", "_aligned")
+    _STATE = ("_near", "_aligned", "_direction", "_int_long", "_int_h")
 
     def __init__(self, config: PointStabilisationConfig) -> None:
         self._gamma = config.gamma_per_s
@@ -88,15 +110,26 @@ class PointStabiliser(Stateful):
         self._arrive = config.arrive_radius_m
         self._leave = config.leave_radius_m
         self._gain_align = config.align_gain_per_s
+        self._gain_hold = config.hold_gain_per_s
+        self._gain_hold_i = config.hold_integral_gain_per_s2
+        self._gain_align_i = config.align_integral_gain_per_s2
+        # Clamp each integral so that its term stays below the configured twist.
+        self._int_long_max = config.hold_integral_max_mps / max(self._gain_hold_i, 1e-12)
+        self._int_h_max = config.align_integral_max_radps / max(self._gain_align_i, 1e-12)
         self._tol = config.heading_tolerance_rad
         self._tol_leave = config.heading_leave_tolerance_rad
         self._near = False
         self._aligned = False
+        self._direction = 0  # +1 forwards, -1 backwards, 0: chosen when an approach starts
+        self._int_long = 0.0  # integral of the along-heading error since arrival [m*s]
+        self._int_h = 0.0  # integral of the heading error since arrival [rad*s]
 
     def reset(self) -> None:
         """Forget the hysteresis state (a new target was set)."""
         self._near = False
         self._aligned = False
+        self._direction = 0
+        self._int_long = self._int_h = 0.0
 
     def command(
         self,
@@ -106,30 +139,48 @@ class PointStabiliser(Stateful):
         x_g_m: float,
         y_g_m: float,
         h_g_rad: float | None,
+        dt_s: float,
     ) -> tuple[float, float, StepMode]:
-        """Desired (v, w) and the phase (APPROACH, ALIGN or ARRIVED)."""
+        """Desired (v, w) and the phase (APPROACH, ALIGN or ARRIVED); ``dt_s``: the tick's
+        interval (the hold's integrals)."""
         has_heading = h_g_rad is not None
         h_goal = h_g_rad if h_g_rad is not None else h_rad
-        rho, alpha, theta = polar_coordinates(x_m, y_m, h_rad, x_g_m, y_g_m, h_goal)
+        dx = x_g_m - x_m
+        dy = y_g_m - y_m
+        rho = _hypot(dx, dy)
         if self._near:
             if rho > self._leave:
                 self._near = False
                 self._aligned = False
+                self._direction = 0
         elif rho < self._arrive:
             self._near = True
+            self._int_long = self._int_h = 0.0
         if not self._near:
+            if self._direction == 0:
+                alpha = wrap_angle(_atan2(dy, dx) - h_rad)
+                self._direction = 1 if abs(alpha) <= _HALF_PI else -1
+            flip = 0.0 if self._direction > 0 else math.pi
+            _, alpha, theta = polar_coordinates(x_m, y_m, h_rad + flip, x_g_m, y_g_m, h_goal + flip)
             v, w = aicardi_law(
                 rho, alpha, theta, self._gamma, self._k, self._h if has_heading else 0.0
             )
-            return v, w, StepMode.APPROACH
+            return self._direction * v, w, StepMode.APPROACH
+        e_long = dx * _cos(h_rad) + dy * _sin(h_rad)
+        lim = self._int_long_max
+        i_long = self._int_long + e_long * dt_s
+        self._int_long = i_long = -lim if i_long < -lim else (lim if i_long > lim else i_long)
+        v = self._gain_hold * e_long + self._gain_hold_i * i_long
         if not has_heading:
-            return 0.0, 0.0, StepMode.ARRIVED
+            return v, 0.0, StepMode.ARRIVED
         e_h = wrap_angle(h_goal - h_rad)
+        lim = self._int_h_max
+        i_h = self._int_h + e_h * dt_s
+        self._int_h = i_h = -lim if i_h < -lim else (lim if i_h > lim else i_h)
         if self._aligned:
             if abs(e_h) > self._tol_leave:
                 self._aligned = False
         elif abs(e_h) < self._tol:
             self._aligned = True
-        if self._aligned:
-            return 0.0, 0.0, StepMode.ARRIVED
-        return 0.0, self._gain_align * e_h, StepMode.ALIGN
+        w = self._gain_align * e_h + self._gain_align_i * i_h
+        return v, w, StepMode.ARRIVED if self._aligned else StepMode.ALIGN

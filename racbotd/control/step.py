@@ -216,7 +216,7 @@ class ControlStep:
             rh = rh_opt if rh_opt is not None else h
             rv = rw = 0.0
             x_e, y_e, h_e = pose_error(x, y, h, rx, ry, rh)
-            v_cmd, w_cmd, mode = self.point.command(x, y, h, rx, ry, rh_opt)
+            v_cmd, w_cmd, mode = self.point.command(x, y, h, rx, ry, rh_opt, dt)
         else:
             raise TypeError(f"unsupported reference type {type(reference).__name__}")
         if not (_isfinite(v_cmd) and _isfinite(w_cmd)):
@@ -226,6 +226,7 @@ class ControlStep:
 
         # Envelope, dynamics, motor.
         v_d, w_d, dv_d, dw_d, limited = self.limiter.limit(v_cmd, w_cmd, dt)
+        dv_raw, dw_raw = dv_d, dw_d
         tau_ff = self._ff_tau
         if tau_ff > 0.0:
             # The backward difference of a command that steps at each camera correction is a
@@ -235,11 +236,11 @@ class ControlStep:
             dv_d = self._dv_ff = self._dv_ff + (dv_d - self._dv_ff) * k
             dw_d = self._dw_ff = self._dw_ff + (dw_d - self._dw_ff) * k
         dyn = self.dynamics
-        tau_l, tau_r, _, _ = dyn.torques(v_d, w_d, dv_d, dw_d, v_meas, w_meas)
+        tau_l, tau_r, _, _ = dyn.torques(v_d, w_d, dv_d, dw_d, v_meas, w_meas, dv_raw, dw_raw)
         inv_r = self._inv_r
         mc = self.torque_to_duty.command(tau_l, tau_r, s_l * inv_r, s_r * inv_r)
         fault = mc.fault
-        frozen = not dyn.adapt(dt, mc.saturated)
+        frozen = not dyn.adapt(dt, mc.saturated, mc.scale)
         if fault:
             mode = StepMode.FAULT
             tau_l = tau_r = 0.0

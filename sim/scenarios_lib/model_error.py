@@ -7,6 +7,11 @@ into Hermite segments; the step tracks them with the EKF on the default camera. 
 run with adaptation on (the default) and off (``AdaptiveConfig(enabled=False)``: the nominal
 model is kept). Tracking error: distance of the true position from the planner's reference
 point at the same tick.
+
+The truth an estimate is compared with is what the daemon's model (7)-(9) stands for: the
+body's mass and inertia plus the wheels' and rotors' inertia seen at the rims
+(:func:`~sim.plant_config.effective_mass_kg`), which the same torques also accelerate: 2.8 %
+of the heavy robot's mass, 5.6 % of the light one's.
 """
 
 from __future__ import annotations
@@ -15,7 +20,7 @@ import numpy as np
 
 import protocol
 from racbotd.config import AdaptiveConfig, ControlConfig, RacbotdConfig
-from sim.plant_config import plant_config_from_control
+from sim.plant_config import effective_inertia_kgm2, effective_mass_kg, plant_config_from_control
 from sim.scenarios_lib._runner import CameraSettings, run_lockstep
 from sim.scenarios_lib.types import Goal, Line, MetricSpec, Panel, PlotSpec, ScenarioResult, rms
 
@@ -42,7 +47,7 @@ METRICS = (
         "RMS, over both cases (heavy, light) pooled, of the distance between the true "
         "position and the reference point, over ticks with t >= 5 s while the reference "
         "moves faster than 0.05 m/s; adaptation on.",
-        Goal("<", 0.004),
+        Goal("<", 0.0019),
         "not reported (the paper claims robustness to m and I errors)",
     ),
     MetricSpec(
@@ -70,15 +75,32 @@ METRICS = (
         None,
     ),
     *(
+        MetricSpec(
+            f"{q}_error_{case}",
+            "-",
+            f"|final adaptive {what} estimate / effective {what} - 1| ({case} case): the model "
+            f"parameter's relative error at the end of the run.",
+            Goal("<", 0.10),
+        )
+        for case in CASES
+        for q, what in (("mass", "mass"), ("inertia", "inertia"))
+    ),
+    *(
         MetricSpec(f"{q}_{case}", unit, text.format(case=case), None, "")
         for case in CASES
         for q, unit, text in (
             ("tracking_rms_adaptive_m", "m", "tracking_rms_adaptive_m of the {case} case alone."),
             ("tracking_rms_fixed_m", "m", "tracking_rms_fixed_m of the {case} case alone."),
             ("mass_final_kg", "kg", "Adaptive mass estimate at the end ({case})."),
-            ("mass_true_kg", "kg", "True mass ({case})."),
+            ("mass_true_kg", "kg", "True body mass ({case})."),
+            ("mass_effective_kg", "kg", "Effective mass ({case}): the body's plus the rims'."),
             ("inertia_final_kgm2", "kg*m^2", "Adaptive inertia estimate at the end ({case})."),
-            ("inertia_true_kgm2", "kg*m^2", "True inertia ({case})."),
+            ("inertia_true_kgm2", "kg*m^2", "True body inertia ({case})."),
+            (
+                "inertia_effective_kgm2",
+                "kg*m^2",
+                "Effective yaw inertia ({case}): the body's plus the rims'.",
+            ),
         )
     ),
 )
@@ -128,12 +150,16 @@ def run(seed: int) -> ScenarioResult:
             if adaptive:
                 series[f"m_{case}"] = tr.mass_kg
                 series[f"i_{case}"] = tr.inertia_kgm2 * 100.0
-                series[f"m_true_{case}"] = np.full_like(tr.t_s, plant.body.mass_kg)
-                series[f"i_true_{case}"] = np.full_like(tr.t_s, plant.body.inertia_kgm2 * 100.0)
+                series[f"m_true_{case}"] = np.full_like(tr.t_s, effective_mass_kg(plant))
+                series[f"i_true_{case}"] = np.full_like(
+                    tr.t_s, effective_inertia_kgm2(plant) * 100.0
+                )
                 metrics[f"mass_final_kg_{case}"] = float(tr.mass_kg[-1])
                 metrics[f"inertia_final_kgm2_{case}"] = float(tr.inertia_kgm2[-1])
             metrics[f"mass_true_kg_{case}"] = plant.body.mass_kg
             metrics[f"inertia_true_kgm2_{case}"] = plant.body.inertia_kgm2
+            metrics[f"mass_effective_kg_{case}"] = effective_mass_kg(plant)
+            metrics[f"inertia_effective_kgm2_{case}"] = effective_inertia_kgm2(plant)
             lines.append(
                 Line("t_s", f"err_{tag}", f"{case}, {'adaptive' if adaptive else 'fixed'}")
             )
@@ -143,9 +169,9 @@ def run(seed: int) -> ScenarioResult:
                 "m [kg], I [1e-2 kg m^2]",
                 (
                     Line("t_s", f"m_{case}", "m estimate", "-", "tab:blue"),
-                    Line("t_s", f"m_true_{case}", "true m", "--", "tab:blue"),
+                    Line("t_s", f"m_true_{case}", "effective m", "--", "tab:blue"),
                     Line("t_s", f"i_{case}", "I estimate x100", "-", "tab:red"),
-                    Line("t_s", f"i_true_{case}", "true I x100", "--", "tab:red"),
+                    Line("t_s", f"i_true_{case}", "effective I x100", "--", "tab:red"),
                 ),
             )
         )
@@ -165,12 +191,15 @@ def run(seed: int) -> ScenarioResult:
     )
     notes = [f"{refused} command(s) refused"] if refused else []
     for case in CASES:
-        final, true = metrics[f"mass_final_kg_{case}"], metrics[f"mass_true_kg_{case}"]
-        if abs(final / true - 1.0) > 0.2:
-            notes.append(
-                f"{case}: the mass estimate ends at {final:.2f} kg for a true {true:.2f} kg "
-                "(not converged); tracking RMS in that case: adaptive "
-                f"{1000 * metrics[f'tracking_rms_adaptive_m_{case}']:.2f} mm, fixed "
-                f"{1000 * metrics[f'tracking_rms_fixed_m_{case}']:.2f} mm"
-            )
+        for q, final_key, truth_key, unit in (
+            ("mass", "mass_final_kg", "mass_effective_kg", "kg"),
+            ("inertia", "inertia_final_kgm2", "inertia_effective_kgm2", "kg*m^2"),
+        ):
+            final, truth = metrics[f"{final_key}_{case}"], metrics[f"{truth_key}_{case}"]
+            metrics[f"{q}_error_{case}"] = abs(final / truth - 1.0)
+            if metrics[f"{q}_error_{case}"] > 0.10:
+                notes.append(
+                    f"{case}: the {q} estimate ends at {final:.4g} {unit} for an effective "
+                    f"{truth:.4g} {unit} (not converged within 10 %)"
+                )
     return ScenarioResult(NAME, seed, metrics, series, plots, notes, overview=overview)

@@ -100,16 +100,17 @@ def _expected(cfg: ControlConfig, counts: tuple[int, int], ref: ReferenceSample)
     v_d, w_d, dv_d, dw_d, limited = VelocityLimiter(cfg.kinematic, cfg.geometry).limit(
         v_cmd, w_cmd, dt
     )
+    dv_raw, dw_raw = dv_d, dw_d
     tau_ff = cfg.dynamics.feedforward_time_constant_s
     if tau_ff > 0.0:
         k = dt / (tau_ff + dt)
         dv_d = 0.0 + (dv_d - 0.0) * k
         dw_d = 0.0 + (dw_d - 0.0) * k
     dyn = AdaptiveDynamics(cfg.dynamics, cfg.adaptive, cfg.geometry)
-    tau_l, tau_r, _, _ = dyn.torques(v_d, w_d, dv_d, dw_d, v, w)
+    tau_l, tau_r, _, _ = dyn.torques(v_d, w_d, dv_d, dw_d, v, w, dv_raw, dw_raw)
     inv_r = 1.0 / cfg.geometry.wheel_radius_m
     mc = TorqueToDuty(cfg.motor, cfg.drivetrain).command(tau_l, tau_r, s_l * inv_r, s_r * inv_r)
-    frozen = not dyn.adapt(dt, mc.saturated)
+    frozen = not dyn.adapt(dt, mc.saturated, mc.scale)
     return {
         "pwm_word_left": mc.word_left,
         "pwm_word_right": mc.word_right,
@@ -247,5 +248,5 @@ def test_the_zero_output_names_every_field() -> None:
     pose = ctrl.estimator.pose
     assert pose != START
     zero = _zero(StepMode.FAULT, T0, T0 - (T0 + DT), pose, ctrl.dynamics)
-    assert ctrl.dynamics.m_hat != cfg.dynamics.mass_kg
+    assert ctrl.dynamics.dv_hat != 0.0  # the bias learns from the first tick on
     assert _mismatches(late, zero) == []

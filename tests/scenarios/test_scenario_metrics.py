@@ -2,7 +2,7 @@
 
 The bounds are the goals in each scenario's metric specs (what the report prints as "goal")
 plus the issue's relational claims, asserted explicitly here. Seeds: 3 for the cheap
-scenarios, 2 for the expensive ones (setpoint, model-error, gain-tradeoff: ~3 s each).
+scenarios, 2 for the expensive ones (setpoint, model-error, gain-tradeoff: ~3-10 s each).
 """
 
 from __future__ import annotations
@@ -76,17 +76,20 @@ def test_setvelocity_sequence_settles_heading(scenario_run, seed):
 
 
 @pytest.mark.parametrize("seed", COSTLY_SEEDS)
-def test_adaptation_clearly_beats_the_fixed_model(scenario_run, seed):
+def test_adaptation_converges_to_the_model_parameters_and_beats_the_fixed_model(
+    scenario_run, seed
+):
     r = scenario_run("model-error", seed)
-    _assert_goals(r)
+    _assert_goals(r)  # m and I within 10 % for the heavy and the light robot, RMS < 1.9 mm
     m = r.metrics
     assert m["tracking_rms_adaptive_m"] < 0.7 * m["tracking_rms_fixed_m"]
-    # The heavy robot's estimates converge near the truth, and both inertias do; the light
-    # robot's mass estimate does not (about 1.7 kg for a true 0.75 kg: a known finding,
-    # reported, not asserted either way).
-    assert m["mass_final_kg_heavy"] == pytest.approx(m["mass_true_kg_heavy"], rel=0.1)
-    assert m["inertia_final_kgm2_heavy"] == pytest.approx(m["inertia_true_kgm2_heavy"], rel=0.2)
-    assert m["inertia_final_kgm2_light"] == pytest.approx(m["inertia_true_kgm2_light"], rel=0.3)
+    for case in ("heavy", "light"):
+        assert m[f"mass_final_kg_{case}"] == pytest.approx(m[f"mass_effective_kg_{case}"], rel=0.1)
+        assert m[f"inertia_final_kgm2_{case}"] == pytest.approx(
+            m[f"inertia_effective_kgm2_{case}"], rel=0.1
+        )
+    # The light robot really is light: its estimate left the nominal 1.5 kg for the truth.
+    assert m["mass_final_kg_light"] < 0.9
 
 
 @pytest.mark.parametrize("seed", COSTLY_SEEDS)
