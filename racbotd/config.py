@@ -265,9 +265,17 @@ class PointStabilisationConfig(_Frozen):
     arrive_radius_m: float = Field(
         0.005,
         gt=0.0,
-        description="Distance below which the polar law hands over to pure rotation [m]; "
-        "the exponential approach stops here, so it is the final position error. Source: "
-        "assumption: half the < 1 cm goal, a few sigma of the fused estimate's noise.",
+        description="Distance below which the polar law hands over to the hold (position "
+        "along the heading, heading, both with integral action) [m]. Source: assumption: "
+        "half the < 1 cm goal, a few sigma of the fused estimate's noise.",
+    )
+    arrive_lateral_m: float = Field(
+        0.001,
+        gt=0.0,
+        description="Largest sideways offset of the goal (across the heading) at which the "
+        "polar law hands over to the hold [m]: the hold corrects only along the heading, so "
+        "the offset across it stays as the final error. Source: design choice: half the "
+        "2 mm goal, a few sigma of the fused estimate's noise at rest.",
     )
     leave_radius_m: float = Field(
         0.02,
@@ -994,8 +1002,10 @@ class MotionConfig(_Frozen):
         description="Longest stretch of a trajectory segment's reference, next to a stop, "
         "that may stay below min_tracking_speed_mps while the stop's point target holds the "
         "robot [m]; a segment needing more is refused (infeasible_trajectory), since the "
-        "reference would jump when the point target hands over. Source: tests/motion: a "
-        "waypoint speed barely above the threshold at the end of a long slow segment.",
+        "reference would jump when the point target hands over. setPoint: the longest such "
+        "stretch before the goal (a candidate path needing more is not used). Source: "
+        "tests/motion: a waypoint speed barely above the threshold at the end of a long slow "
+        "segment.",
     )
     virtual_point_spacing_s: float = Field(
         0.1,

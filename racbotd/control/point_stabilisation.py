@@ -23,7 +23,8 @@ Both ways: a goal behind the robot (|alpha| > pi/2 when an approach starts) is a
 backwards: the law runs on the reversed robot (heading + pi, goal heading + pi) and v changes
 sign. Latched per approach, so it never toggles.
 
-Hold: inside the arrive radius the robot holds the goal instead of stopping its command:
+Hold: inside the arrive radius, with the goal at most ``arrive_lateral_m`` to the side, the
+robot holds the goal instead of stopping its command:
 v = k_p e_long + k_i int(e_long) (e_long: the goal's distance along the heading, the only
 direction a unicycle can correct in place) and w = k_a e_h + k_ia int(e_h) with
 e_h = wrap(h_g - h). The integrals make a constant pull (a cable, a push) or a stale bias
@@ -96,6 +97,7 @@ class PointStabiliser(Stateful):
         "_int_long",
         "_int_long_max",
         "_k",
+        "_lateral",
         "_leave",
         "_near",
         "_tol",
@@ -109,6 +111,7 @@ class PointStabiliser(Stateful):
         self._h = config.k_theta
         self._arrive = config.arrive_radius_m
         self._leave = config.leave_radius_m
+        self._lateral = config.arrive_lateral_m
         self._gain_align = config.align_gain_per_s
         self._gain_hold = config.hold_gain_per_s
         self._gain_hold_i = config.hold_integral_gain_per_s2
@@ -153,7 +156,9 @@ class PointStabiliser(Stateful):
                 self._near = False
                 self._aligned = False
                 self._direction = 0
-        elif rho < self._arrive:
+        elif rho < self._arrive and abs(dy * _cos(h_rad) - dx * _sin(h_rad)) < self._lateral:
+            # Arrived only when the offset is mostly along the heading: the hold corrects
+            # that direction in place, a sideways offset needs the polar law's manoeuvre.
             self._near = True
             self._int_long = self._int_h = 0.0
         if not self._near:

@@ -43,13 +43,16 @@ def _closed_loop_rhs(s, v_r, w_r, gains, scaled):
     w_r=st.floats(-1.5, 1.5),
     k_y=st.sampled_from([1.0, 10.0, 40.0]),
     scaled=st.booleans(),
+    backwards=st.booleans(),
 )
 @pytest.mark.slow
 def test_kanayama_lyapunov_never_increases_and_error_converges(
-    x_e, y_e, h_e, v_r, w_r, k_y, scaled
+    x_e, y_e, h_e, v_r, w_r, k_y, scaled, backwards
 ):
+    # Both forms also track a reference driving backwards (a setPoint's approach may).
+    v_r = -v_r if backwards else v_r
     # K_h for critical damping of the linearised lateral loop (s^2 + K_h' s + K_y v_r^2).
-    k_h = 2.0 * math.sqrt(k_y) * (1.0 if scaled else v_r)
+    k_h = 2.0 * math.sqrt(k_y) * (1.0 if scaled else abs(v_r))
     gains = (4.0, k_y, k_h)
     # Robot at the origin heading 0; place the reference so that the error is (x_e, y_e, h_e).
     s = (0.0, 0.0, 0.0, x_e, y_e, h_e)
