@@ -1013,6 +1013,14 @@ class MotionConfig(_Frozen):
         description="Time between the virtual points reported for telemetry and the "
         "visualiser [s]. Source: assumption: 3 cm apart at 0.3 m/s.",
     )
+    approach_min_distance_m: float = Field(
+        0.03,
+        ge=0.0,
+        description="setPoint: a goal closer than this to the robot is not given a planned "
+        "approach path; the point-stabilisation law does the small move (and any in-place "
+        "turn) alone [m]. Source: assumption: a few times the 5 mm arrive radius, where a "
+        "path would be mostly its acceleration and braking ramps.",
+    )
 
 
 class KickerConfig(_Frozen):

@@ -8,7 +8,9 @@ figure is a :func:`racbotd.stats.summarize` in microseconds (``count``, ``min``,
 
     python -m sim.bench_blocks step [--n 20000]       ControlStep.step, dead reckoning
     python -m sim.bench_blocks sample [--n 20000]     MotionPlanner.sample
-    python -m sim.bench_blocks plan [--n 256]         planning a trajectory of N waypoints [ms]
+    python -m sim.bench_blocks approach [--n 20000]   MotionPlanner.sample along a setPoint
+    python -m sim.bench_blocks plan [--n 256]         planning a trajectory of N waypoints and
+                                                      a setPoint approach [ms]
     python -m sim.bench_blocks estimator [--n 2000]   the EKF's operations
 """
 
@@ -34,11 +36,14 @@ from racbotd.motion.planner import MotionPlanner
 from racbotd.stats import Summary, summarize
 
 __all__ = [
+    "BENCHMARK_SET_POINT",
     "benchmark_trajectory",
     "main",
+    "measure_approach_sample_us",
     "measure_estimator_us",
     "measure_plan_ms",
     "measure_sample_us",
+    "measure_set_point_plan_ms",
     "measure_step_us",
 ]
 
@@ -114,6 +119,42 @@ def measure_sample_us(n: int = 20000, tick_s: float = 0.001) -> Summary:
         sample(t)
         samples[k] = perf() - t0
     return summarize(samples, _US_PER_NS)
+
+
+BENCHMARK_SET_POINT = protocol.SetPoint(seq=0, stamp_s=0.0, x_m=0.6, y_m=0.3, heading_rad=1.0)
+"""The setPoint of the closed-loop test (MOTION.md), from the origin at rest."""
+
+
+def measure_approach_sample_us(n: int = 20000) -> Summary:
+    """Wall time of one :meth:`MotionPlanner.sample` [us] over ``n`` calls spread over the
+    approach of :data:`BENCHMARK_SET_POINT` (up to its hand-over to the point target)."""
+    from racbotd.motion.approach import Approach
+
+    planner = _planner()
+    planner.command(BENCHMARK_SET_POINT, ORIGIN, 0.0)
+    approach = planner.plan.phases[-1]
+    assert isinstance(approach, Approach)
+    step = approach.handover_s / (n + 1)
+    samples = [0] * n
+    perf = time.perf_counter_ns
+    sample = planner.sample
+    for k in range(n):
+        t = (k + 1) * step
+        t0 = perf()
+        sample(t)
+        samples[k] = perf() - t0
+    return summarize(samples, _US_PER_NS)
+
+
+def measure_set_point_plan_ms(repeats: int = 5) -> float:
+    """Best wall time [ms] of planning :data:`BENCHMARK_SET_POINT` (the path search)."""
+    planner = _planner()
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        planner.command(BENCHMARK_SET_POINT, ORIGIN, 0.0)
+        best = min(best, time.perf_counter() - t0)
+    return best * 1000.0
 
 
 def measure_plan_ms(n_waypoints: int = 256, repeats: int = 3) -> float:
@@ -249,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run one micro-benchmark; print its figures as one JSON object."""
     parser = argparse.ArgumentParser(prog="python -m sim.bench_blocks", description=__doc__)
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
-    parser.add_argument("block", choices=("step", "sample", "plan", "estimator"))
+    parser.add_argument("block", choices=("step", "sample", "approach", "plan", "estimator"))
     parser.add_argument(
         "--n", type=int, default=0, help="samples (plan: waypoints); 0: the function's default"
     )
@@ -259,10 +300,14 @@ def main(argv: list[str] | None = None) -> int:
     run: dict[str, Callable[[int], object]] = {
         "step": measure_step_us,
         "sample": measure_sample_us,
-        "plan": lambda n: {"plan_ms": measure_plan_ms(n)},
+        "approach": measure_approach_sample_us,
+        "plan": lambda n: {
+            "plan_ms": measure_plan_ms(n),
+            "set_point_ms": measure_set_point_plan_ms(),
+        },
         "estimator": measure_estimator_us,
     }
-    defaults = {"step": 20000, "sample": 20000, "plan": 256, "estimator": 2000}
+    defaults = {"step": 20000, "sample": 20000, "approach": 20000, "plan": 256, "estimator": 2000}
     print(json.dumps(run[args.block](args.n or defaults[args.block]), indent=2))
     return 0
 

@@ -8,7 +8,9 @@ time, so a late tick never sees the previous command again):
 - :class:`Line`: virtual points along a world direction with a speed ramp (setVelocity, and
   the run-out after a trajectory that ends moving),
 - :class:`Curve`: one cubic Hermite segment (setTrajectory), with point-target hand-overs
-  where its speed is below the tracking threshold.
+  where its speed is below the tracking threshold,
+- :class:`~racbotd.motion.approach.Approach`: a setPoint's Bezier path at its profiled
+  speeds, handing over to the goal's point target at the end.
 
 Everything is computed at command time. The control loop (another process) receives the plan
 as plain data (:func:`encode_plan` / :func:`decode_plan`, msgpack-able lists of numbers) and
@@ -26,12 +28,14 @@ from bisect import bisect_right
 from typing import Literal
 
 from racbotd.control.interfaces import PointTarget, Reference, ReferenceSample
+from racbotd.motion.approach import Approach
 from racbotd.motion.hermite import HermiteSegment
 
 __all__ = [
     "HALT",
     "IDLE_PLAN",
     "MOTION_MODES",
+    "Approach",
     "Curve",
     "Hold",
     "Line",
@@ -136,7 +140,7 @@ class Curve:
         return ReferenceSample(*self.seg.reference(tau))
 
 
-Phase = Hold | Line | Curve
+Phase = Hold | Line | Curve | Approach
 HALT = Hold(None)
 """The halt phase: no reference (the step brakes to rest under its limits)."""
 
@@ -221,9 +225,11 @@ class PlanSampler:
 #   [mode, issued_s, duration_s | None, [waypoint times], [[start, kind, *fields], ...]]
 # kinds: 0 hold [target], 1 line [t0, x0, y0, h, v0, v1, accel],
 #        2 curve [t0, x0, y0, vx0, vy0, x1, y1, vx1, vy1, T, tau_a, tau_b, start, end],
+#        3 approach [t0, [x0, y0, x1, y1, x2, y2, x3, y3], direction, v_min,
+#                    [knots u], [arc lengths], [speeds], end],
 # a target being None or [x, y, h | None].
 
-_HOLD, _LINE, _CURVE = 0, 1, 2
+_HOLD, _LINE, _CURVE, _APPROACH = 0, 1, 2, 3
 
 
 def _target(value: PointTarget | None) -> list[float | None] | None:
@@ -239,6 +245,22 @@ def encode_plan(plan: Plan) -> list[object]:
         elif isinstance(phase, Line):
             p = phase
             phases.append([start, _LINE, p.t0, p.x0, p.y0, p.h, p.v0, p.v1, p.accel])
+        elif isinstance(phase, Approach):
+            a = phase
+            phases.append(
+                [
+                    start,
+                    _APPROACH,
+                    a.t0,
+                    list(a.control),
+                    a.direction,
+                    a.min_tracking_speed_mps,
+                    list(a.knots_u),
+                    list(a.arcs_m),
+                    list(a.speeds_mps),
+                    _target(a.end_target),
+                ]
+            )
         else:
             s = phase.seg
             phases.append(
@@ -277,6 +299,55 @@ def _decode_target(value: object, where: str) -> PointTarget | None:
         raise PlanError(f"{where}: a point target is [x, y, h | null]")
     h = None if value[2] is None else _num(value[2], where)
     return PointTarget(_num(value[0], where), _num(value[1], where), h)
+
+
+def _num_list(value: object, where: str, what: str) -> list[float]:
+    if not isinstance(value, list | tuple):
+        raise PlanError(f"{where}: an approach's {what} must be a list of numbers")
+    out = [_num(v, f"{where}, {what}[{i}]") for i, v in enumerate(value)]
+    if not all(math.isfinite(v) for v in out):
+        raise PlanError(f"{where}: an approach's {what} must be finite")
+    return out
+
+
+def _decode_approach(fields: list[object] | tuple[object, ...], where: str) -> Approach:
+    """Kind 3's fields (after the start and kind), checked so that sampling cannot fail."""
+    t0 = _num(fields[0], where)
+    control = _num_list(fields[1], where, "control points")
+    direction = _num(fields[2], where)
+    v_min = _num(fields[3], where)
+    knots = _num_list(fields[4], where, "knots")
+    arcs = _num_list(fields[5], where, "arc lengths")
+    speeds = _num_list(fields[6], where, "speeds")
+    end = _decode_target(fields[7], where)
+    if len(control) != 8:
+        raise PlanError(f"{where}: an approach has 8 control coordinates, got {len(control)}")
+    if direction not in (1.0, -1.0):
+        raise PlanError(f"{where}: an approach's direction is +1 or -1, got {direction:g}")
+    if not v_min > 0.0:
+        raise PlanError(f"{where}: an approach's tracking threshold must be positive")
+    n = len(arcs)
+    if n < 1 or len(knots) != n + 1 or len(speeds) != n + 1:
+        raise PlanError(
+            f"{where}: an approach needs n >= 1 arc lengths and n + 1 knots and speeds, got "
+            f"{n}, {len(knots)}, {len(speeds)}"
+        )
+    for i in range(n):
+        if not knots[i] < knots[i + 1]:
+            raise PlanError(f"{where}: an approach's knots must increase (knot {i + 1})")
+        if not arcs[i] > 0.0:
+            raise PlanError(f"{where}: an approach's arc lengths must be positive (arc {i})")
+        if not (speeds[i] >= 0.0 and speeds[i + 1] >= 0.0 and speeds[i] + speeds[i + 1] > 0.0):
+            raise PlanError(
+                f"{where}: an approach's speeds must be >= 0, never two zeros in a row "
+                f"(speeds {i}, {i + 1})"
+            )
+    if end is None:
+        raise PlanError(f"{where}: an approach ends at a point target, got null")
+    try:
+        return Approach(t0, control, direction, knots, arcs, speeds, v_min, end)
+    except ArithmeticError as exc:  # e.g. the path stops (|dB/du| = 0) at a knot
+        raise PlanError(f"{where}: a degenerate approach path ({exc})") from None
 
 
 def decode_plan(data: object) -> Plan:
@@ -318,6 +389,8 @@ def decode_plan(data: object) -> Plan:
                 _decode_target(fields[12], where),
                 _decode_target(fields[13], where),
             )
+        elif kind == _APPROACH and len(fields) == 8:
+            phase = _decode_approach(fields, where)
         else:
             raise PlanError(f"{where}: unknown kind {kind!r} or wrong field count")
         phases.append((start, phase))

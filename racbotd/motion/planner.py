@@ -7,12 +7,13 @@ the callback that received a command (and answers ``Ack``/``Error`` from its res
 
 A command is compiled into a :class:`~racbotd.motion.plan.Plan`: a short list of phases
 (hold a point target or halt, a line of virtual points with a speed ramp, cubic Hermite
-segments with point-target hand-overs), each valid from its start time. Everything is
-computed at command time: the control loop only samples the plan (another process, which
-receives it as plain data). A setTrajectory of many waypoints takes a while to compile
-(~0.5 ms a segment), so :meth:`MotionPlanner.start` returns a :class:`PlanJob` that a shell
-runs one segment at a time, letting a Halt through in between. The rules
-and their justifications are in MOTION.md.
+segments with point-target hand-overs, a setPoint's time-parametrised approach), each valid
+from its start time. Everything is computed at command time: the control loop only samples
+the plan (another process, which receives it as plain data). A setTrajectory of many
+waypoints takes a while to compile (~0.5 ms a segment), a setPoint a few milliseconds (its
+path search), so :meth:`MotionPlanner.start` returns a :class:`PlanJob` that a shell runs
+one step (a segment, a candidate path) at a time, letting a Halt through in between. The
+rules and their justifications are in MOTION.md.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import protocol
 from racbotd.config import KinematicControllerConfig, MotionConfig, RobotGeometryConfig
 from racbotd.control.conventions import wrap_angle
 from racbotd.control.interfaces import PointTarget, Pose, Reference, ReferenceSample
+from racbotd.motion.approach import Approach, search_approach
 from racbotd.motion.hermite import HermiteSegment, PlanLimits, SegmentCheck, choose_duration
 from racbotd.motion.plan import (
     IDLE_PLAN,
@@ -169,8 +171,10 @@ class MotionPlanner:
         velocity: tuple[float, float] = (0.0, 0.0),
     ) -> PlanJob:
         """:meth:`command` as a job: each :meth:`PlanJob.advance` plans one trajectory
-        segment (well under a millisecond), so a shell can interleave other work (a Halt)
-        between them. The plan is installed when the job finishes, unless it was dropped."""
+        segment (well under a millisecond) or profiles one setPoint candidate path (a
+        fraction of a millisecond on the coarse grid, 1-5 ms on the fine one), so a shell
+        can interleave other work (a Halt) between them. The plan is installed when
+        the job finishes, unless it was dropped."""
         return PlanJob(self, self._compile(message, pose, time_s, velocity))
 
     def _compile(
@@ -183,9 +187,7 @@ class MotionPlanner:
         if isinstance(message, protocol.SetTrajectory):
             return (yield from self._set_trajectory(message, pose, time_s, velocity[0]))
         if isinstance(message, protocol.SetPoint):
-            h = None if message.heading_rad is None else wrap_angle(message.heading_rad)
-            target = PointTarget(message.x_m, message.y_m, h)
-            return Accepted(), Plan("point", [(time_s, Hold(target))], time_s)
+            return (yield from self._set_point(message, pose, time_s, velocity[0]))
         kind = getattr(message, "type", type(message).__name__)
         return Refused(UNSUPPORTED_COMMAND, f"the motion planner does not execute {kind}"), None
 
@@ -256,6 +258,64 @@ class MotionPlanner:
         if _hypot(ref.x_m - pose.x_m, ref.y_m - pose.y_m) > self.config.max_handover_distance_m:
             return None
         return ref.x_m, ref.y_m, ref.v_mps * _cos(wrap_angle(angle_rad - phase.h))
+
+    # --- setPoint ---------------------------------------------------------------------------
+    def _set_point(
+        self, msg: protocol.SetPoint, pose: Pose, time_s: float, v_mps: float
+    ) -> Generator[None, None, tuple[Accepted, Plan]]:
+        """A time-parametrised approach to the goal (:mod:`racbotd.motion.approach`), then
+        the goal's point target; a goal nearer than ``approach_min_distance_m`` (or one no
+        path reaches) is the point target alone, as the point law does small moves and
+        in-place turns itself."""
+        lim = self.limits
+        cfg = self.config
+        h = None if msg.heading_rad is None else wrap_angle(msg.heading_rad)
+        target = PointTarget(msg.x_m, msg.y_m, h)
+        x, y, heading = pose
+        if _hypot(msg.x_m - x, msg.y_m - y) < cfg.approach_min_distance_m:
+            return Accepted(), Plan("point", [(time_s, Hold(target))], time_s)
+        v0 = v_mps if abs(v_mps) >= lim.min_tracking_speed_mps else 0.0
+        phases: list[tuple[float, Phase]] = []
+        t = time_s
+        approach = yield from self._approach(x, y, heading, v0, target, t)
+        if approach is None and v0 != 0.0:
+            # No path bends from the current motion into the goal (it lies behind a fast
+            # robot): brake to a stop first, then plan from rest there.
+            d = v0 * abs(v0) / (2.0 * lim.accel_mps2)
+            x, y = x + d * _cos(heading), y + d * _sin(heading)
+            phases.append((t, Hold(PointTarget(x, y, None))))
+            t += abs(v0) / lim.accel_mps2 + cfg.stop_settle_s
+            if _hypot(msg.x_m - x, msg.y_m - y) >= cfg.approach_min_distance_m:
+                approach = yield from self._approach(x, y, heading, 0.0, target, t)
+        if approach is None:
+            phases.append((t, Hold(target)))
+            return Accepted(), Plan("point", phases, time_s)
+        phases.append((t, approach))
+        end = approach.end_time_s
+        if h is not None:  # an in-place turn left for the point law (arrived straight)
+            end += abs(wrap_angle(h - approach.final().h_rad)) / cfg.turn_rate_radps
+        duration = end - time_s
+        return Accepted(duration_s=duration), Plan("point", phases, time_s, duration)
+
+    def _approach(
+        self, x: float, y: float, heading: float, v_mps: float, target: PointTarget, t: float
+    ) -> Generator[None, None, Approach | None]:
+        """The fastest approach to ``target`` from there; if no path arrives with the
+        target's heading (straight ahead, facing back: every such Bezier path has a cusp),
+        one that arrives straight and leaves the in-place turn to the point law."""
+        cfg = self.config
+        # The envelope's full accelerations are one shared wheel-force budget (approach.py);
+        # a path that hands over to the point law further out than a stop may is not used.
+        rules = {
+            "accel_budget": 1.0 / cfg.limit_fraction,
+            "max_handover_m": cfg.max_handover_distance_m,
+        }
+        approach = yield from search_approach(x, y, heading, v_mps, target, self.limits, t, **rules)
+        if approach is None and target.h_rad is not None:
+            approach = yield from search_approach(
+                x, y, heading, v_mps, target, self.limits, t, arrive_straight=True, **rules
+            )
+        return approach
 
     # --- setTrajectory ----------------------------------------------------------------------
     def _set_trajectory(
@@ -447,7 +507,8 @@ class MotionPlanner:
 
 
 class PlanJob:
-    """A command being compiled: :meth:`advance` runs one step (one trajectory segment);
+    """A command being compiled: :meth:`advance` runs one step (one trajectory segment, one
+    setPoint candidate);
     when it returns True, :attr:`result` is the answer and the plan is installed (unless
     :meth:`drop` was called: a Halt arrived meanwhile)."""
 

@@ -8,6 +8,8 @@ import itertools
 import math
 import statistics
 
+import pytest
+
 import protocol
 from racbotd.control import Pose, StepMode
 from racbotd.motion import Accepted
@@ -99,11 +101,41 @@ def test_set_trajectory_passes_each_point_near_the_planned_time():
     assert final < 0.01
 
 
-def test_set_point_ends_within_2_cm():
-    msg = protocol.SetPoint(seq=1, stamp_s=0.0, x_m=0.6, y_m=0.3, heading_rad=1.0)
+def _arrival_s(truth, x, y, h, radius_m=0.01, tol_rad=0.05):
+    """First time the true pose is within ``radius_m`` and ``tol_rad`` of (x, y, h)."""
+    for t, qx, qy, qh in truth:
+        if (
+            math.hypot(qx - x, qy - y) < radius_m
+            and abs(math.remainder(qh - h, math.tau)) < tol_rad
+        ):
+            return t
+    return math.inf
+
+
+@pytest.mark.parametrize(
+    "goal",
+    [(0.6, 0.3, 1.0), (-0.5, 0.1, 0.0)],
+    ids=["ahead", "behind"],
+)
+def test_set_point_arrives_about_when_planned_and_ends_within_2_cm(goal):
+    msg = protocol.SetPoint(seq=1, stamp_s=0.0, x_m=goal[0], y_m=goal[1], heading_rad=goal[2])
     run = run_commands([(0.0, msg)], 8.0, start=Pose(0.0, 0.0, 0.0))
-    q = run.result.truth[-1]
-    err = math.hypot(q[1] - 0.6, q[2] - 0.3)
-    herr = abs(math.remainder(q[3] - 1.0, math.tau))
-    print(f"\nsetPoint (0.6, 0.3, 1.0): {err * 1000:.1f} mm, heading {herr:.3f} rad after 8 s")
+    planned = run.answers[0][1].duration_s
+    truth = run.result.truth
+    q = truth[-1]
+    err = math.hypot(q[1] - goal[0], q[2] - goal[1])
+    herr = abs(math.remainder(q[3] - goal[2], math.tau))
+    arrived = _arrival_s(truth, *goal)
+    track = [o for o in run.result.outputs if o.mode == StepMode.TRACK]
+    lag = max(math.hypot(o.x_e_m, o.y_e_m) for o in track)
+    v_min = min(o.v_mps for o in run.result.outputs)
+    print(
+        f"\nsetPoint {goal}: planned {planned:.2f} s, within 1 cm and 0.05 rad after "
+        f"{arrived:.2f} s, tracking error <= {lag * 1000:.1f} mm, {err * 1000:.1f} mm and "
+        f"{herr:.3f} rad after 8 s"
+    )
     assert err < 0.02 and herr < 0.1
+    assert arrived < planned + 0.5  # the reference is tracked: no slow polar approach
+    assert lag < 0.01
+    if goal[0] < 0.0:
+        assert v_min < -0.3  # it drove backwards, at speed

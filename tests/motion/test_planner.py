@@ -146,12 +146,19 @@ def test_a_nearly_opposite_direction_stops_turns_in_place_then_goes():
 # --- setPoint, Halt, other ----------------------------------------------------------------
 
 
-def test_set_point_is_a_point_target():
+def test_set_point_is_a_timed_approach_then_the_point_target():
     p = planner()
     msg = protocol.SetPoint(seq=1, stamp_s=0.0, x_m=0.5, y_m=-0.2, heading_rad=4.0)
-    assert p.command(msg, Pose(0, 0, 0), 0.0) == Accepted()
-    assert p.sample(1.0) == PointTarget(0.5, -0.2, 4.0 - math.tau)  # wrapped
-    assert p.mode == "point"
+    answer = p.command(msg, Pose(0, 0, 0), 1.0)
+    assert isinstance(answer, Accepted) and p.mode == "point"
+    assert answer.duration_s == p.planned_duration_s > 0.0
+    start = p.sample(1.0)  # a reference to track, from the robot at rest
+    assert isinstance(start, ReferenceSample) and start[:4] == (0.0, 0.0, 0.0, 0.0)
+    moving = p.sample(1.0 + 0.5 * answer.duration_s)
+    assert isinstance(moving, ReferenceSample) and moving.v_mps > 0.1
+    # At the end the point law takes over, at the goal with its (wrapped) heading.
+    assert p.sample(1.0 + answer.duration_s) == PointTarget(0.5, -0.2, 4.0 - math.tau)
+    assert p.sample(100.0) == PointTarget(0.5, -0.2, 4.0 - math.tau)
 
 
 def test_halt_returns_none_at_once_and_aborts_a_trajectory():

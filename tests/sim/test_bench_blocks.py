@@ -8,9 +8,11 @@ import sys
 
 from sim.bench_blocks import (
     benchmark_trajectory,
+    measure_approach_sample_us,
     measure_estimator_us,
     measure_plan_ms,
     measure_sample_us,
+    measure_set_point_plan_ms,
     measure_step_us,
 )
 
@@ -25,6 +27,8 @@ def test_step_sample_and_plan():
     _ordered(measure_step_us(200))
     _ordered(measure_sample_us(200))
     assert measure_plan_ms(8, repeats=1) > 0.0
+    _ordered(measure_approach_sample_us(200))
+    assert measure_set_point_plan_ms(repeats=1) > 0.0
     assert len(benchmark_trajectory(5).waypoints) == 5
 
 
