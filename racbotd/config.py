@@ -277,6 +277,15 @@ class PointStabilisationConfig(_Frozen):
         "the offset across it stays as the final error. Source: design choice: half the "
         "2 mm goal, a few sigma of the fused estimate's noise at rest.",
     )
+    backoff_distance_m: float = Field(
+        0.04,
+        gt=0.0,
+        description="A goal reached more than arrive_lateral_m to the side is approached "
+        "again from this far behind it along its heading [m] (goals with a heading only). "
+        "Source: design choice (CONTROL.md): the polar law then meets the goal almost "
+        "straight ahead, and the heading swings by about offset / distance, 0.05 rad for "
+        "2 mm.",
+    )
     leave_radius_m: float = Field(
         0.02,
         gt=0.0,

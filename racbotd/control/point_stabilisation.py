@@ -29,8 +29,12 @@ v = k_p e_long + k_i int(e_long) (e_long: the goal's distance along the heading,
 direction a unicycle can correct in place) and w = k_a e_h + k_ia int(e_h) with
 e_h = wrap(h_g - h). The integrals make a constant pull (a cable, a push) or a stale bias
 estimate of the dynamic layer leave no steady error: at rest v_d = 0 needs e_long = 0 and
-e_h = 0 (CONTROL.md). Each integral term is clamped (anti-windup) and starts at zero at each
-arrival.
+e_h = 0 (CONTROL.md). Each integral term is clamped (anti-windup), integrates only errors
+below the arrive radius and the heading's leave tolerance, and starts at zero at each
+arrival. A goal with a heading reached further to the side than ``arrive_lateral_m`` is
+approached again from ``backoff_distance_m`` behind it: the polar law alone would turn the
+robot round to correct a millimetre sideways (it is scale-free: its heading swing depends on
+the bearing, not on the distance).
 """
 
 from __future__ import annotations
@@ -85,6 +89,8 @@ class PointStabiliser(Stateful):
     __slots__ = (
         "_aligned",
         "_arrive",
+        "_backing",
+        "_backoff",
         "_direction",
         "_gain_align",
         "_gain_align_i",
@@ -103,7 +109,7 @@ class PointStabiliser(Stateful):
         "_tol",
         "_tol_leave",
     )
-    _STATE = ("_near", "_aligned", "_direction", "_int_long", "_int_h")
+    _STATE = ("_near", "_aligned", "_direction", "_int_long", "_int_h", "_backing")
 
     def __init__(self, config: PointStabilisationConfig) -> None:
         self._gamma = config.gamma_per_s
@@ -112,6 +118,7 @@ class PointStabiliser(Stateful):
         self._arrive = config.arrive_radius_m
         self._leave = config.leave_radius_m
         self._lateral = config.arrive_lateral_m
+        self._backoff = config.backoff_distance_m
         self._gain_align = config.align_gain_per_s
         self._gain_hold = config.hold_gain_per_s
         self._gain_hold_i = config.hold_integral_gain_per_s2
@@ -124,6 +131,7 @@ class PointStabiliser(Stateful):
         self._near = False
         self._aligned = False
         self._direction = 0  # +1 forwards, -1 backwards, 0: chosen when an approach starts
+        self._backing = False  # backing off to come in again straight (sideways offset)
         self._int_long = 0.0  # integral of the along-heading error since arrival [m*s]
         self._int_h = 0.0  # integral of the heading error since arrival [rad*s]
 
@@ -132,6 +140,7 @@ class PointStabiliser(Stateful):
         self._near = False
         self._aligned = False
         self._direction = 0
+        self._backing = False
         self._int_long = self._int_h = 0.0
 
     def command(
@@ -156,11 +165,29 @@ class PointStabiliser(Stateful):
                 self._near = False
                 self._aligned = False
                 self._direction = 0
-        elif rho < self._arrive and abs(dy * _cos(h_rad) - dx * _sin(h_rad)) < self._lateral:
-            # Arrived only when the offset is mostly along the heading: the hold corrects
-            # that direction in place, a sideways offset needs the polar law's manoeuvre.
-            self._near = True
-            self._int_long = self._int_h = 0.0
+        elif rho < self._arrive and not self._backing:
+            if not has_heading or abs(dy * _cos(h_rad) - dx * _sin(h_rad)) < self._lateral:
+                self._near = True
+                self._int_long = self._int_h = 0.0
+            else:
+                # Too far to the side for the hold, which corrects only along the heading,
+                # and too close for the polar law, which would turn the robot round to
+                # correct a millimetre: back off along the goal heading, come in again.
+                self._backing = True
+                self._direction = 0
+        if self._backing:
+            c, s = _cos(h_goal), _sin(h_goal)
+            dx -= self._backoff * c  # towards the point backoff_distance_m behind the goal
+            dy -= self._backoff * s
+            if _hypot(dx, dy) < 0.25 * self._backoff:
+                self._backing = False
+                self._direction = 0
+                dx += self._backoff * c
+                dy += self._backoff * s
+            else:
+                x_g_m -= self._backoff * c
+                y_g_m -= self._backoff * s
+            rho = _hypot(dx, dy)
         if not self._near:
             if self._direction == 0:
                 alpha = wrap_angle(_atan2(dy, dx) - h_rad)
@@ -173,14 +200,16 @@ class PointStabiliser(Stateful):
             return self._direction * v, w, StepMode.APPROACH
         e_long = dx * _cos(h_rad) + dy * _sin(h_rad)
         lim = self._int_long_max
-        i_long = self._int_long + e_long * dt_s
+        # Conditional integration: only the small errors of the hold itself, not the
+        # transient of the arrival (which would wind the integral up and overshoot).
+        i_long = self._int_long + (e_long * dt_s if abs(e_long) < self._arrive else 0.0)
         self._int_long = i_long = -lim if i_long < -lim else (lim if i_long > lim else i_long)
         v = self._gain_hold * e_long + self._gain_hold_i * i_long
         if not has_heading:
             return v, 0.0, StepMode.ARRIVED
         e_h = wrap_angle(h_goal - h_rad)
         lim = self._int_h_max
-        i_h = self._int_h + e_h * dt_s
+        i_h = self._int_h + (e_h * dt_s if abs(e_h) < self._tol_leave else 0.0)
         self._int_h = i_h = -lim if i_h < -lim else (lim if i_h > lim else i_h)
         if self._aligned:
             if abs(e_h) > self._tol_leave:

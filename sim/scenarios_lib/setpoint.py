@@ -1,11 +1,19 @@
 """setpoint (paper Fig. 6 and the K_y discussion): setPoint to (0, 0, heading 0).
 
 From several start poses the brain sends ``SetPoint(x=0, y=0, heading=0)`` at t = 0.1 s; the
-daemon's planner holds the point target, the control step's point-stabilisation law drives
-the robot there on the EKF estimate (default camera: 3 mm, 1.5 deg, 80 ms late, 60 Hz). Each
-start is run twice: free, and with the paper's power cable: a constant 0.5 N tension towards
-an anchor 1.5 m behind the goal (along -x, i.e. behind the robot once it faces heading 0),
-attached 8 cm behind the axle. All errors are of the true pose.
+daemon's planner compiles a time-optimal approach along a smooth path (MOTION.md), the
+control step tracks it and its point law finishes and holds the pose, on the EKF estimate
+(default camera: 3 mm, 1.5 deg, 80 ms late, 60 Hz). All errors are of the true pose.
+
+- Speed: from :data:`RANDOM_STARTS` random start poses (uniform in the disc of 1 m around
+  the goal, uniform heading; drawn from the seed), the time until the true pose stays within
+  1 cm and 0.05 rad of the goal, over the bang-bang reference time of the move
+  (:func:`~racbotd.motion.approach.bang_bang_time_s` under the full control.kinematic
+  limits: the longer of driving the distance and turning the heading change, each
+  time-optimal on its own, a bound no robot beats).
+- Precision and hold: three fixed starts, each run twice: free, and with the paper's power
+  cable: a constant 0.5 N tension towards an anchor 1.5 m behind the goal (along -x, i.e.
+  behind the robot once it faces heading 0), attached 8 cm behind the axle.
 """
 
 from __future__ import annotations
@@ -15,7 +23,9 @@ import math
 import numpy as np
 
 import protocol
+from racbotd.config import RacbotdConfig
 from racbotd.control import Pose
+from racbotd.motion.approach import bang_bang_time_s
 from sim.disturbances import CableForce
 from sim.scenarios_lib._runner import CameraSettings, run_lockstep
 from sim.scenarios_lib.types import (
@@ -39,24 +49,61 @@ CABLE_ANCHOR_M = (-1.5, 0.0)
 FINAL_WINDOW_S = 0.5
 """Final errors use the true position averaged over the last 0.5 s (the rest dither)."""
 SETTLE_RADIUS_M = 0.02
+RANDOM_STARTS = 16
+"""Random starts per seed for time_to_pose_ratio (about 20 s of computing per seed)."""
+POSE_RADIUS_M = 0.01
+POSE_HEADING_RAD = 0.05
+"""The pose counts as reached within 1 cm and 0.05 rad (time_to_pose_ratio)."""
+RANDOM_RUN_MARGIN_S = 1.5
+"""A random start runs 2.5 x its reference time plus this (the time to pose must hold to the
+end of the run, so the run goes on after the pose is reached)."""
 
 METRICS = (
     MetricSpec(
+        "time_to_pose_ratio",
+        "-",
+        f"Median over {RANDOM_STARTS} random starts within 1 m (no cable) of the time from "
+        "the command until the true pose reaches 1 cm and 0.05 rad of the goal, over the "
+        "bang-bang reference time of that move (the longer of driving the distance and "
+        "turning the heading change, each time-optimal under the full control.kinematic "
+        "limits). A start that never gets there counts as infinite.",
+        Goal("<", 1.5),
+        "not reported",
+    ),
+    MetricSpec(
+        "time_to_pose_ratio_p90",
+        "-",
+        "The 90th percentile of the same ratios (linear interpolation).",
+        None,
+    ),
+    MetricSpec(
+        "time_to_stay_ratio",
+        "-",
+        "As time_to_pose_ratio, with the time from which the pose stays within 1 cm and "
+        "0.05 rad to the end of the run (a goal reached too far to the side is approached "
+        "again from behind, which leaves the tolerance for a while).",
+        None,
+    ),
+    MetricSpec(
+        "time_to_pose_median_s",
+        "s",
+        "Median over the random starts of that time to pose.",
+        None,
+    ),
+    MetricSpec(
         "final_error_m",
         "m",
-        "Worst over the start poses (no cable) of the distance of the true position, averaged "
-        "over the last 0.5 s of the 9 s run, from the goal (0, 0).",
-        Goal("<", 0.01),
+        "Worst over the three fixed starts (no cable) of the distance of the true position, "
+        "averaged over the last 0.5 s of the 9 s run, from the goal (0, 0).",
+        Goal("<", 0.002),
         "not reported without the cable",
     ),
     MetricSpec(
         "final_error_cable_m",
         "m",
-        "As final_error_m, with the cable pulling 0.5 N backwards. A constant force leaves a "
-        "velocity error F / (m k_v) that the polar law balances at rho = F / (m k_v gamma), "
-        "about 1 cm; the adaptive bias force (control.adaptive.rate_bias_force) learns the "
-        "pull only slowly from so small an error, so the robot stays near that distance.",
-        Goal("<", 0.012),
+        "As final_error_m, with the cable pulling 0.5 N backwards: the hold's integral action "
+        "(control.point.hold_integral_gain_per_s2) cancels the pull.",
+        Goal("<", 0.003),
         "1-2 cm (y) with the cable",
     ),
     MetricSpec(
@@ -64,22 +111,21 @@ METRICS = (
         "m",
         "Worst over the starts, with the cable, of |y| of that final position: the axis the "
         "paper reports.",
-        Goal("<", 0.008),
+        Goal("<", 0.003),
         "1-2 cm",
     ),
     MetricSpec(
         "final_heading_error_rad",
         "rad",
-        "Worst over the starts (no cable) of the wrapped true heading error at the end (goal "
-        "heading 0).",
-        Goal("<", 0.06),
+        "Worst over the fixed starts (no cable) of the wrapped true heading error at the end "
+        "(goal heading 0).",
+        Goal("<", 0.02),
     ),
     MetricSpec(
         "final_heading_error_cable_rad",
         "rad",
-        "As final_heading_error_rad, with the cable: the robot stalls outside the arrive "
-        "radius, so the polar law never hands over to the final rotation (no goal: a finding).",
-        None,
+        "As final_heading_error_rad, with the cable.",
+        Goal("<", 0.02),
     ),
     MetricSpec(
         "settle_time_s",
@@ -97,9 +143,77 @@ def _setpoint_script() -> list[tuple[float, protocol.Command]]:
     return [(COMMAND_S, msg)]
 
 
+def random_starts(seed: int, n: int = RANDOM_STARTS) -> list[Pose]:
+    """``n`` start poses uniform in the disc of 1 m around the goal, uniform heading."""
+    rng = np.random.default_rng(seed)
+    radius = np.sqrt(rng.uniform(0.0, 1.0, n))  # uniform in area
+    bearing = rng.uniform(-math.pi, math.pi, n)
+    heading = rng.uniform(-math.pi, math.pi, n)
+    return [
+        Pose(float(r * math.cos(b)), float(r * math.sin(b)), float(h))
+        for r, b, h in zip(radius, bearing, heading, strict=True)
+    ]
+
+
+def reference_time_s(start: Pose, config: RacbotdConfig | None = None) -> float:
+    """The bang-bang reference time from ``start`` to the goal (0, 0, 0) [s]."""
+    k = (config or RacbotdConfig()).control.kinematic
+    return bang_bang_time_s(
+        math.hypot(start.x_m, start.y_m),
+        math.remainder(start.h_rad, math.tau),
+        k.max_speed_mps,
+        k.max_accel_mps2,
+        k.max_angular_speed_radps,
+        k.max_angular_accel_radps2,
+    )
+
+
+def time_to_pose_s(
+    t_s: np.ndarray, x_m: np.ndarray, y_m: np.ndarray, h_rad: np.ndarray, *, stay: bool = False
+) -> float:
+    """Time after the command at which the true pose first comes within 1 cm and 0.05 rad of
+    the goal (0, 0, 0); ``stay``: from which it stays there to the end of the run. NaN when
+    it never does (or is not there at the end)."""
+    off = np.maximum(
+        np.hypot(x_m, y_m) / POSE_RADIUS_M,
+        np.abs(np.remainder(h_rad + math.pi, math.tau) - math.pi) / POSE_HEADING_RAD,
+    )
+    if stay:
+        return settle_time_s(t_s, off, 1.0, COMMAND_S)
+    inside = np.nonzero((off < 1.0) & (t_s >= COMMAND_S))[0]
+    return float(t_s[inside[0]]) - COMMAND_S if inside.size else math.nan
+
+
+def _time_to_pose_ratios(seed: int) -> tuple[list[float], list[float], list[float]]:
+    """(ratio, time, ratio to stay) per random start; inf and NaN for a start that never got
+    there."""
+    ratios, times, stays = [], [], []
+    for k, start in enumerate(random_starts(seed)):
+        t_ref = reference_time_s(start)
+        tr = run_lockstep(
+            COMMAND_S + 2.5 * t_ref + RANDOM_RUN_MARGIN_S,
+            seed * 1000 + 500 + k,
+            script=_setpoint_script(),
+            start=start,
+            camera=CameraSettings(),
+        )
+        t = time_to_pose_s(tr.t_s, tr.x_m, tr.y_m, tr.h_rad)
+        t_stay = time_to_pose_s(tr.t_s, tr.x_m, tr.y_m, tr.h_rad, stay=True)
+        times.append(t)
+        ratios.append(math.inf if math.isnan(t) else t / t_ref)
+        stays.append(math.inf if math.isnan(t_stay) else t_stay / t_ref)
+    return ratios, times, stays
+
+
 def run(seed: int) -> ScenarioResult:
-    """All starts, free and with the cable; the seed drives the camera noise and counters."""
+    """Random starts for the speed; the fixed starts, free and with the cable, for the
+    precision; the seed drives the starts, the camera noise and the counters."""
     metrics: dict[str, float | bool] = {}
+    ratios, times, stays = _time_to_pose_ratios(seed)
+    metrics["time_to_pose_ratio"] = float(np.median(ratios))
+    metrics["time_to_pose_ratio_p90"] = float(np.percentile(ratios, 90))
+    metrics["time_to_stay_ratio"] = float(np.median(stays))
+    metrics["time_to_pose_median_s"] = float(np.median(np.nan_to_num(times, nan=math.inf)))
     series: dict[str, np.ndarray] = {}
     finals: dict[bool, list[float]] = {False: [], True: []}
     finals_y: list[float] = []
@@ -154,11 +268,9 @@ def run(seed: int) -> ScenarioResult:
     # A start that never settled makes the worst case NaN (never: reported as null).
     metrics["settle_time_s"] = math.nan if any(map(math.isnan, settles)) else max(settles)
     notes = []
-    if metrics["final_heading_error_cable_rad"] > 0.06:
-        notes.append(
-            "with the cable the robot stalls outside arrive_radius_m, so the final rotation "
-            f"never runs: heading error up to {metrics['final_heading_error_cable_rad']:.2f} rad"
-        )
+    missed = sum(math.isinf(r) for r in ratios)
+    if missed:
+        notes.append(f"{missed} of {len(ratios)} random starts never reached the pose")
     plots = (
         PlotSpec(
             "paths",

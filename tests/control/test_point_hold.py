@@ -72,3 +72,14 @@ def test_without_integral_action_the_pull_leaves_the_robot_off_the_goal():
     )
     position_m, heading_rad, _ = _held_error(weak)
     assert position_m > 0.003 or heading_rad > 0.01
+
+
+def test_a_goal_reached_to_the_side_is_approached_again_from_behind_without_spinning():
+    # 3 mm to the left, inside the arrive radius: the hold cannot correct it (it acts along
+    # the heading only) and the polar law alone would turn the robot towards it, ~90 deg.
+    final, outs = _run(FixedPointTarget(0.0, 0.003, 0.0), 6.0)
+    assert max(abs(wrap_angle(o.h_rad)) for o in outs) < 0.3
+    assert min(o.x_m for o in outs) < -0.02  # it backed off along the heading
+    assert math.hypot(final.x_m, final.y_m - 0.003) < 0.001
+    assert abs(wrap_angle(final.h_rad)) < 0.02
+    assert outs[-1].mode == StepMode.ARRIVED

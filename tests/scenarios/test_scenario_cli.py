@@ -17,7 +17,13 @@ from sim.scenarios_lib.report import write_report
 from sim.scenarios_lib.types import Goal, settle_time_s
 
 TIMEOUT_S = 120.0
-SETPOINT_KEYS = {"final_error_m", "final_error_cable_m", "settle_time_s"}
+SETPOINT_KEYS = {
+    "time_to_pose_ratio",
+    "final_error_m",
+    "final_error_cable_m",
+    "final_heading_error_cable_rad",
+    "settle_time_s",
+}
 
 
 def _sim(*args: str) -> subprocess.CompletedProcess[str]:
@@ -62,7 +68,14 @@ def test_registry_matches_the_issue_names():
             "estimate_error_max_m",
         },
         "setvelocity-sequence": {"heading_settle_time_s", "speed_error_rms_mps"},
-        "model-error": {"tracking_rms_adaptive_m", "tracking_rms_fixed_m"},
+        "model-error": {
+            "tracking_rms_adaptive_m",
+            "tracking_rms_fixed_m",
+            "mass_error_light",
+            "mass_error_heavy",
+            "inertia_error_light",
+            "inertia_error_heavy",
+        },
     }
     for name, keys in fixed.items():
         assert keys <= {m.key for m in SCENARIOS[name].metrics}, name

@@ -43,14 +43,15 @@ def test_filter_beats_raw_vision_and_odometry(scenario_run, seed):
 
 
 @pytest.mark.parametrize("seed", COSTLY_SEEDS)
-def test_setpoint_within_a_centimetre_and_better_than_the_paper_with_the_cable(scenario_run, seed):
+def test_setpoint_arrives_fast_and_holds_the_pose_with_and_without_the_cable(scenario_run, seed):
     r = scenario_run("setpoint", seed)
-    _assert_goals(r)
+    _assert_goals(r)  # the targets: ratio <= 1.5, 2 mm, 3 mm, 0.02 rad
     m = r.metrics
-    assert m["final_error_m"] < 0.01  # the goal without the cable
-    assert m["final_y_error_cable_m"] < 0.01  # paper: 1-2 cm of y error with the cable
-    assert m["final_error_cable_m"] < 0.012
-    assert m["final_error_cable_m"] > m["final_error_m"]  # the cable is felt
+    assert m["time_to_pose_ratio"] <= 1.5
+    assert m["final_error_m"] <= 0.002 and m["final_heading_error_rad"] <= 0.02
+    assert m["final_error_cable_m"] <= 0.003 and m["final_heading_error_cable_rad"] <= 0.02
+    # No reference time is beaten (it is a lower bound), and every start got there.
+    assert 1.0 < m["time_to_pose_ratio"] <= m["time_to_pose_ratio_p90"] < math.inf
     assert 0.0 < m["settle_time_s"] < 6.0
 
 
@@ -76,9 +77,7 @@ def test_setvelocity_sequence_settles_heading(scenario_run, seed):
 
 
 @pytest.mark.parametrize("seed", COSTLY_SEEDS)
-def test_adaptation_converges_to_the_model_parameters_and_beats_the_fixed_model(
-    scenario_run, seed
-):
+def test_adaptation_converges_to_the_model_parameters_and_beats_the_fixed_model(scenario_run, seed):
     r = scenario_run("model-error", seed)
     _assert_goals(r)  # m and I within 10 % for the heavy and the light robot, RMS < 1.9 mm
     m = r.metrics
