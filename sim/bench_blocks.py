@@ -109,12 +109,16 @@ def measure_sample_us(n: int = 20000, tick_s: float = 0.001) -> Summary:
     planner = _planner()
     result = planner.command(benchmark_trajectory(), ORIGIN, 0.0)
     duration = getattr(result, "duration_s", None) or n * tick_s
-    step = duration / n
+    return _time_samples(planner, duration / n, n)
+
+
+def _time_samples(planner: MotionPlanner, step_s: float, n: int) -> Summary:
+    """Wall time [us] of ``planner.sample`` at ``step_s``, 2 ``step_s``, ... (n calls)."""
     samples = [0] * n
     perf = time.perf_counter_ns
     sample = planner.sample
     for k in range(n):
-        t = (k + 1) * step
+        t = (k + 1) * step_s
         t0 = perf()
         sample(t)
         samples[k] = perf() - t0
@@ -134,37 +138,26 @@ def measure_approach_sample_us(n: int = 20000) -> Summary:
     planner.command(BENCHMARK_SET_POINT, ORIGIN, 0.0)
     approach = planner.plan.phases[-1]
     assert isinstance(approach, Approach)
-    step = approach.handover_s / (n + 1)
-    samples = [0] * n
-    perf = time.perf_counter_ns
-    sample = planner.sample
-    for k in range(n):
-        t = (k + 1) * step
-        t0 = perf()
-        sample(t)
-        samples[k] = perf() - t0
-    return summarize(samples, _US_PER_NS)
+    return _time_samples(planner, approach.handover_s / (n + 1), n)
 
 
 def measure_set_point_plan_ms(repeats: int = 5) -> float:
     """Best wall time [ms] of planning :data:`BENCHMARK_SET_POINT` (the path search)."""
-    planner = _planner()
-    best = math.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        planner.command(BENCHMARK_SET_POINT, ORIGIN, 0.0)
-        best = min(best, time.perf_counter() - t0)
-    return best * 1000.0
+    return _best_plan_ms(BENCHMARK_SET_POINT, repeats)
 
 
 def measure_plan_ms(n_waypoints: int = 256, repeats: int = 3) -> float:
     """Best wall time [ms] of planning a :func:`benchmark_trajectory` of ``n_waypoints``."""
+    return _best_plan_ms(benchmark_trajectory(n_waypoints), repeats)
+
+
+def _best_plan_ms(message: protocol.Command, repeats: int) -> float:
+    """Best wall time [ms] of ``repeats`` plannings of ``message`` from the origin at rest."""
     planner = _planner()
-    msg = benchmark_trajectory(n_waypoints)
     best = math.inf
     for _ in range(repeats):
         t0 = time.perf_counter()
-        planner.command(msg, ORIGIN, 0.0)
+        planner.command(message, ORIGIN, 0.0)
         best = min(best, time.perf_counter() - t0)
     return best * 1000.0
 

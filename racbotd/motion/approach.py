@@ -327,19 +327,8 @@ def profile_approach(
         xe = x[i + 1]
         d_s = ds[i]
         k = 2 * i
-        dec = (cap[k + 1] - xe) / d_s
-        if a_max < dec:
-            dec = a_max
-        for j, c in ((k, 2.0 * d_s), (k + 1, d_s), (k + 2, 0.0)):
-            g = adk[j]
-            gx = g * xe
-            den = ak[j] + c * g + _TINY
-            b = (alpha - gx) / den
-            if b < dec:
-                dec = b
-            b = (budget - gx) / (den + over_a)
-            if b < dec:
-                dec = b
+        points = ((k, 2.0 * d_s), (k + 1, d_s), (k + 2, 0.0))
+        dec = _accel_bound(xe, d_s, cap[k + 1], points, ak, adk, a_max, alpha, budget, over_a)
         xi = xe + 2.0 * d_s * dec if dec > 0.0 else xe
         c = knot_cap[i]
         x[i] = xi if xi < c else c
@@ -353,19 +342,8 @@ def profile_approach(
         xs = x[i]
         d_s = ds[i]
         k = 2 * i
-        acc = (cap[k + 1] - xs) / d_s
-        if a_max < acc:
-            acc = a_max
-        for j, c in ((k, 0.0), (k + 1, d_s), (k + 2, 2.0 * d_s)):
-            g = adk[j]
-            gx = g * xs
-            den = ak[j] + c * g + _TINY
-            b = (alpha - gx) / den
-            if b < acc:
-                acc = b
-            b = (budget - gx) / (den + over_a)
-            if b < acc:
-                acc = b
+        points = ((k, 0.0), (k + 1, d_s), (k + 2, 2.0 * d_s))
+        acc = _accel_bound(xs, d_s, cap[k + 1], points, ak, adk, a_max, alpha, budget, over_a)
         xn = xs + 2.0 * d_s * acc if acc > 0.0 else xs
         if xn < x[i + 1]:
             x[i + 1] = xn
@@ -388,6 +366,38 @@ def profile_approach(
     for i in range(intervals):
         t += 2.0 * ds[i] / (speeds[i] + speeds[i + 1])
     return knots, ds, speeds, t
+
+
+def _accel_bound(
+    x_from: float,
+    d_s: float,
+    mid_cap: float,
+    points: tuple[tuple[int, float], ...],
+    ak: list[float],
+    adk: list[float],
+    a_max: float,
+    alpha: float,
+    budget: float,
+    over_a: float,
+) -> float:
+    """Largest |sddot| on one interval from the known end x_from = sdot^2 (the start in the
+    forward pass, the end in the backward one): the acceleration limit, the midpoint's cap,
+    and at each (point, distance c from x_from's end) the angular-acceleration bound
+    |kappa| |sddot| + |kappa'| (x_from + c |sddot|) <= alpha_max and the shared budget."""
+    bound = (mid_cap - x_from) / d_s
+    if a_max < bound:
+        bound = a_max
+    for j, c in points:
+        g = adk[j]
+        gx = g * x_from
+        den = ak[j] + c * g + _TINY
+        b = (alpha - gx) / den
+        if b < bound:
+            bound = b
+        b = (budget - gx) / (den + over_a)
+        if b < bound:
+            bound = b
+    return bound
 
 
 # --- the phase -----------------------------------------------------------------------------
