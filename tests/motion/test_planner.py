@@ -310,3 +310,19 @@ def test_planned_references_respect_the_limits_and_are_continuous(points, h0, v0
             # speed is below v_min (<= v_min * t_a, the point target sits at the waypoint).
             assert jump <= V_LIM * dt + 0.01, (k * dt, prev, r)
         prev = r
+
+
+@pytest.mark.parametrize(
+    ("x", "y", "h"), [(1.0, 0.0, 0.0), (0.0, 1.0, math.pi / 2), (0.7, 0.7, 0.0)]
+)
+def test_a_set_point_a_metre_away_is_planned_no_slower_than_a_trajectory_there(x, y, h):
+    start = Pose(0.0, 0.0, 0.0)
+    # The trajectory stops at the point with no heading; the setPoint also arrives with one.
+    p = planner()
+    point = p.command(
+        protocol.SetPoint(seq=1, stamp_s=0.0, x_m=x, y_m=y, heading_rad=h), start, 0.0
+    )
+    stop = protocol.Waypoint(x_m=x, y_m=y, vx_mps=0.0, vy_mps=0.0)
+    trajectory = p.command(protocol.SetTrajectory(seq=2, stamp_s=0.0, waypoints=[stop]), start, 0.0)
+    assert isinstance(point, Accepted) and isinstance(trajectory, Accepted)
+    assert point.duration_s <= trajectory.duration_s
