@@ -4,6 +4,8 @@
 from __future__ import annotations
 
 import asyncio
+import itertools
+import math
 import sys
 from pathlib import Path
 
@@ -68,7 +70,10 @@ async def test_telemetry_carries_truth_vision_virtual_points_and_the_command() -
 
             await _command(client, protocol.SetPoint(seq=0, stamp_s=0.0, x_m=0.3, y_m=0.2))
             point = await _telemetry_where(client, lambda t: t.mode == "point")
-            assert point.virtual_points == [protocol.Point(x_m=0.3, y_m=0.2)]
+            # The planned approach's virtual points, running from the robot to the goal.
+            left = [math.hypot(p.x_m - 0.3, p.y_m - 0.2) for p in point.virtual_points or []]
+            assert len(left) >= 2 and left[-1] < left[0] <= math.hypot(0.3, 0.2) + 0.01
+            assert all(b <= a + 0.001 for a, b in itertools.pairwise(left))
 
             waypoints = [
                 protocol.Waypoint(x_m=0.5, y_m=0.3, vx_mps=0.2, vy_mps=0.0),
