@@ -311,7 +311,7 @@ class PointStabilisationConfig(_Frozen):
         ge=0.0,
         description="k_i, integral gain of the position hold, v += k_i * integral of that "
         "distance [1/s^2]. Source: design choice: k_p^2 / 4, the critically damped PI on "
-        "the position (CONTROL.md); without it a 0.5 N pull left the robot 8 mm off.",
+        "the position (CONTROL.md); without it a constant pull leaves the robot off the goal.",
     )
     hold_integral_max_mps: float = Field(
         0.05,
@@ -418,8 +418,8 @@ class AdaptiveConfig(_Frozen):
         ge=0.0,
         description="gamma_I in dI/dt = gamma_I * phi_w * e_w, phi_w the desired angular "
         "acceleration [kg*m^2*s^2/rad^2]. Source: tuned in racbot-sim scenario model-error: "
-        "about a 1 s time constant on its slalom; 4x faster rings with the slalom's turns and "
-        "biases I upwards by 10-20 %.",
+        "about a 1 s time constant on its slalom; much faster rings with the slalom's turns "
+        "and ends I high.",
     )
     rate_friction_linear: float = Field(
         5.0,
@@ -451,17 +451,16 @@ class AdaptiveConfig(_Frozen):
         ge=0.0,
         description="gamma_dv in dd_v/dt = gamma_dv * e_v, the adaptive bias force that "
         "stands for every slowly varying force the model lacks (Coulomb and castor drag, a "
-        "cable, back-EMF shortfall) [N/m]; it is also the integral action that holds a "
-        "setPoint against a constant pull. Source: tuned in racbot-sim scenario model-error "
-        "and setpoint: 1 cm/s of persistent error builds 0.5 N/s; at 2 the robot held 8 mm "
-        "off against the 0.5 N cable and m ended 5 % lower. 0 disables it.",
+        "cable, back-EMF shortfall) [N/m]. Source: tuned in racbot-sim scenario model-error "
+        "and setpoint: 1 cm/s of persistent error builds 0.5 N/s, fast enough that a pull "
+        "the bias has not learned yet does not bias m. 0 disables it.",
     )
     rate_bias_torque: float = Field(
         0.01,
         ge=0.0,
         description="gamma_dw in dd_w/dt = gamma_dw * e_w, the adaptive bias yaw torque "
-        "[N*m*s/rad / s]. Source: tuned in racbot-sim scenario model-error: 3x faster biases "
-        "I by a further 2 % on the slalom.",
+        "[N*m*s/rad / s]. Source: tuned in racbot-sim scenario model-error: faster ones "
+        "bias I on its slalom.",
     )
     bias_force_max_n: float = Field(
         1.0,

@@ -76,6 +76,7 @@ class AdaptiveDynamics(Stateful):
         "_ex_w_min",
         "_ff_gap_v",
         "_ff_gap_w",
+        "_force",
         "_g_cv",
         "_g_cw",
         "_g_dv",
@@ -88,6 +89,7 @@ class AdaptiveDynamics(Stateful):
         "_k_w",
         "_m_max",
         "_m_min",
+        "_moment",
         "_nominal",
         "_r",
         "_v",
@@ -169,6 +171,7 @@ class AdaptiveDynamics(Stateful):
         self._v_d = self._w_d = self._dv_d = self._dw_d = 0.0
         self._ex_v = self._ex_w = 0.0
         self._e_kv = self._e_kw = self._ff_gap_v = self._ff_gap_w = 0.0
+        self._force = self._moment = 0.0  # of the last torques(): F [N] and T [N*m]
         self.learning_mass = self.learning_inertia = False
 
     def torques(
@@ -196,6 +199,7 @@ class AdaptiveDynamics(Stateful):
         moment = self.i_hat * a_w + self.cw_hat * w_d + self.dw_hat
         self._a_v, self._a_w, self._e_v, self._e_w, self._v, self._w = a_v, a_w, e_v, e_w, v, w
         self._v_d, self._w_d, self._dv_d, self._dw_d = v_d, w_d, dv_d, dw_d
+        self._force, self._moment = force, moment
         self._ff_gap_v = 0.0 if dv_raw is None else dv_raw - dv_d
         self._ff_gap_w = 0.0 if dw_raw is None else dw_raw - dw_d
         half_f = 0.5 * force
@@ -206,11 +210,9 @@ class AdaptiveDynamics(Stateful):
     def expected_accel(self, scale: float) -> tuple[float, float]:
         """(dv/dt, dw/dt) the estimated model predicts when ``scale`` * the last torques act
         (the model's friction acts on the measured twist)."""
-        force = self.m_hat * self._a_v + self.cv_hat * self._v_d + self.dv_hat
-        moment = self.i_hat * self._a_w + self.cw_hat * self._w_d + self.dw_hat
         return (
-            (scale * force - self.cv_hat * self._v - self.dv_hat) / self.m_hat,
-            (scale * moment - self.cw_hat * self._w - self.dw_hat) / self.i_hat,
+            (scale * self._force - self.cv_hat * self._v - self.dv_hat) / self.m_hat,
+            (scale * self._moment - self.cw_hat * self._w - self.dw_hat) / self.i_hat,
         )
 
     def adapt(self, dt_s: float, frozen: bool, scale: float = 1.0) -> bool:
@@ -234,10 +236,8 @@ class AdaptiveDynamics(Stateful):
         gap_w = self._ff_gap_w
         if scale < 1.0:  # the force and moment the motors could not give, as accelerations
             short = 1.0 - scale
-            force = self.m_hat * self._a_v + self.cv_hat * self._v_d + self.dv_hat
-            moment = self.i_hat * self._a_w + self.cw_hat * self._w_d + self.dw_hat
-            gap_v += short * force / self.m_hat
-            gap_w += short * moment / self.i_hat
+            gap_v += short * self._force / self.m_hat
+            gap_w += short * self._moment / self.i_hat
         self._e_kv = e_kv + dt_s * (gap_v - self._k_v * e_kv)
         self._e_kw = e_kw + dt_s * (gap_w - self._k_w * e_kw)
         # Excitation: exponentially weighted mean square of the regressors.

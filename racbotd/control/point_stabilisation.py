@@ -175,19 +175,16 @@ class PointStabiliser(Stateful):
                 # correct a millimetre: back off along the goal heading, come in again.
                 self._backing = True
                 self._direction = 0
-        if self._backing:
-            c, s = _cos(h_goal), _sin(h_goal)
-            dx -= self._backoff * c  # towards the point backoff_distance_m behind the goal
-            dy -= self._backoff * s
-            if _hypot(dx, dy) < 0.25 * self._backoff:
-                self._backing = False
+        if self._backing:  # aim at the point backoff_distance_m behind the goal
+            x_b = x_g_m - self._backoff * _cos(h_goal)
+            y_b = y_g_m - self._backoff * _sin(h_goal)
+            if _hypot(x_b - x_m, y_b - y_m) < 0.25 * self._backoff:
+                self._backing = False  # close enough: come in to the goal itself
                 self._direction = 0
-                dx += self._backoff * c
-                dy += self._backoff * s
             else:
-                x_g_m -= self._backoff * c
-                y_g_m -= self._backoff * s
-            rho = _hypot(dx, dy)
+                x_g_m, y_g_m = x_b, y_b
+                dx, dy = x_b - x_m, y_b - y_m
+                rho = _hypot(dx, dy)
         if not self._near:
             if self._direction == 0:
                 alpha = wrap_angle(_atan2(dy, dx) - h_rad)

@@ -59,7 +59,7 @@ def _exciting(t: float) -> float:
 def test_speed_noise_does_not_drift_the_mass_of_an_exact_model():
     # The model is exact; the speed estimate is noisy (5 mm/s, about the one-tick
     # quantisation's fifth). A law whose regressor holds the noisy error itself (a_v =
-    # dv_d + k_v e_v) integrates k_v E[e_v^2] > 0 and drifts m up by ~0.03 kg/s here.
+    # dv_d + k_v e_v) integrates gamma_m k_v E[e_v^2] > 0: it drifts m up by ~0.15 kg/s here.
     cfg = ControlConfig()
     dyn, learning = _run(
         60.0,
