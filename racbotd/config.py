@@ -52,6 +52,7 @@ __all__ = [
     "TelemetryConfig",
     "VisionClockConfig",
     "VisionNoiseConfig",
+    "WiringFault",
 ]
 
 
@@ -72,8 +73,46 @@ class RobotGeometryConfig(_Frozen):
         0.15,
         gt=0.0,
         description="Distance b between the two wheel contact points [m]. Source: assumption: "
-        "robot of about 180 mm diameter; eqs. (29)-(31) use it.",
+        "robot of about 180 mm diameter; eqs. (29)-(31) use it. Calibrated: `racbotctl "
+        "calibrate odometry` (the effective wheelbase).",
     )
+    wheel_radius_left_m: float | None = Field(
+        None,
+        gt=0.0,
+        description="Left wheel's own radius [m], with wheel_radius_right_m (both or "
+        "neither): the odometry then converts each wheel's counts with its own radius, and "
+        "the dynamics use their mean; unset: both wheels are wheel_radius_m. Source: `racbotctl "
+        "calibrate odometry` (UMBmark squares under vision).",
+    )
+    wheel_radius_right_m: float | None = Field(
+        None, gt=0.0, description="Right wheel's own radius [m] (see wheel_radius_left_m)."
+    )
+
+    @model_validator(mode="after")
+    def _both_radii(self) -> RobotGeometryConfig:
+        if (self.wheel_radius_left_m is None) != (self.wheel_radius_right_m is None):
+            raise ValueError(
+                "control.geometry: set both wheel_radius_left_m and wheel_radius_right_m "
+                "(a calibration measures the pair), or neither"
+            )
+        return self
+
+    @property
+    def radius_left_m(self) -> float:
+        """The left wheel's radius in use [m]."""
+        r = self.wheel_radius_left_m
+        return self.wheel_radius_m if r is None else r
+
+    @property
+    def radius_right_m(self) -> float:
+        """The right wheel's radius in use [m]."""
+        r = self.wheel_radius_right_m
+        return self.wheel_radius_m if r is None else r
+
+    @property
+    def mean_radius_m(self) -> float:
+        """The radius the dynamics use: the mean of the two wheels' [m]."""
+        return 0.5 * (self.radius_left_m + self.radius_right_m)
 
 
 class DrivetrainConfig(_Frozen):
@@ -1385,6 +1424,36 @@ class SafetyConfig(_Frozen):
         "pose [-]: world-frame commands need one. Halt and Kick are always taken. Source: "
         "design choice (a world-frame command without a pose would drive blind).",
     )
+    runaway_protection: bool = Field(
+        True,
+        description="Watch each wheel's commanded torque against its measured motion in the "
+        "control loop, and enter fault (PWM cleared) on a runaway or a stall [-]. Source: "
+        "bring-up: a swapped motor lead or encoder channel makes the feedback positive.",
+    )
+    runaway_time_s: float = Field(
+        0.25,
+        gt=0.0,
+        le=5.0,
+        description="A wheel driven hard whose acceleration keeps the opposite sign of its "
+        "torque, its speed error growing, for this long -> fault wheel_runaway_<wheel> [s]. "
+        "Source: tuned (tests/control/test_runaway.py): a wrong sign runs away within "
+        "tenths of a second.",
+    )
+    stall_time_s: float = Field(
+        1.0,
+        gt=0.0,
+        le=10.0,
+        description="A wheel driven hard whose encoder shows no motion for this long -> fault "
+        "encoder_stalled_<wheel> (blocked wheel, dead or unplugged encoder) [s]. Source: "
+        "tuned: longer than the 0.4 s wheel blocks of setvelocity-disturbed.",
+    )
+    driven_hard_current_fraction: float = Field(
+        0.5,
+        gt=0.0,
+        le=1.0,
+        description="'Driven hard': the wheel's commanded current above this fraction of "
+        "control.motor.max_current_a [-]. Source: tuned.",
+    )
 
 
 class RecorderConfig(_Frozen):
@@ -1459,6 +1528,20 @@ class TelemetryConfig(_Frozen):
     )
 
 
+WiringFault = Literal[
+    "pwm_inverted_left",
+    "pwm_inverted_right",
+    "counter_inverted_left",
+    "counter_inverted_right",
+    "counter_channels_swapped",
+    "pwm_channels_swapped",
+    "encoder_dead_left",
+    "encoder_dead_right",
+    "watchdog_does_not_cut",
+]
+"""A wiring fault of the simulated robot (``sim.wiring_faults``)."""
+
+
 class SimBackendConfig(_Frozen):
     """The simulated robot of fpga.backend = 'sim': ``racbot-sim card`` runs it in a process
     of its own behind a card file the daemon maps like the real card (SIMULATOR.md)."""
@@ -1498,6 +1581,30 @@ class SimBackendConfig(_Frozen):
     )
     inertia_factor: float = Field(
         1.25, gt=0.0, le=10.0, description="True inertia / control.dynamics.inertia_kgm2 [-]."
+    )
+    wheel_radius_left_factor: float = Field(
+        1.0,
+        gt=0.5,
+        lt=2.0,
+        description="True left wheel radius / control.geometry's left radius [-] (a worn or "
+        "mis-measured wheel, for calibration). Source: 1 = the configured robot.",
+    )
+    wheel_radius_right_factor: float = Field(
+        1.0, gt=0.5, lt=2.0, description="True right wheel radius / the configured one [-]."
+    )
+    wheelbase_factor: float = Field(
+        1.0,
+        gt=0.5,
+        lt=2.0,
+        description="True wheelbase / control.geometry.wheelbase_m [-].",
+    )
+    wiring_faults: list[WiringFault] = Field(
+        default_factory=list,
+        description="How the simulated robot is mis-wired, whatever the fpga section says "
+        "[-]: pwm_inverted_left/right (a motor's leads swapped), counter_inverted_left/right "
+        "(an encoder's A and B swapped), counter_channels_swapped, pwm_channels_swapped, "
+        "encoder_dead_left/right (no counts), watchdog_does_not_cut (the bridges keep "
+        "driving after a trip). What `racbotd hw-check` must find. Source: bring-up faults.",
     )
     truth_url: str = Field(
         DEFAULT_TRUTH_URL,

@@ -288,7 +288,7 @@ def build_robot(config: RacbotdConfig, schedule: Sequence[Disturbance] = ()) -> 
             mass_factor=simcfg.mass_factor,
             inertia_factor=simcfg.inertia_factor,
         ),
-        RobotWiring.matching(config.fpga),
+        RobotWiring.matching(config.fpga).with_faults(config.sim.wiring_faults),
         schedule,
         simcfg.start_x_m,
         simcfg.start_y_m,

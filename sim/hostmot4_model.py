@@ -133,6 +133,9 @@ class SimulatedHostmot4(RegisterWindow):
         self._wd_timeout = 0
         self._wd_timer_us = 0.0
         self._wd_tripped = False
+        self.watchdog_cuts_outputs = True
+        """False: a wiring fault, the bridges' enable does not go through the card's watchdog:
+        the card trips (its registers say so) but the bridges go on following PWMVAL."""
         self._ledview = 0
         self._faults: dict[tuple[str, int | None], int] = {}
         self.access_count = 0
@@ -342,7 +345,11 @@ class SimulatedHostmot4(RegisterWindow):
     def pwm_output(self, channel: int) -> tuple[float, bool]:
         """(duty in [-1, 1], bridge enabled) of PWM ``channel`` as the H-bridge sees it."""
         pcr = self._pcr[channel]
-        if not (pcr & hm.PCR_ENABLE and self._gmode & hm.GMODE_PWM_ENABLE) or self._wd_tripped:
+        if self._wd_tripped:
+            gate = not self.watchdog_cuts_outputs  # a watchdog that does not cut: runs on
+        else:
+            gate = bool(self._gmode & hm.GMODE_PWM_ENABLE)
+        if not (pcr & hm.PCR_ENABLE and gate):
             return 0.0, False
         word = self._pwmval[channel]
         if pcr & hm.PCR_UNSIGNED:

@@ -109,7 +109,9 @@ class Lockstep:
         power_up = (self.rng.getrandbits(32) & mask, self.rng.getrandbits(32) & mask)
         self.robot = SimulatedRobot(
             plant if plant is not None else plant_config_from_control(config.control),
-            wiring if wiring is not None else RobotWiring.matching(config.fpga),
+            wiring
+            if wiring is not None
+            else RobotWiring.matching(config.fpga).with_faults(config.sim.wiring_faults),
             schedule,
             start.x_m,
             start.y_m,

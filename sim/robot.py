@@ -11,7 +11,7 @@ trip so the motors start coasting at the right instant.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 from racbotd.config import FpgaConfig
 from sim.disturbances import Disturbance
@@ -40,6 +40,38 @@ class RobotWiring:
     encoder_mirrored_right: bool = False
     kicker_port: str = "A"
     kicker_bit: int = 0
+    encoder_dead_left: bool = False
+    encoder_dead_right: bool = False
+    watchdog_cuts_outputs: bool = True
+
+    def with_faults(self, faults: Sequence[str]) -> RobotWiring:
+        """This wiring with ``faults`` (``sim.wiring_faults`` names) made on top of it: what a
+        mis-wired robot is, whatever the daemon's configuration believes."""
+        data = {f.name: getattr(self, f.name) for f in fields(self)}
+        for fault in faults:
+            if fault in ("pwm_inverted_left", "pwm_inverted_right"):
+                key = "motor_mirrored_" + fault.rsplit("_", 1)[1]
+                data[key] = not data[key]
+            elif fault in ("counter_inverted_left", "counter_inverted_right"):
+                key = "encoder_mirrored_" + fault.rsplit("_", 1)[1]
+                data[key] = not data[key]
+            elif fault == "counter_channels_swapped":
+                data["counter_channel_left"], data["counter_channel_right"] = (
+                    data["counter_channel_right"],
+                    data["counter_channel_left"],
+                )
+            elif fault == "pwm_channels_swapped":
+                data["pwm_channel_left"], data["pwm_channel_right"] = (
+                    data["pwm_channel_right"],
+                    data["pwm_channel_left"],
+                )
+            elif fault in ("encoder_dead_left", "encoder_dead_right"):
+                data[fault] = True
+            elif fault == "watchdog_does_not_cut":
+                data["watchdog_cuts_outputs"] = False
+            else:
+                raise ValueError(f"unknown wiring fault {fault!r}")
+        return RobotWiring(**data)
 
     @classmethod
     def matching(cls, fpga: FpgaConfig) -> RobotWiring:
@@ -101,6 +133,7 @@ class SimulatedRobot:
         self.wiring = w = wiring if wiring is not None else RobotWiring()
         self.plant = Plant(plant_config, schedule, x_m, y_m, h_rad)
         self.card = SimulatedHostmot4(on_port_change=self._port_changed)
+        self.card.watchdog_cuts_outputs = w.watchdog_cuts_outputs
         self._pwm_l, self._pwm_r = w.pwm_channel_left, w.pwm_channel_right
         self._ch_l, self._ch_r = w.counter_channel_left, w.counter_channel_right
         self._sign_l = -1.0 if w.motor_mirrored_left else 1.0
@@ -115,6 +148,10 @@ class SimulatedRobot:
         p_l, p_r = self.plant.encoder_positions()
         self.card.reset_encoder(self._ch_l, self._enc_l * p_l + encoder_power_up[0])
         self.card.reset_encoder(self._ch_r, self._enc_r * p_r + encoder_power_up[1])
+        if w.encoder_dead_left:
+            self.card.freeze_counter(self._ch_l)
+        if w.encoder_dead_right:
+            self.card.freeze_counter(self._ch_r)
 
     @property
     def time_s(self) -> float:
