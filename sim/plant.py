@@ -104,7 +104,6 @@ class Plant:
         "_cw",
         "_eps",
         "_eps2",
-        "_eta_n_kt",
         "_forces",
         "_fric_l",
         "_fric_r",
@@ -114,20 +113,25 @@ class Plant:
         "_i_lim",
         "_i_mass",
         "_i_r",
-        "_inv_r",
-        "_ke_n_r",
+        "_inv_r_l",
+        "_inv_r_r",
+        "_ke_l",
+        "_ke_r",
         "_kinv",
+        "_kt_l",
+        "_kt_r",
         "_m",
         "_mask",
         "_mu",
-        "_mu_w",
-        "_n_tc",
+        "_mu_l",
+        "_mu_r",
         "_normal",
+        "_ntc_l",
+        "_ntc_r",
         "_off_l",
         "_off_r",
         "_phi_l",
         "_phi_r",
-        "_r",
         "_r_ohm",
         "_schedule",
         "_sdir_l",
@@ -162,9 +166,9 @@ class Plant:
         c = config if config is not None else PlantConfig()
         self.config = c
         mo, dr, bo, co = c.motor, c.drivetrain, c.body, c.contact
-        n, r = dr.gear_ratio, dr.wheel_radius_m
-        self._r = r
-        self._inv_r = 1.0 / r
+        n = dr.gear_ratio
+        r_l, r_r = dr.radius_left_m, dr.radius_right_m
+        self._inv_r_l, self._inv_r_r = 1.0 / r_l, 1.0 / r_r
         self._b = bo.wheelbase_m
         self._hb = 0.5 * bo.wheelbase_m
         self._m = bo.mass_kg
@@ -177,10 +181,20 @@ class Plant:
         self._tau_e = mo.inductance_h / mo.resistance_ohm
         self._vs = mo.supply_voltage_v
         self._i_lim = mo.current_limit_a
-        self._ke_n_r = mo.torque_constant_nm_per_a * n / r  # back-EMF per rim speed [V/(m/s)]
-        self._eta_n_kt = dr.gear_efficiency * n * mo.torque_constant_nm_per_a / r  # [N/A]
-        self._n_tc = n * mo.coulomb_friction_nm / r  # motor Coulomb friction at the rim [N]
-        self._mu_w = (dr.wheel_inertia_kgm2 + n * n * mo.rotor_inertia_kgm2) / (r * r)
+        # Per wheel (a wheel's own radius): back-EMF per rim speed [V/(m/s)], force per
+        # ampere [N/A], the motor's Coulomb friction at the rim [N], drivetrain inertia as a
+        # mass at the rim [kg].
+        kt, j = mo.torque_constant_nm_per_a, dr.wheel_inertia_kgm2 + n * n * mo.rotor_inertia_kgm2
+        self._ke_l, self._ke_r = kt * n / r_l, kt * n / r_r
+        self._kt_l, self._kt_r = (
+            dr.gear_efficiency * n * kt / r_l,
+            dr.gear_efficiency * n * kt / r_r,
+        )
+        self._ntc_l, self._ntc_r = (
+            n * mo.coulomb_friction_nm / r_l,
+            n * mo.coulomb_friction_nm / r_r,
+        )
+        self._mu_l, self._mu_r = j / (r_l * r_l), j / (r_r * r_r)
         self._eps = c.integrator.coulomb_smoothing_mps
         self._eps2 = self._eps**2
         self._substep = c.integrator.substep_s
@@ -191,9 +205,10 @@ class Plant:
         b2 = bo.wheelbase_m**2
         self._A = 0.25 * bo.mass_kg + bo.inertia_kgm2 / b2
         self._B = 0.25 * bo.mass_kg - bo.inertia_kgm2 / b2
-        ap = self._A + self._mu_w
-        det = ap * ap - self._B * self._B
-        self._kinv = (ap / det, -self._B / det)  # inverse of [[A+mu, B], [B, A+mu]]
+        ap_l, ap_r = self._A + self._mu_l, self._A + self._mu_r
+        det = ap_l * ap_r - self._B * self._B
+        # inverse of [[A+mu_l, B], [B, A+mu_r]]: (k_ll, k_lr, k_rr)
+        self._kinv = (ap_r / det, -self._B / det, ap_l / det)
         self._counts_per_rad = c.encoder.counts_per_motor_rev * n / _TAU  # per WHEEL rad
         self._mask = (1 << c.encoder.counter_bits) - 1
         self._off_l, self._off_r = encoder_power_up
@@ -294,7 +309,7 @@ class Plant:
         return (
             0.5 * self._m * self._v**2
             + 0.5 * self._i_mass * self._w**2
-            + 0.5 * self._mu_w * (self._u_l**2 + self._u_r**2)
+            + 0.5 * (self._mu_l * self._u_l**2 + self._mu_r * self._u_r**2)
             + lm * (self._i_l**2 + self._i_r**2)
         )
 
@@ -434,17 +449,18 @@ class Plant:
         test checks both paths agree bit for bit); inlined because this is the hot path.
         """
         a = self._alpha
-        r_ohm, ke, vs, lim = self._r_ohm, self._ke_n_r, self._vs, self._i_lim
-        eps2, ntc, kt = self._eps2, self._n_tc, self._eta_n_kt
+        r_ohm, vs, lim = self._r_ohm, self._vs, self._i_lim
+        ke_l, ke_r, kt_l, kt_r = self._ke_l, self._ke_r, self._kt_l, self._kt_r
+        eps2, ntc_l, ntc_r = self._eps2, self._ntc_l, self._ntc_r
         xc, fc, cv, cw, b, hb = self._xc, self._castor_f, self._cv, self._cw, self._b, self._hb
-        k0, k1 = self._kinv
-        hr = h * self._inv_r
+        k_ll, k_lr, k_rr = self._kinv
+        hr_l, hr_r = h * self._inv_r_l, h * self._inv_r_r
         hh = 0.5 * h
         x, y, th, v, w = self._x, self._y, self._th, self._v, self._w
         u_l, u_r, i_l, i_r = self._u_l, self._u_r, self._i_l, self._i_r
         phi_l, phi_r = self._phi_l, self._phi_r
         for _ in range(n):
-            e = ke * u_l
+            e = ke_l * u_l
             if en_l:
                 target = (vl - e) / r_ohm
             elif e > vs or e < -vs:
@@ -453,7 +469,7 @@ class Plant:
                 target = 0.0
             i = target + (i_l - target) * a
             i_l = lim if i > lim else (-lim if i < -lim else i)
-            e = ke * u_r
+            e = ke_r * u_r
             if en_r:
                 target = (vr - e) / r_ohm
             elif e > vs or e < -vs:
@@ -462,8 +478,8 @@ class Plant:
                 target = 0.0
             i = target + (i_r - target) * a
             i_r = lim if i > lim else (-lim if i < -lim else i)
-            fd_l = kt * i_l - ntc * u_l / _sqrt(u_l * u_l + eps2)
-            fd_r = kt * i_r - ntc * u_r / _sqrt(u_r * u_r + eps2)
+            fd_l = kt_l * i_l - ntc_l * u_l / _sqrt(u_l * u_l + eps2)
+            fd_r = kt_r * i_r - ntc_r * u_r / _sqrt(u_r * u_r + eps2)
             cy = w * xc
             k = fc / _sqrt(v * v + cy * cy + eps2)
             gv = 0.0 - cv * v - k * v
@@ -471,13 +487,13 @@ class Plant:
             q = gw / b
             rl = fd_l + (0.5 * gv - q)
             rr = fd_r + (0.5 * gv + q)
-            a_l = k0 * rl + k1 * rr
-            a_r = k1 * rl + k0 * rr
+            a_l = k_ll * rl + k_lr * rr
+            a_r = k_lr * rl + k_rr * rr
             v = v + h * 0.5 * (a_l + a_r)
             w = w + h * (a_r - a_l) / b
             u_l, u_r = v - hb * w, v + hb * w
-            phi_l += hr * u_l
-            phi_r += hr * u_r
+            phi_l += hr_l * u_l
+            phi_r += hr_r * u_r
             hm = th + hh * w
             x += h * v * _cos(hm)
             y += h * v * _sin(hm)
@@ -489,8 +505,8 @@ class Plant:
     def _currents(self, h: float, vl: float, vr: float, en_l: bool, en_r: bool) -> None:
         """Exact exponential current update over h with the back-EMF held."""
         a = self._alpha
-        r_ohm, ke, vs, lim = self._r_ohm, self._ke_n_r, self._vs, self._i_lim
-        e = ke * self._u_l
+        r_ohm, vs, lim = self._r_ohm, self._vs, self._i_lim
+        e = self._ke_l * self._u_l
         if en_l:
             target = (vl - e) / r_ohm
         elif e > vs or e < -vs:  # freewheel diodes clamp the terminals to the supply
@@ -499,7 +515,7 @@ class Plant:
             target = 0.0
         i = target + (self._i_l - target) * a
         self._i_l = lim if i > lim else (-lim if i < -lim else i)
-        e = ke * self._u_r
+        e = self._ke_r * self._u_r
         if en_r:
             target = (vr - e) / r_ohm
         elif e > vs or e < -vs:
@@ -528,23 +544,22 @@ class Plant:
     ) -> None:
         """Both wheels roll without slip: the fast path."""
         self._currents(h, vl, vr, en_l, en_r)
-        u_l, u_r, eps2, ntc = self._u_l, self._u_r, self._eps2, self._n_tc
-        fd_l = self._eta_n_kt * self._i_l - ntc * u_l / _sqrt(u_l * u_l + eps2)
-        fd_r = self._eta_n_kt * self._i_r - ntc * u_r / _sqrt(u_r * u_r + eps2)
+        u_l, u_r, eps2 = self._u_l, self._u_r, self._eps2
+        fd_l = self._kt_l * self._i_l - self._ntc_l * u_l / _sqrt(u_l * u_l + eps2)
+        fd_r = self._kt_r * self._i_r - self._ntc_r * u_r / _sqrt(u_r * u_r + eps2)
         g_l, g_r = self._body_forces(ext_v, ext_w)
         rl, rr = fd_l + g_l, fd_r + g_r
-        k0, k1 = self._kinv
-        a_l = k0 * rl + k1 * rr
-        a_r = k1 * rl + k0 * rr
+        k_ll, k_lr, k_rr = self._kinv
+        a_l = k_ll * rl + k_lr * rr
+        a_r = k_lr * rl + k_rr * rr
         v = self._v + h * 0.5 * (a_l + a_r)
         w = self._w + h * (a_r - a_l) / self._b
         self._v, self._w = v, w
         hb = self._hb
         u_l, u_r = v - hb * w, v + hb * w
         self._u_l, self._u_r = u_l, u_r
-        hr = h * self._inv_r
-        self._phi_l += hr * u_l
-        self._phi_r += hr * u_r
+        self._phi_l += h * self._inv_r_l * u_l
+        self._phi_r += h * self._inv_r_r * u_r
         hm = self._th + 0.5 * h * w
         self._x += h * v * _cos(hm)
         self._y += h * v * _sin(hm)
@@ -555,12 +570,12 @@ class Plant:
     ) -> None:
         """Blocked wheels and traction limits: Karnopp stick/slip per wheel."""
         self._currents(h, vl, vr, en_l, en_r)
-        eps2, ntc, hb = self._eps2, self._n_tc, self._hb
+        eps2, hb = self._eps2, self._hb
         u_l, u_r = self._u_l, self._u_r
-        fd_l = self._eta_n_kt * self._i_l - ntc * u_l / _sqrt(u_l * u_l + eps2)
-        fd_r = self._eta_n_kt * self._i_r - ntc * u_r / _sqrt(u_r * u_r + eps2)
+        fd_l = self._kt_l * self._i_l - self._ntc_l * u_l / _sqrt(u_l * u_l + eps2)
+        fd_r = self._kt_r * self._i_r - self._ntc_r * u_r / _sqrt(u_r * u_r + eps2)
         g_l, g_r = self._body_forces(ext_v, ext_w)
-        big_a, big_b, mu = self._A, self._B, self._mu_w
+        big_a, big_b, mu_l, mu_r = self._A, self._B, self._mu_l, self._mu_r
         blk_l, blk_r = self._blk_l, self._blk_r
         lim_l, lim_r = self._fric_l, self._fric_r
         slip_l, slip_r = self._slip_l, self._slip_r
@@ -574,23 +589,23 @@ class Plant:
             elif blk_l:
                 c00, c01, q0 = 1.0, 0.0, 0.0
             else:
-                c00, c01, q0 = big_a + mu, big_b, fd_l + g_l
+                c00, c01, q0 = big_a + mu_l, big_b, fd_l + g_l
             if slip_r:
                 c10, c11, q1 = big_b, big_a, fs_r + g_r
             elif blk_r:
                 c10, c11, q1 = 0.0, 1.0, 0.0
             else:
-                c10, c11, q1 = big_b, big_a + mu, fd_r + g_r
+                c10, c11, q1 = big_b, big_a + mu_r, fd_r + g_r
             det = c00 * c11 - c01 * c10
             a_l = (q0 * c11 - c01 * q1) / det
             a_r = (c00 * q1 - q0 * c10) / det
             changed = False
             if not slip_l and lim_l:
-                f = (big_a * a_l + big_b * a_r - g_l) if blk_l else (fd_l - mu * a_l)
+                f = (big_a * a_l + big_b * a_r - g_l) if blk_l else (fd_l - mu_l * a_l)
                 if abs(f) > lim_l:
                     slip_l, self._sdir_l, fs_l, changed = True, f, _copysign(lim_l, f), True
             if not slip_r and lim_r:
-                f = (big_b * a_l + big_a * a_r - g_r) if blk_r else (fd_r - mu * a_r)
+                f = (big_b * a_l + big_a * a_r - g_r) if blk_r else (fd_r - mu_r * a_r)
                 if abs(f) > lim_r:
                     slip_r, self._sdir_r, fs_r, changed = True, f, _copysign(lim_r, f), True
             if not changed:
@@ -602,13 +617,13 @@ class Plant:
         if blk_l:
             u_l = 0.0
         elif slip_l:
-            u_l = u_l + h * (fd_l - fs_l) / mu
+            u_l = u_l + h * (fd_l - fs_l) / mu_l
         else:
             u_l = vc_l
         if blk_r:
             u_r = 0.0
         elif slip_r:
-            u_r = u_r + h * (fd_r - fs_r) / mu
+            u_r = u_r + h * (fd_r - fs_r) / mu_r
         else:
             u_r = vc_r
         # Re-stick when the slip velocity reverses (Karnopp).
@@ -634,9 +649,8 @@ class Plant:
             self._sdir_r = u_r - vc_r if u_r != vc_r else self._sdir_r
         self._slip_l, self._slip_r = slip_l, slip_r
         self._v, self._w, self._u_l, self._u_r = v, w, u_l, u_r
-        inv_r = self._inv_r
-        self._phi_l += h * u_l * inv_r
-        self._phi_r += h * u_r * inv_r
+        self._phi_l += h * u_l * self._inv_r_l
+        self._phi_r += h * u_r * self._inv_r_r
         hm = self._th + 0.5 * h * w
         self._x += h * v * _cos(hm)
         self._y += h * v * _sin(hm)

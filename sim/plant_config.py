@@ -88,6 +88,28 @@ class DrivetrainModel(_Frozen):
         "0.8-0.9 to study a real spur gearbox.",
     )
     wheel_radius_m: float = Field(0.03, gt=0.0, description="Wheel radius [m]. Source: as control.")
+    wheel_radius_left_m: float | None = Field(
+        None,
+        gt=0.0,
+        description="The left wheel's own radius [m] (a worn or mis-measured wheel); unset: "
+        "wheel_radius_m. Source: calibration studies (racbot-sim scenario calibration).",
+    )
+    wheel_radius_right_m: float | None = Field(
+        None, gt=0.0, description="The right wheel's own radius [m]; unset: wheel_radius_m."
+    )
+
+    @property
+    def radius_left_m(self) -> float:
+        """The left wheel's radius [m]."""
+        r = self.wheel_radius_left_m
+        return self.wheel_radius_m if r is None else r
+
+    @property
+    def radius_right_m(self) -> float:
+        """The right wheel's radius [m]."""
+        r = self.wheel_radius_right_m
+        return self.wheel_radius_m if r is None else r
+
     wheel_inertia_kgm2: float = Field(
         1.35e-5,
         ge=0.0,
@@ -196,8 +218,15 @@ def plant_config_from_control(
     wheel_radius_factor: float = 1.0,
     wheelbase_factor: float = 1.0,
     base: PlantConfig | None = None,
+    *,
+    wheel_radius_left_factor: float = 1.0,
+    wheel_radius_right_factor: float = 1.0,
 ) -> PlantConfig:
     """A plant whose shared quantities equal ``control``'s, times the mismatch factors.
+
+    ``wheel_radius_factor`` scales both wheels; the per-wheel factors scale one wheel more
+    (a plant with different wheels). The wheels' own radii are set only when they differ
+    from the common one, so a plant of equal wheels is built as before.
 
     ``base`` supplies everything the controller does not know (default: ``PlantConfig()``).
     Example: ``plant_config_from_control(ControlConfig(), mass_factor=1.2)`` is a robot 20 %
@@ -216,6 +245,10 @@ def plant_config_from_control(
         gear_efficiency=d.gear_efficiency,
         wheel_radius_m=g.wheel_radius_m * wheel_radius_factor,
     )
+    r_l = g.radius_left_m * wheel_radius_factor * wheel_radius_left_factor
+    r_r = g.radius_right_m * wheel_radius_factor * wheel_radius_right_factor
+    if r_l != data["drivetrain"]["wheel_radius_m"] or r_r != data["drivetrain"]["wheel_radius_m"]:
+        data["drivetrain"].update(wheel_radius_left_m=r_l, wheel_radius_right_m=r_r)
     data["body"].update(
         mass_kg=dyn.mass_kg * mass_factor,
         inertia_kgm2=dyn.inertia_kgm2 * inertia_factor,
@@ -248,4 +281,5 @@ def _rim_mass_kg(plant: PlantConfig) -> float:
     """One wheel's drivetrain inertia as a mass at its rim, mu_w of the plant's model [kg]."""
     d = plant.drivetrain
     j = d.wheel_inertia_kgm2 + d.gear_ratio**2 * plant.motor.rotor_inertia_kgm2
-    return j / d.wheel_radius_m**2
+    r = 0.5 * (d.radius_left_m + d.radius_right_m)
+    return j / r**2

@@ -91,7 +91,8 @@ class AdaptiveDynamics(Stateful):
         "_m_min",
         "_moment",
         "_nominal",
-        "_r",
+        "_r_l",
+        "_r_r",
         "_v",
         "_v_d",
         "_w",
@@ -135,7 +136,7 @@ class AdaptiveDynamics(Stateful):
     def __init__(
         self, dynamics: DynamicsConfig, adaptive: AdaptiveConfig, geometry: RobotGeometryConfig
     ) -> None:
-        self._r = geometry.wheel_radius_m
+        self._r_l, self._r_r = geometry.radius_left_m, geometry.radius_right_m
         self._b = geometry.wheelbase_m
         self._k_v = dynamics.velocity_gain_per_s
         self._k_w = dynamics.angular_velocity_gain_per_s
@@ -204,8 +205,7 @@ class AdaptiveDynamics(Stateful):
         self._ff_gap_w = 0.0 if dw_raw is None else dw_raw - dw_d
         half_f = 0.5 * force
         t_b = moment / self._b
-        r = self._r
-        return r * (half_f - t_b), r * (half_f + t_b), e_v, e_w
+        return self._r_l * (half_f - t_b), self._r_r * (half_f + t_b), e_v, e_w
 
     def expected_accel(self, scale: float) -> tuple[float, float]:
         """(dv/dt, dw/dt) the estimated model predicts when ``scale`` * the last torques act

@@ -100,7 +100,8 @@ class WheelEncoders(Stateful):
         "_bits",
         "_half",
         "_left",
-        "_m_per_count",
+        "_m_per_count_l",
+        "_m_per_count_r",
         "_max_counts_per_s",
         "_mod",
         "_old_l",
@@ -119,8 +120,12 @@ class WheelEncoders(Stateful):
         self._half = 1 << (self._bits - 1)
         self._mod = 1 << self._bits
         counts_per_wheel_rev = encoder.counts_per_motor_rev * drivetrain.gear_ratio
-        self._m_per_count = TWO_PI * geometry.wheel_radius_m / counts_per_wheel_rev
-        self._max_counts_per_s = encoder.max_wheel_speed_mps / self._m_per_count
+        # Each wheel's counts with its own radius (calibrated radii differ by a few %).
+        self._m_per_count_l = TWO_PI * geometry.radius_left_m / counts_per_wheel_rev
+        self._m_per_count_r = TWO_PI * geometry.radius_right_m / counts_per_wheel_rev
+        self._max_counts_per_s = encoder.max_wheel_speed_mps / min(
+            self._m_per_count_l, self._m_per_count_r
+        )
         self.glitches = 0
         """Counter reads rejected as implausible, both wheels, since construction."""
         self._left = AlphaBetaTracker(encoder.speed_filter_time_constant_s)
@@ -131,9 +136,9 @@ class WheelEncoders(Stateful):
         self._total_r = 0
 
     @property
-    def metres_per_count(self) -> float:
-        """Rim travel of one count [m]."""
-        return self._m_per_count
+    def metres_per_count(self) -> tuple[float, float]:
+        """Rim travel of one count (left, right) [m]."""
+        return self._m_per_count_l, self._m_per_count_r
 
     def reset(self, counts_left: int, counts_right: int) -> None:
         """Latch the current counter values; speeds restart at zero."""
@@ -146,9 +151,8 @@ class WheelEncoders(Stateful):
 
     def restart_speed(self, speed_left_mps: float = 0.0, speed_right_mps: float = 0.0) -> None:
         """Re-initialise the trackers at the present angle (after a timing fault)."""
-        k = 1.0 / self._m_per_count
-        self._left.reset(float(self._total_l), speed_left_mps * k)
-        self._right.reset(float(self._total_r), speed_right_mps * k)
+        self._left.reset(float(self._total_l), speed_left_mps * (1.0 / self._m_per_count_l))
+        self._right.reset(float(self._total_r), speed_right_mps * (1.0 / self._m_per_count_r))
 
     def update(
         self,
@@ -182,13 +186,12 @@ class WheelEncoders(Stateful):
                 dr = self._glitch(self._right, elapsed, bound)
         self._total_l += dl
         self._total_r += dr
-        m = self._m_per_count
+        m_l, m_r = self._m_per_count_l, self._m_per_count_r
         if dt_s is None:
-            return dl * m, dr * m, self._left.omega * m, self._right.omega * m
-        k = 1.0 / m
-        sl = self._left.update(float(self._total_l), dt_s, accel_left_mps2 * k)
-        sr = self._right.update(float(self._total_r), dt_s, accel_right_mps2 * k)
-        return dl * m, dr * m, sl * m, sr * m
+            return dl * m_l, dr * m_r, self._left.omega * m_l, self._right.omega * m_r
+        sl = self._left.update(float(self._total_l), dt_s, accel_left_mps2 * (1.0 / m_l))
+        sr = self._right.update(float(self._total_r), dt_s, accel_right_mps2 * (1.0 / m_r))
+        return dl * m_l, dr * m_r, sl * m_l, sr * m_r
 
     def _glitch(self, tracker: AlphaBetaTracker, elapsed_s: float, bound: float) -> int:
         """Count a rejected read; the wheel's travel is its tracked speed over the interval."""

@@ -67,7 +67,8 @@ class ControlStep:
             estimator if estimator is not None else DeadReckoning(config.geometry.wheelbase_m)
         )
         self._b = config.geometry.wheelbase_m
-        self._inv_r = 1.0 / config.geometry.wheel_radius_m
+        self._inv_r_l = 1.0 / config.geometry.radius_left_m  # rim speed -> wheel rad/s
+        self._inv_r_r = 1.0 / config.geometry.radius_right_m
         self._max_dt = config.loop.max_tick_period_s
         self.encoders = WheelEncoders(config.encoder, config.drivetrain, config.geometry)
         self.kinematic = KanayamaController(config.kinematic)
@@ -237,8 +238,7 @@ class ControlStep:
             dw_d = self._dw_ff = self._dw_ff + (dw_d - self._dw_ff) * k
         dyn = self.dynamics
         tau_l, tau_r, _, _ = dyn.torques(v_d, w_d, dv_d, dw_d, v_meas, w_meas, dv_raw, dw_raw)
-        inv_r = self._inv_r
-        mc = self.torque_to_duty.command(tau_l, tau_r, s_l * inv_r, s_r * inv_r)
+        mc = self.torque_to_duty.command(tau_l, tau_r, s_l * self._inv_r_l, s_r * self._inv_r_r)
         fault = mc.fault
         frozen = not dyn.adapt(dt, mc.saturated, mc.scale)
         if fault:

@@ -197,13 +197,13 @@ def test_counter_wraparound_both_directions():
     enc.reset(2**32 - 10, 10)
     d_l, d_r, _, _ = enc.update(20, 2**32 - 20, 0.001)
     m = 2 * math.pi * 0.03 / (2048 * 3.71)
-    assert enc.metres_per_count == pytest.approx(m)
+    assert enc.metres_per_count == pytest.approx((m, m))
     assert d_l == pytest.approx(30 * m) and d_r == pytest.approx(-30 * m)
 
 
 def test_speed_estimate_noise_far_below_one_tick_quantisation():
     enc = WheelEncoders(CFG.encoder, CFG.drivetrain, CFG.geometry)
-    m = enc.metres_per_count
+    m = enc.metres_per_count[0]
     speed = 0.3  # about 12.1 counts per 1 ms tick
     enc.reset(0, 0)
     raw, est = [], []
@@ -263,3 +263,16 @@ def test_dead_reckoning_closes_a_circle():
         dr.propagate((radius - b / 2) * dtheta, (radius + b / 2) * dtheta, 0.0)
     x, y, h = dr.pose
     assert math.hypot(x - 0.5, y) < 1e-5 and abs(angle_diff(h, math.pi / 2)) < 1e-9
+
+
+def test_calibrated_radii_convert_each_wheels_counts_with_its_own_radius():
+    geometry = CFG.geometry.model_copy(
+        update={"wheel_radius_left_m": 0.0297, "wheel_radius_right_m": 0.0306}
+    )
+    enc = WheelEncoders(CFG.encoder, CFG.drivetrain, geometry)
+    enc.reset(0, 0)
+    d_l, d_r, _, _ = enc.update(1000, 1000, 0.1)  # 0.25 m/s
+    per_rev = 2048 * 3.71
+    assert d_l == pytest.approx(1000 * 2 * math.pi * 0.0297 / per_rev)
+    assert d_r == pytest.approx(1000 * 2 * math.pi * 0.0306 / per_rev)
+    assert geometry.mean_radius_m == pytest.approx(0.03015)

@@ -191,3 +191,53 @@ def test_plant_from_control_config_applies_mismatch_factors():
     assert plant_config_from_control(ControlConfig()) == PlantConfig()
     with pytest.raises(ValueError):
         plant_config_from_control(cfg, mass_factor=-1.0)
+
+
+def _unequal_wheels() -> PlantConfig:
+    return plant_config_from_control(
+        ControlConfig(), wheel_radius_left_factor=0.985, wheel_radius_right_factor=1.015
+    )
+
+
+def test_unequal_wheels_curve_at_equal_duty_and_each_rim_moves_by_its_own_radius():
+    plant = Plant(_unequal_wheels(), encoder_power_up=(0, 0))
+    run(plant, 3.0, 0.4, 0.4)
+    a = plant.state
+    plant.advance(TICK, 0.4, 0.4)
+    b = plant.state
+    assert abs(b.h_rad) > 0.05  # equal duty, unequal wheels: the robot curves
+    d = plant.config.drivetrain
+    for rim, angle_a, angle_b, radius in (
+        (
+            b.wheel_rim_speed_left_mps,
+            a.wheel_angle_left_rad,
+            b.wheel_angle_left_rad,
+            d.radius_left_m,
+        ),
+        (
+            b.wheel_rim_speed_right_mps,
+            a.wheel_angle_right_rad,
+            b.wheel_angle_right_rad,
+            d.radius_right_m,
+        ),
+    ):
+        assert (angle_b - angle_a) / TICK * radius == pytest.approx(rim, rel=1e-3)
+    left, right = plant.encoder_counts()
+    counts_per_rad = 2048 * 3.71 / (2 * math.pi)
+    assert left / counts_per_rad == pytest.approx(b.wheel_angle_left_rad, abs=1e-3)
+    assert right / counts_per_rad == pytest.approx(b.wheel_angle_right_rad, abs=1e-3)
+
+
+def test_fast_path_equals_the_general_path_with_unequal_wheels():
+    fast = Plant(_unequal_wheels())
+    slow = Plant(_unequal_wheels(), schedule=[ExternalForce(0.0, 10.0, 0.0, 0.0)])
+    for k in range(2000):
+        d = 0.8 * math.sin(k * 0.004)
+        fast.advance(TICK, d, 0.5 * d)
+        slow.advance(TICK, d, 0.5 * d)
+    assert fast.state == slow.state
+    energies = []
+    coast = Plant(_unequal_wheels())
+    coast.set_twist(0.5, 2.0)
+    run(coast, 2.0, enabled=False, each=lambda p: energies.append(p.kinetic_energy_j()))
+    assert all(b <= a * (1 + 1e-12) for a, b in itertools.pairwise(energies))
