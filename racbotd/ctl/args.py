@@ -152,6 +152,47 @@ def _add_daemon_commands(commands: argparse._SubParsersAction) -> None:
         help='one JSON object: {"status": Status, "telemetry": Telemetry or null}',
     )
 
+    calibrate = _add_online(
+        commands,
+        "calibrate",
+        _calibrate,
+        "measure the geometry or the dynamics; print them and a TOML fragment",
+        "Drive calibration moves from where the robot stands and compute from the daemon's\n"
+        "flight recording of them (racbotctl must run on the robot, the recorder must be on):\n"
+        "  odometry: UMBmark squares clockwise and counter-clockwise under vision (clear\n"
+        "            --side + 0.3 m around the robot): both wheel radii and the wheelbase;\n"
+        "  dynamics: back-and-forth runs and turns in place: mass, yaw inertia, frictions.\n"
+        "The result is printed with its 1-sigma uncertainty, then as a [control.geometry] or\n"
+        "[control.dynamics] TOML fragment. Nothing changes a configuration unless --apply:\n"
+        "then the values are written into the --config file (comments kept; the previous file\n"
+        "kept as PATH.bak) and take effect when racbotd restarts. --from-recording computes\n"
+        "from a recording instead (nothing is driven). Ctrl-C sends Halt.",
+        "examples:\n  racbotctl --config /etc/racbotd/racbotd.toml calibrate odometry\n"
+        "  racbotctl --config /etc/racbotd/racbotd.toml calibrate dynamics --apply\n"
+        "  racbotctl calibrate odometry --from-recording ~/.local/state/racbotd/recordings",
+    )
+    calibrate.add_argument("what", choices=("odometry", "dynamics"), help="what to measure")
+    calibrate.add_argument(
+        "--side", type=float, default=1.0, metavar="M", help="UMBmark square side [m] (1)"
+    )
+    calibrate.add_argument(
+        "--squares", type=int, default=2, metavar="N", help="squares per direction (2)"
+    )
+    calibrate.add_argument("--output", metavar="FILE", help="also write the TOML fragment here")
+    calibrate.add_argument(
+        "--apply", action="store_true", help="write the values into the --config file"
+    )
+    calibrate.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    calibrate.add_argument(
+        "--from-recording", metavar="PATH", help="compute from this recording; drive nothing"
+    )
+    calibrate.add_argument(
+        "--start", type=float, metavar="S", help="with --from-recording: from this time [s]"
+    )
+    calibrate.add_argument(
+        "--end", type=float, metavar="S", help="with --from-recording: up to this time [s]"
+    )
+
     watch = _add_online(
         commands,
         "watch",
@@ -163,6 +204,13 @@ def _add_daemon_commands(commands: argparse._SubParsersAction) -> None:
     watch.add_argument("--json", action="store_true", help="one JSON line per Telemetry")
     watch.add_argument("--count", metavar="N", type=int, help="stop after N updates")
     watch.add_argument("--duration", metavar="S", type=float, help="stop after S seconds")
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    """``calibrate``: imported on use (numpy, scipy and the fits stay out of other commands)."""
+    from racbotd.ctl.calibrate import calibrate_command
+
+    return calibrate_command(args)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -24,6 +24,7 @@ SCENARIO_NAMES = (
     "setvelocity-sequence",
     "model-error",
     "gain-tradeoff",
+    "calibration",
 )
 """The registered names, in report order (the registry checks it agrees)."""
 

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 import struct
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -35,7 +35,7 @@ import protocol
 from racbotd import __version__
 from racbotd.config import RacbotdConfig
 from racbotd.control import Pose
-from racbotd.control.interfaces import ORIGIN
+from racbotd.control.interfaces import ORIGIN, StepOutput
 from racbotd.flight.format import (
     FORMAT_NAME,
     FORMAT_VERSION,
@@ -155,9 +155,14 @@ def run_lockstep(
     schedule: Sequence[Disturbance] = (),
     camera: CameraSettings | None = None,
     open_loop_duty: tuple[float, float] | None = None,
+    commander: Callable[[float, StepOutput], protocol.Command | None] | None = None,
+    stop_when: Callable[[], bool] | None = None,
 ) -> Trace:
     """Run ``duration_s`` of simulated time; ``script`` holds (time [s], command) pairs in
-    time order; ``camera=None`` means no vision at all (odometry only)."""
+    time order; ``camera=None`` means no vision at all (odometry only). ``commander`` is
+    asked after every tick (its time and output) for a command to send then (a calibration's
+    :class:`~racbotd.calibration.runner.ProgramRunner`); ``stop_when``: the run ends early,
+    at a whole half second, once it returns True."""
     config = config if config is not None else RacbotdConfig()
     plant = plant if plant is not None else plant_config_from_control(config.control)
     model: VisionModel | None = None
@@ -197,6 +202,12 @@ def run_lockstep(
             result = sim.command(message)
             refused += isinstance(result, Refused)
             commands.append(_command_record(now, message, result))
+        if commander is not None:
+            message = commander(now, out)
+            if message is not None:
+                result = sim.command(message)
+                refused += isinstance(result, Refused)
+                commands.append(_command_record(now, message, result))
         if override is not None:
             sim.driver.write_pwm(*override)
         packed.append(
@@ -221,7 +232,13 @@ def run_lockstep(
         seed=seed,
         on_tick=on_tick,
     )
-    sim.run(duration_s, record=False)
+    if stop_when is None:
+        sim.run(duration_s, record=False)
+    else:
+        chunk_s, run_s = 0.5, 0.0
+        while run_s < duration_s - 1e-9 and not stop_when():
+            sim.run(min(chunk_s, duration_s - run_s), record=False)
+            run_s += chunk_s
     a = np.frombuffer(b"".join(packed), dtype=float).reshape(-1, _TICK_ROW.size // 8)
     packed.clear()  # the bytes are in `a` now
     recording = _recording(a, vision, commands, override, full_scale, config, seed, duration_s)

@@ -6,6 +6,7 @@ import math
 
 from sim.scenarios_lib import (
     SCENARIO_NAMES,
+    calibration,
     filter_test,
     gain_tradeoff,
     model_error,
@@ -74,6 +75,18 @@ SCENARIOS: dict[str, ScenarioSpec] = {
             gain_tradeoff.METRICS,
             "Near-zero error is possible by raising K_y, but the control becomes 'hard' "
             "with a high overshoot under a physical disturbance.",
+        ),
+        ScenarioSpec(
+            calibration.NAME,
+            "III (parameters), bring-up",
+            "racbotctl calibrate on a robot built unlike its configuration: wheel radii 3 % "
+            "apart and the wheelbase 2 % long (UMBmark squares), mass x1.3 and inertia x0.7 "
+            "(excitation moves).",
+            calibration.run,
+            calibration.METRICS,
+            "The controller needs 'few parameters representative of the physical structure: "
+            "mass, inertia, wheel radius and distance between wheels', and 'measurement errors "
+            "can be present in the extracted parameters' (no method given).",
         ),
     )
 }

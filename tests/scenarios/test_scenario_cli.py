@@ -76,6 +76,13 @@ def test_registry_matches_the_issue_names():
             "inertia_error_light",
             "inertia_error_heavy",
         },
+        "calibration": {
+            "wheel_radius_left_error",
+            "wheel_radius_right_error",
+            "wheelbase_error",
+            "mass_error",
+            "inertia_error",
+        },
     }
     for name, keys in fixed.items():
         assert keys <= {m.key for m in SCENARIOS[name].metrics}, name

@@ -101,3 +101,17 @@ def test_gain_tradeoff_larger_ky_smaller_error_larger_overshoot(scenario_run, se
     # does not overshoot, the hardest leaves a few mm and overshoots by centimetres.
     assert m["final_error_m_ky10"] > 0.02 > 0.008 > m["final_error_m_ky320"]
     assert m["overshoot_m_ky10"] < 0.002 and m["overshoot_m_ky320"] > 0.015
+
+
+def test_calibration_recovers_the_mis_built_robots_geometry_and_dynamics(scenario_run):
+    # One seed (about a minute: 4 UMBmark squares and the excitation moves in lock-step);
+    # racbot-sim scenario calibration --seed 2/3 gives the others.
+    r = scenario_run("calibration", 1)
+    _assert_goals(r)  # the 0.3 % (radii, wheelbase) and 5 % (mass, inertia)
+    m = r.metrics
+    for key in ("wheel_radius_left_error", "wheel_radius_right_error", "wheelbase_error"):
+        assert m[key] < 0.003, key
+    assert m["mass_error"] < 0.05 and m["inertia_error"] < 0.05
+    # The least squares beat the adaptive layer's own estimates on the same run.
+    assert m["mass_error"] < m["adaptive_mass_error"]
+    assert m["inertia_error"] < m["adaptive_inertia_error"]
