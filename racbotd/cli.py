@@ -29,6 +29,12 @@ def _check_config(args: argparse.Namespace) -> int:
     return 0
 
 
+def _hw_check(args: argparse.Namespace) -> int:
+    from racbotd.bringup.hwcheck import hw_check_command
+
+    return hw_check_command(args)
+
+
 STOP_TIMEOUT_S = 5.0
 """A control loop left over by a start that failed is killed after this [s]."""
 SINGLE_THREAD_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
@@ -142,6 +148,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     check.add_argument("path", nargs="?", help="TOML file; omitted: the embedded default")
     check.set_defaults(handler=_check_config)
+    from racbotd.bringup.hwcheck import add_arguments as add_hw_check_arguments
+
+    hw_check = commands.add_parser(
+        "hw-check",
+        help="bring-up: check the card, the wheels' wiring, the watchdog and the kicker "
+        "(robot on blocks, racbotd stopped)",
+        description="Read the card's registers, pulse each wheel both ways, let the watchdog "
+        "trip, pulse the kicker; each check PASS/FAIL with its measured figure and, on a "
+        "FAIL, the config field to change. Exit 0 all passed, 1 a check did not, 2 refused "
+        "(racbotd runs), bad configuration or no card. How to read it: "
+        'HARDWARE.md, "Bring-up: `racbotd hw-check`".',
+    )
+    add_hw_check_arguments(hw_check)
+    hw_check.set_defaults(handler=_hw_check)
     return parser
 
 
