@@ -49,6 +49,8 @@ __all__ = ["apply_fragment", "calibrate_command"]
 
 TELEMETRY_GAP_S = 2.0
 """No Telemetry for this long while driving: the calibration stops (Halt) [s]."""
+FAULT_GRACE_S = 0.5
+"""A fault in Telemetry this soon after a move may predate it (the move clears it) [s]."""
 
 
 def _kind(args: argparse.Namespace) -> tuple[Callable[..., list], Callable[..., Any]]:
@@ -59,13 +61,10 @@ def _kind(args: argparse.Namespace) -> tuple[Callable[..., list], Callable[..., 
         def program(start: tuple[float, float, float]) -> list:
             return square_program(args.side, args.squares, start=start)
 
-        return program, lambda rec, cfg: calibrate_odometry(rec, cfg.control.geometry)
+        return program, calibrate_odometry
     from racbotd.calibration.dynamics import calibrate_dynamics, excitation_program
 
-    return (
-        lambda start: excitation_program(start=start),
-        lambda rec, cfg: calibrate_dynamics(rec, cfg.control),
-    )
+    return lambda start: excitation_program(start=start), calibrate_dynamics
 
 
 def calibrate_command(args: argparse.Namespace) -> int:
@@ -73,20 +72,23 @@ def calibrate_command(args: argparse.Namespace) -> int:
     if args.apply and not args.config:
         raise usage_error("calibrate --apply: give the daemon's --config file to write into")
     program, compute = _kind(args)
-    config = _config(args.config)
+    if args.apply:
+        _config(args.config)  # a file that does not validate is refused before anything moves
     if args.from_recording is not None:
-        recording = _load(args.from_recording)
         start = -math.inf if args.start is None else args.start
         end = math.inf if args.end is None else args.end
+        path = args.from_recording
     else:
         if args.start is not None or args.end is not None:
             raise usage_error("calibrate: --start and --end go with --from-recording")
         path, start, end = asyncio.run(_drive(resolve_target(args), program))
-        recording = _load(path)
+    recording = _load(path, start, end)
     from racbotd.calibration import CalibrationError
 
     try:
-        result = compute(recording_window(recording, start, end), config)
+        # The configuration the run was driven with is the recording's own (its header):
+        # the counts were converted with its radii.
+        result = compute(recording_window(recording, start, end))
     except CalibrationError as exc:
         raise CtlError(f"calibrate {args.what}: {exc}") from None
     fragment = result.toml_fragment()
@@ -117,11 +119,21 @@ def _config(path: str | None) -> Any:
         raise CtlError(str(exc), EXIT_USAGE) from None
 
 
-def _load(path: str) -> Any:
-    from racbotd.flight.format import RecordingError, load_recording
+def _load(path: str, start_s: float, end_s: float) -> Any:
+    """The recording at ``path`` (a file, or a directory's newest run), only the files that
+    hold [start_s, end_s] (a run of many files is not read whole)."""
+    from racbotd.flight.format import RecordingError, load_recording, read_start, recording_files
 
     try:
-        return load_recording(path)
+        files = recording_files(path)
+        starts = [read_start(f)[1] for f in files]
+        keep = [
+            f
+            for i, f in enumerate(files)
+            if (starts[i] is None or starts[i] <= end_s)
+            and (i + 1 >= len(files) or starts[i + 1] is None or starts[i + 1] >= start_s)
+        ]
+        return load_recording(keep or files)
     except (RecordingError, OSError) as exc:
         raise CtlError(f"calibrate: cannot read the recording {path}: {exc}", EXIT_USAGE) from None
 
@@ -160,6 +172,7 @@ async def _drive(
 
 async def _run(client: ControlClient, target: Target, runner: ProgramRunner) -> None:
     """Feed Telemetry to the runner, send what it answers, until done (CtlError if failed)."""
+    sent_s = time.monotonic()  # a fault held from before goes with the first move
     while not runner.done:
         try:
             message = await client.next(TELEMETRY_GAP_S)
@@ -169,16 +182,20 @@ async def _run(client: ControlClient, target: Target, runner: ProgramRunner) -> 
             raise CtlError("calibrate: racbotd closed the connection")
         if not isinstance(message, protocol.Telemetry):
             continue
-        if message.faults:
-            raise CtlError(f"calibrate: the daemon reports a fault: {message.faults[0]}")
+        now = time.monotonic()
+        if message.faults and now - sent_s > FAULT_GRACE_S:
+            # A fault holds the motors at zero until a new plan: the moves cannot go on, and
+            # what was recorded since is not a calibration's run.
+            raise CtlError(
+                f"calibrate: the daemon reports a fault, nothing computed: {message.faults[0]}"
+            )
         p = message.pose
-        move = runner.observe(
-            time.monotonic(), p.x_m, p.y_m, p.heading_rad, message.v_mps, message.w_radps
-        )
+        move = runner.observe(now, p.x_m, p.y_m, p.heading_rad, message.v_mps, message.w_radps)
         if runner.failed is not None:
             raise CtlError(f"calibrate: {runner.failed}")
         if move is not None:
             await command(client, move, target.timeout_s)
+            sent_s = time.monotonic()
             print(
                 f"move {runner.index + 1}/{len(runner.moves)}: setPoint {move.x_m:+.3f} "
                 f"{move.y_m:+.3f} {move.heading_rad or 0.0:+.3f}",
