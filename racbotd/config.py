@@ -1434,25 +1434,63 @@ class SafetyConfig(_Frozen):
         0.25,
         gt=0.0,
         le=5.0,
-        description="A wheel driven hard whose acceleration keeps the opposite sign of its "
-        "torque, its speed error growing, for this long -> fault wheel_runaway_<wheel> [s]. "
-        "Source: tuned (tests/control/test_runaway.py): a wrong sign runs away within "
-        "tenths of a second.",
+        description="A wheel driven hard accelerating against its torque by at least "
+        "runaway_accel_mps2, its speed error growing (or the wheel moving against its "
+        "torque), for this long -> fault wheel_runaway_<wheel> [s]. Source: tuned (python -m "
+        "sim.runaway_margins): a reversed lead or encoder trips 0.30-0.32 s after a command, "
+        "1-4 cm from the start; correctly wired, the paper's scenarios and the demo hold the "
+        "conditions 40 ms at most (a wheel block's onset, the gain-tradeoff's push).",
     )
     stall_time_s: float = Field(
         1.0,
         gt=0.0,
         le=10.0,
-        description="A wheel driven hard whose encoder shows no motion for this long -> fault "
-        "encoder_stalled_<wheel> (blocked wheel, dead or unplugged encoder) [s]. Source: "
-        "tuned: longer than the 0.4 s wheel blocks of setvelocity-disturbed.",
+        description="A wheel driven hard whose encoder speed stays below stall_speed_mps for "
+        "this long -> fault encoder_stalled_<wheel> (blocked wheel, dead or unplugged "
+        "encoder) [s]. Source: tuned (python -m sim.runaway_margins): the 0.4 s wheel blocks "
+        "of setvelocity-disturbed hold the conditions 0.38 s; a dead encoder trips 1.08 s "
+        "after a command, 27 cm from the start.",
     )
     driven_hard_current_fraction: float = Field(
         0.5,
         gt=0.0,
         le=1.0,
-        description="'Driven hard': the wheel's commanded current above this fraction of "
-        "control.motor.max_current_a [-]. Source: tuned.",
+        description="'Driven hard': the wheel's commanded current at least this fraction of "
+        "control.motor.max_current_a [-]. Source: tuned: cruising at 0.3 m/s takes a fifth "
+        "of it on the simulated robot, the start's acceleration up to 93 %; a runaway or a "
+        "stalled wheel is driven at the limit.",
+    )
+    runaway_accel_mps2: float = Field(
+        0.6,
+        gt=0.0,
+        le=100.0,
+        description="Runaway: the wheel's measured rim acceleration against its torque at "
+        "least this [m/s^2]. Source: tuned (python -m sim.runaway_margins): one wheel at "
+        "max_current_a accelerates the configured robot's rim at 1.6 m/s^2 (the simulated "
+        "robot, 20 % heavier: 1.1-1.4 m/s^2 measured in a runaway); the gain-tradeoff's 3 N "
+        "push, which overpowers the motors, nets up to 0.4 m/s^2 against them (0.4 here "
+        "holds the conditions 0.96 of runaway_time_s, 0.6 0.16).",
+    )
+    stall_speed_mps: float = Field(
+        0.005,
+        gt=0.0,
+        le=1.0,
+        description="Stall: the wheel's encoder speed below this [m/s], from its exact count "
+        "travels over 20 ms windows (not the speed tracker, whose model input keeps a frozen "
+        "counter reading 20-40 mm/s while driven). Source: design: one count (24.8 um) in "
+        "20 ms is 1.2 mm/s, so 5 mm/s is a wheel that moved fewer than 5 counts, and an "
+        "encoder toggling on an edge stays far below it.",
+    )
+    stall_desired_speed_mps: float = Field(
+        0.1,
+        gt=0.0,
+        le=10.0,
+        description="Stall: only a wheel asked to move, its desired rim speed at least this "
+        "[m/s]: one held still on purpose (a setPoint held against a pull) is driven hard at "
+        "zero speed too. Source: design (python -m sim.runaway_margins): the velocity loop "
+        "holds a force F asking F / (m k_v), 0.067 m/s at the motors' full 2 N (measured: "
+        "0.04 m/s at most holding against 1.2-1.9 N), while a blocked wheel is asked 0.3 m/s "
+        "and more (setvelocity-disturbed).",
     )
 
 

@@ -16,20 +16,24 @@ Per tick (:meth:`HardCore.tick`), in this order:
    controlled stop);
 3. latch and read the counters; the control step (odometry composed with the correction,
    the plan's reference, Kanayama / point law, envelope, adaptive dynamics, motor block);
-4. the card's watchdog checked; PWM written (zero while a fault holds), kicker bit, watchdog
-   reloaded;
+4. the card's watchdog checked; the runaway monitor fed the step's output
+   (:class:`~racbotd.control.runaway.RunawayMonitor`, ``safety.runaway_protection``: a
+   wheel running away or stalled enters the fault); PWM written (zero while a fault holds:
+   from the tick that found it), kicker bit, watchdog reloaded;
 5. a :class:`~racbotd.realtime.records.TickInputs` and the step's output for the record.
 
 :meth:`HardCore.halt` is the one path that acts at once, between ticks: PWM cleared on the
 card, plan halted, kick dropped.
 
-Faults: an exception in a tick, or the card's watchdog found tripped, clears the PWM first
-and holds it at zero (odometry still integrated, the watchdog still reloaded) until a new
-plan clears it (the card is configured again and the step restarts, adaptive estimates
-kept). If clearing the PWM itself fails the core stops touching the card: its watchdog cuts
-the bridges. Which card access failed is known from the stage the tick was in, not from
-tracebacks (a replay raises at the same stage): each stage is the name of the
-:class:`~racbotd.fpga.driver.CardDriver` method about to be called.
+Faults: an exception in a tick, the card's watchdog found tripped, or a wheel's runaway or
+stall (``wheel_runaway_<wheel>``, ``encoder_stalled_<wheel>``: CONTROL.md, "Runaway and
+stall protection") clears the PWM first and holds it at zero (odometry still integrated,
+the watchdog still reloaded) until a new plan clears it (the card is configured again and
+the step restarts, adaptive estimates kept, the runaway monitor reset). If clearing the PWM
+itself fails the core stops touching the card: its watchdog cuts the bridges. Which card
+access failed is known from the stage the tick was in, not from tracebacks (a replay raises
+at the same stage): each stage is the name of the :class:`~racbotd.fpga.driver.CardDriver`
+method about to be called.
 
 What happened leaves as :attr:`HardCore.events` (``[name, time_s, ...]`` lists, the
 ``EVENTS`` of :mod:`racbotd.realtime.records`), for the shell to send.
@@ -42,6 +46,7 @@ from collections.abc import Callable
 from typing import Any
 
 from racbotd.control.interfaces import Pose, Reference, ReferenceSource, StepMode, StepOutput
+from racbotd.control.runaway import RunawayMonitor
 from racbotd.control.step import ControlStep
 from racbotd.fpga.driver import CardDriver
 from racbotd.motion.plan import HALT, IDLE_PLAN, Plan, PlanSampler, decode_plan, encode_plan
@@ -79,6 +84,10 @@ class HardCore:
         self.step = ControlStep(control, self.odometry)
         self._deadman_s = float(config.safety.command_timeout_s)
         self._soft_timeout_s = float(config.safety.soft_timeout_s)
+        self.runaway = RunawayMonitor(config.safety, control)
+        """Each wheel's torque against its motion (fed only with safety.runaway_protection;
+        its :meth:`~racbotd.control.runaway.RunawayMonitor.peaks` are the run's margins)."""
+        self._runaway_on = bool(config.safety.runaway_protection)
         self._sampler: PlanSampler | _SourceSampler = PlanSampler(IDLE_PLAN)
         self.plan_id = 0
         self.correction_id = 0
@@ -103,6 +112,7 @@ class HardCore:
         self.driver.configure()
         c_l, c_r = self._counts = self.driver.latch_and_read_counts()
         self.step.reset(c_l, c_r, now_s)
+        self.runaway.reset()
         self._last_soft_s = now_s
         self._event("started", now_s, c_l, c_r)
         self._event("snapshot", now_s, self.state())  # the first recording file opens here
@@ -210,6 +220,11 @@ class HardCore:
                     "PWM was cut",
                     now_s,
                 )
+            if self._runaway_on and self.fault_reason is None:
+                odo = self.odometry
+                runaway = self.runaway.check(out, odo.d_left_m, odo.d_right_m)
+                if runaway is not None:
+                    self._enter_fault(runaway, now_s)  # PWM cleared, and zero written below
             if self.fault_reason is None:
                 self._stage = "write_pwm"
                 driver.write_pwm(out.pwm_word_left, out.pwm_word_right)
@@ -359,6 +374,7 @@ class HardCore:
             self._event("fault_clear_failed", now_s, plan_id, self.fault_reason)
             return False
         self.step.reset(c_l, c_r, now_s, pose=None, reset_adaptation=False)
+        self.runaway.reset()
         self._event("fault_cleared", now_s, plan_id, self.fault_reason, c_l, c_r)
         self.fault_reason = None
         return True
@@ -384,6 +400,7 @@ class HardCore:
             "last_soft_s": self._last_soft_s,
             "glitches_seen": self._glitches_seen,
             "counts": list(self._counts),
+            "runaway": self.runaway.state(),
             "offered_plan": None
             if self._offered_plan is None
             else [self._offered_plan[0], encode_plan(self._offered_plan[1])],
@@ -408,6 +425,11 @@ class HardCore:
         self._last_soft_s = state["last_soft_s"]
         self._glitches_seen = state["glitches_seen"]
         self._counts = (state["counts"][0], state["counts"][1])
+        runaway = state.get("runaway")  # absent from recordings made before the monitor
+        if runaway is None:
+            self.runaway.reset()
+        else:
+            self.runaway.restore(runaway)
         plan = state["offered_plan"]
         self._offered_plan = None if plan is None else (plan[0], decode_plan(plan[1]))
         corr = state["offered_correction"]
