@@ -28,6 +28,7 @@ PROVIDED_BY = {
     "pydantic": "pydantic",
     "scipy": "scipy",
     "tomli_w": "tomli-w",
+    "tomlkit": "tomlkit",
     "uvloop": "uvloop",
     "matplotlib": "matplotlib",
 }
