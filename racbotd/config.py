@@ -53,11 +53,22 @@ __all__ = [
     "VisionClockConfig",
     "VisionNoiseConfig",
     "WiringFault",
+    "wheel_radii",
 ]
 
 
 class _Frozen(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
+
+
+def wheel_radii(model: BaseModel) -> tuple[float, float]:
+    """(left, right) radius [m] of a model with ``wheel_radius_m`` and the optional per-wheel
+    ``wheel_radius_left_m`` / ``wheel_radius_right_m`` (unset: the common one): the rule of
+    the controller's geometry and of the simulated plant's drivetrain alike."""
+    common = model.wheel_radius_m  # type: ignore[attr-defined]
+    left = model.wheel_radius_left_m  # type: ignore[attr-defined]
+    right = model.wheel_radius_right_m  # type: ignore[attr-defined]
+    return (common if left is None else left, common if right is None else right)
 
 
 class RobotGeometryConfig(_Frozen):
@@ -100,14 +111,12 @@ class RobotGeometryConfig(_Frozen):
     @property
     def radius_left_m(self) -> float:
         """The left wheel's radius in use [m]."""
-        r = self.wheel_radius_left_m
-        return self.wheel_radius_m if r is None else r
+        return wheel_radii(self)[0]
 
     @property
     def radius_right_m(self) -> float:
         """The right wheel's radius in use [m]."""
-        r = self.wheel_radius_right_m
-        return self.wheel_radius_m if r is None else r
+        return wheel_radii(self)[1]
 
     @property
     def mean_radius_m(self) -> float:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from racbotd.config import ControlConfig
+from racbotd.config import ControlConfig, wheel_radii
 
 __all__ = [
     "BodyModel",
@@ -101,14 +101,12 @@ class DrivetrainModel(_Frozen):
     @property
     def radius_left_m(self) -> float:
         """The left wheel's radius [m]."""
-        r = self.wheel_radius_left_m
-        return self.wheel_radius_m if r is None else r
+        return wheel_radii(self)[0]
 
     @property
     def radius_right_m(self) -> float:
         """The right wheel's radius [m]."""
-        r = self.wheel_radius_right_m
-        return self.wheel_radius_m if r is None else r
+        return wheel_radii(self)[1]
 
     wheel_inertia_kgm2: float = Field(
         1.35e-5,

@@ -34,6 +34,7 @@ import protocol
 from racbotd.config_file import parse_config
 from sim import demo as _demo
 from sim.lockstep import Lockstep
+from sim.scenarios_lib import SCENARIO_NAMES
 from sim.scenarios_lib import _runner as _scenario_runner
 
 __all__ = [
@@ -47,15 +48,9 @@ __all__ = [
     "wiring_trip",
 ]
 
-PAPER_SCENARIOS = (
-    "filter-test",
-    "setpoint",
-    "setvelocity-disturbed",
-    "setvelocity-sequence",
-    "model-error",
-    "gain-tradeoff",
-)
-"""The paper-reproduction scenarios watched (``racbot-sim scenario NAME``), then the demo."""
+PAPER_SCENARIOS = SCENARIO_NAMES
+"""The lock-step scenarios watched (``racbot-sim scenario NAME``, calibration included),
+then the demo."""
 
 WIRING_FAULTS = (
     "pwm_inverted_left",
