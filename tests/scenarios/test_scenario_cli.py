@@ -90,15 +90,16 @@ def test_registry_matches_the_issue_names():
 
 @pytest.mark.slow
 def test_scenario_json_is_one_object_with_the_fixed_keys(scenario_run):
-    result = _sim("scenario", "setpoint", "--seed", "2", "--json")
+    # setvelocity-disturbed: a cheap scenario whose seed 2 the metric tests run anyway.
+    result = _sim("scenario", "setvelocity-disturbed", "--seed", "2", "--json")
     assert result.returncode == 0, result.stderr
     lines = result.stdout.splitlines()
     assert len(lines) == 1
     payload = json.loads(lines[0])
-    assert payload["scenario"] == "setpoint" and payload["seed"] == 2
-    assert payload.keys() >= SETPOINT_KEYS
+    assert payload["scenario"] == "setvelocity-disturbed" and payload["seed"] == 2
+    assert payload.keys() >= {m.key for m in SCENARIOS["setvelocity-disturbed"].metrics}
     # Deterministic: the process computes what the library computes for the same seed.
-    expected = json_metrics(scenario_run("setpoint", 2).metrics)
+    expected = json_metrics(scenario_run("setvelocity-disturbed", 2).metrics)
     assert {k: payload[k] for k in expected} == expected
 
 
