@@ -74,6 +74,7 @@ from scipy.signal import butter, sosfiltfilt
 
 import protocol
 from racbotd.calibration.errors import CalibrationError
+from racbotd.calibration.report import json_ready, toml_fragment
 from racbotd.control.conventions import wrap_angle
 from racbotd.control.interfaces import StepMode
 from racbotd.flight.format import Recording
@@ -287,21 +288,21 @@ class DynamicsCalibration:
         params: dict[str, dict[str, float | None]] = {}
         for value, sigma, adaptive in self._PARAMETERS:
             entry: dict[str, float | None] = {
-                "value": _json_float(getattr(self, value)),
-                "sigma": _json_float(getattr(self, sigma)),
-                "relative_sigma": _json_float(self.relative_sigma(value)),
+                "value": json_ready(getattr(self, value)),
+                "sigma": json_ready(getattr(self, sigma)),
+                "relative_sigma": json_ready(self.relative_sigma(value)),
             }
             if adaptive is not None:
-                entry["adaptive"] = _json_float(getattr(self.adaptive, adaptive))
+                entry["adaptive"] = json_ready(getattr(self.adaptive, adaptive))
             if value in self._CONFIGURED:
-                entry["adaptive_relative_difference"] = _json_float(self.adaptive_difference(value))
-                entry["configured"] = _json_float(getattr(self.configured, value))
+                entry["adaptive_relative_difference"] = json_ready(self.adaptive_difference(value))
+                entry["configured"] = json_ready(getattr(self.configured, value))
             params[value] = entry
         return {
             "parameters": params,
             "fit": {
-                "r2_linear": _json_float(self.r2_linear),
-                "r2_angular": _json_float(self.r2_angular),
+                "r2_linear": json_ready(self.r2_linear),
+                "r2_angular": json_ready(self.r2_angular),
                 "ticks_total": self.ticks_total,
                 "ticks_linear": self.ticks_linear,
                 "ticks_angular": self.ticks_angular,
@@ -312,7 +313,7 @@ class DynamicsCalibration:
                 "torque_source": self.torque_source,
                 "speed_source": self.speed_source,
             },
-            "adaptive_time_s": _json_float(self.adaptive.time_s),
+            "adaptive_time_s": json_ready(self.adaptive.time_s),
         }
 
     def summary_lines(self) -> list[str]:
@@ -370,30 +371,18 @@ class DynamicsCalibration:
                 "N*m/(rad/s)",
             ),
         ]
-        lines = [
-            "# racbotctl calibrate dynamics: least squares over "
-            f"{self.ticks_linear} (linear) and {self.ticks_angular} (angular) ticks, "
-            f"R^2 {self.r2_linear:.4f} and {self.r2_angular:.4f}",
-            "[control.dynamics]",
-        ]
+        written = []
         for key, value, sigma, unit in rows:
-            written = max(value, 0.0)
-            note = f"  # {value:.6g} +- {sigma:.2g} {unit} (1 sigma)"
-            if written != value:
+            note = f"{value:.6g} +- {sigma:.2g} {unit} (1 sigma)"
+            if value < 0.0:
                 note += ", fitted below 0: written as 0"
-            lines.append(f"{key} = {_toml_float(written)}{note}")
-        return "\n".join(lines) + "\n"
-
-
-def _toml_float(x: float) -> str:
-    """``x`` to 6 significant digits as a TOML float (never an integer literal)."""
-    s = f"{x:.6g}"
-    return s if any(c in s for c in ".en") else s + ".0"
-
-
-def _json_float(x: float) -> float | None:
-    """A float for JSON (None for NaN or an infinity)."""
-    return float(x) if math.isfinite(x) else None
+            written.append((key, max(value, 0.0), note))
+        heading = (
+            "racbotctl calibrate dynamics: least squares over "
+            f"{self.ticks_linear} (linear) and {self.ticks_angular} (angular) ticks, "
+            f"R^2 {self.r2_linear:.4f} and {self.r2_angular:.4f}"
+        )
+        return toml_fragment("control.dynamics", written, heading)
 
 
 # --- the estimate ---------------------------------------------------------------------------

@@ -98,6 +98,7 @@ from scipy.optimize import least_squares
 
 import protocol
 from racbotd.calibration.errors import CalibrationError
+from racbotd.calibration.report import json_ready, toml_fragment
 from racbotd.calibration.runner import RestCriteria
 from racbotd.config import RobotGeometryConfig
 from racbotd.control.conventions import wrap_angle
@@ -920,11 +921,6 @@ def umbmark(
 
 
 # --- the result -------------------------------------------------------------------------------
-def _sig6(value: float) -> float:
-    """``value`` rounded to 6 significant digits."""
-    return float(f"{value:.6g}")
-
-
 @dataclass(frozen=True)
 class OdometryCalibration:
     """The calibrated geometry, its 1-sigma, and the classic UMBmark figures beside it."""
@@ -975,18 +971,18 @@ class OdometryCalibration:
 
     def as_dict(self) -> dict[str, Any]:
         """Every field as JSON-ready values (tuples as lists, no NaN)."""
-        return _json_ready(asdict(self))
+        return json_ready(asdict(self))
 
     def toml_fragment(self) -> str:
         """The ``[control.geometry]`` lines to merge into racbotd's configuration."""
-        values = (
-            ("wheel_radius_left_m", self.wheel_radius_left_m),
-            ("wheel_radius_right_m", self.wheel_radius_right_m),
-            ("wheelbase_m", self.wheelbase_m),
+        return toml_fragment(
+            "control.geometry",
+            (
+                ("wheel_radius_left_m", self.wheel_radius_left_m, None),
+                ("wheel_radius_right_m", self.wheel_radius_right_m, None),
+                ("wheelbase_m", self.wheelbase_m, None),
+            ),
         )
-        lines = ["[control.geometry]"]
-        lines += [f"{name} = {_sig6(value)!r}" for name, value in values]
-        return "\n".join(lines) + "\n"
 
     def summary_lines(self) -> list[str]:
         """The result for a person: each value with its 1-sigma, then UMBmark's."""
@@ -1040,19 +1036,6 @@ class OdometryCalibration:
                 " over the mean wheel scale"
             )
         return lines
-
-
-def _json_ready(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _json_ready(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_json_ready(v) for v in value]
-    if isinstance(value, float | np.floating):
-        v = float(value)
-        return v if math.isfinite(v) else None
-    if isinstance(value, np.integer):
-        return int(value)
-    return value
 
 
 def _geometry_of(recording: Recording) -> RobotGeometryConfig:

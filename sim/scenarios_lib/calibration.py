@@ -25,7 +25,6 @@ import numpy as np
 from racbotd.calibration.runner import ProgramRunner
 from racbotd.config import RacbotdConfig
 from racbotd.control.interfaces import StepOutput
-from racbotd.flight.format import Recording
 from sim.plant_config import (
     PlantConfig,
     effective_inertia_kgm2,
@@ -127,10 +126,6 @@ def run_program(
     return trace, runner
 
 
-def _recording(trace: Trace, title: str) -> Recording:
-    return trace.overview(title)
-
-
 def run(seed: int) -> ScenarioResult:
     """Both calibrations on their mis-built robots; the seed drives camera noise and counters."""
     from racbotd.calibration.dynamics import calibrate_dynamics, excitation_program
@@ -148,7 +143,7 @@ def run(seed: int) -> ScenarioResult:
         wheel_radius_right_factor=WHEEL_RADIUS_RIGHT_FACTOR,
     )
     trace, _ = run_program(square_program(), config, plant, seed * 10)
-    odometry = _recording(trace, "calibrate odometry: UMBmark squares")
+    odometry = trace.overview("calibrate odometry: UMBmark squares")
     result = calibrate_odometry(odometry, config.control.geometry)
     d = plant.drivetrain
     true_l, true_r, true_b = d.radius_left_m, d.radius_right_m, plant.body.wheelbase_m
@@ -175,7 +170,7 @@ def run(seed: int) -> ScenarioResult:
         config.control, mass_factor=MASS_FACTOR, inertia_factor=INERTIA_FACTOR
     )
     trace, _ = run_program(excitation_program(), config, plant, seed * 10 + 1)
-    dynamics = _recording(trace, "calibrate dynamics: excitation moves")
+    dynamics = trace.overview("calibrate dynamics: excitation moves")
     fit = calibrate_dynamics(dynamics, config.control)
     m_true, i_true = effective_mass_kg(plant), effective_inertia_kgm2(plant)
     metrics["mass_error"] = abs(fit.mass_kg / m_true - 1.0)
@@ -192,15 +187,9 @@ def run(seed: int) -> ScenarioResult:
         dyn_i_true=np.full_like(trace.t_s, i_true * 100.0),
         dyn_i_fit=np.full_like(trace.t_s, fit.inertia_kgm2 * 100.0),
     )
-    for key, bound in (
-        ("wheel_radius_left_error", 0.003),
-        ("wheel_radius_right_error", 0.003),
-        ("wheelbase_error", 0.003),
-        ("mass_error", 0.05),
-        ("inertia_error", 0.05),
-    ):
-        if metrics[key] >= bound:
-            notes.append(f"{key} {metrics[key]:.4f} misses its bound {bound:g}")
+    for spec in METRICS:
+        if spec.goal is not None and not spec.goal.holds(metrics[spec.key]):
+            notes.append(f"{spec.key} {metrics[spec.key]:.4f} misses its goal {spec.goal}")
     plots = (
         PlotSpec(
             "calibration",
