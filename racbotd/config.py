@@ -29,6 +29,7 @@ __all__ = [
     "DynamicsConfig",
     "EncoderConfig",
     "EstimatorConfig",
+    "FoxgloveConfig",
     "FpgaConfig",
     "GatingConfig",
     "InitialPoseConfig",
@@ -1575,6 +1576,36 @@ class TelemetryConfig(_Frozen):
     )
 
 
+class FoxgloveConfig(_Frozen):
+    """The live Foxglove view: a Foxglove WebSocket server on the soft side (foxglove-sdk,
+    ``pip install racbotd[foxglove]``), publishing the channels of ``racbotctl export``
+    with each Telemetry (``telemetry.rate_hz``). Off by default; it never touches the
+    control loop (another process), and it has no authentication: keep it on loopback or
+    on a network you trust."""
+
+    enabled: bool = Field(
+        False, description="Serve the live Foxglove WebSocket [-]. Source: assumption."
+    )
+    host: str = Field(
+        "127.0.0.1",
+        min_length=1,
+        description="Address the server listens on [-] (0.0.0.0: every interface, the "
+        "robot's Wi-Fi included). Source: assumption: a viewer on the robot or through ssh -L.",
+    )
+    port: int = Field(
+        8765,
+        ge=1,
+        le=65535,
+        description="TCP port of the server [-]. Source: Foxglove's default WebSocket port.",
+    )
+    topic_prefix: str = Field(
+        "/racbot",
+        pattern=r"^(/[A-Za-z0-9_]+)+$",
+        description="Prefix of every topic but /field, and of the robot's frame ids [-] "
+        "(the team program uses /robot<id>). Source: assumption.",
+    )
+
+
 WiringFault = Literal[
     "pwm_inverted_left",
     "pwm_inverted_right",
@@ -1690,6 +1721,7 @@ class RacbotdConfig(_Frozen):
     safety: SafetyConfig = Field(default_factory=SafetyConfig)
     telemetry: TelemetryConfig = Field(default_factory=TelemetryConfig)
     recorder: RecorderConfig = Field(default_factory=RecorderConfig)
+    foxglove: FoxgloveConfig = Field(default_factory=FoxgloveConfig)
 
     protocol: ProtocolConfig = Field(default_factory=ProtocolConfig)
     control: ControlConfig = Field(default_factory=ControlConfig)
@@ -1698,6 +1730,16 @@ class RacbotdConfig(_Frozen):
     motion: MotionConfig = Field(default_factory=MotionConfig)
     kicker: KickerConfig = Field(default_factory=KickerConfig)
     sim: SimBackendConfig = Field(default_factory=SimBackendConfig)
+
+    @model_validator(mode="after")
+    def _foxglove_has_telemetry(self) -> RacbotdConfig:
+        """The live view publishes with each Telemetry: it needs a telemetry rate."""
+        if self.foxglove.enabled and self.telemetry.rate_hz <= 0.0:
+            raise ValueError(
+                "foxglove.enabled = true publishes with each Telemetry, but telemetry.rate_hz "
+                "= 0 sends none: set telemetry.rate_hz > 0 (e.g. 10) or foxglove.enabled = false"
+            )
+        return self
 
     @model_validator(mode="after")
     def _network_links_authenticated(self) -> RacbotdConfig:

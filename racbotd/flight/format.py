@@ -80,6 +80,7 @@ __all__ = [
     "Recording",
     "RecordingError",
     "VisionRecord",
+    "field_dtype",
     "iter_file",
     "load_recording",
     "read_header",
@@ -324,9 +325,9 @@ def tick_columns(rows: list[list[Any]] | np.ndarray, first: int = 1) -> dict[str
         if name in columns:
             continue  # the output's time_s: the inputs' already
         if isinstance(rows, np.ndarray):
-            columns[name] = rows[:, i].astype(_dtype(name))
+            columns[name] = rows[:, i].astype(field_dtype(name))
         else:
-            columns[name] = np.array([r[i] for r in rows], dtype=_dtype(name))
+            columns[name] = np.array([r[i] for r in rows], dtype=field_dtype(name))
     return columns
 
 
@@ -357,7 +358,8 @@ _BOOLEANS = frozenset(
 )
 
 
-def _dtype(name: str) -> type:
+def field_dtype(name: str) -> type:
+    """The numpy type of a tick field's column: int64, bool or float64."""
     if name in _INTEGERS:
         return np.int64
     if name in _BOOLEANS:

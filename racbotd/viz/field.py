@@ -13,6 +13,17 @@ from matplotlib.axes import Axes
 from matplotlib.colors import to_rgb
 from matplotlib.patches import Arc, Circle, Ellipse, Polygon, Rectangle, Wedge
 
+from racbotd.field_geometry import (
+    CENTER_CIRCLE_RADIUS_M,
+    DEFENSE_DEPTH_M,
+    DEFENSE_WIDTH_M,
+    FIELD_BOUNDARY_M,
+    FIELD_LENGTH_M,
+    FIELD_WIDTH_M,
+    GOAL_DEPTH_M,
+    GOAL_WIDTH_M,
+    ROBOT_SIZE_M,
+)
 from racbotd.viz.series import covariance_ellipse
 
 __all__ = [
@@ -24,21 +35,6 @@ __all__ = [
     "draw_field",
     "robot_patch",
 ]
-
-# RoboCup SSL rules (2023), Division B: 9 m x 6 m between the field lines, 0.3 m run-off
-# beyond them, goals 1 m wide, defence areas 1 m x 2 m, centre circle 0.5 m radius. The
-# paper's robots played the smaller fields of their time; only the outline is drawn, so any
-# size works: change these for another field.
-FIELD_LENGTH_M = 9.0
-FIELD_WIDTH_M = 6.0
-FIELD_BOUNDARY_M = 0.3
-GOAL_WIDTH_M = 1.0
-GOAL_DEPTH_M = 0.18
-DEFENSE_DEPTH_M = 1.0
-DEFENSE_WIDTH_M = 2.0
-CENTER_CIRCLE_RADIUS_M = 0.5
-ROBOT_SIZE_M = 0.18
-"""SSL maximum robot diameter [m]: the length of the pose triangle."""
 
 FIELD_COLOR = "#3a7d44"
 RUNOFF_COLOR = "#2f6b38"
