@@ -13,6 +13,7 @@ import re
 from collections.abc import Callable
 
 import racbotd.flight.cli
+import racbotd.foxglove.cli
 import racbotd.viz.cli
 from racbotd._cli_common import make_parser
 from racbotd.ctl import codec_tools, monitor, motion
@@ -259,5 +260,6 @@ def build_parser() -> argparse.ArgumentParser:
     decode.set_defaults(handler=codec_tools.decode_command)
     _add_daemon_commands(commands)
     racbotd.flight.cli.add_commands(commands)
+    racbotd.foxglove.cli.add_commands(commands)
     racbotd.viz.cli.add_commands(commands)
     return parser

@@ -83,6 +83,7 @@ __all__ = [
     "field_dtype",
     "iter_file",
     "load_recording",
+    "observation",
     "read_header",
     "read_start",
     "recording_files",
@@ -197,7 +198,10 @@ def read_start(path: str) -> tuple[dict[str, Any], float | None]:
     """The header of one recording file and the time of its opening snapshot (None when the
     file holds no snapshot yet); RecordingError if it is not a recording."""
     objects = iter_file(path)
-    header = _check_header(next(objects, None), path)
+    first = next(objects, None)
+    if first is None:
+        raise RecordingError(f"{path}: empty file, not a flight recording")
+    header = _check_header(first, path)
     snapshot = next(objects, None)
     is_snapshot = isinstance(snapshot, list) and len(snapshot) > 1 and snapshot[0] == "S"
     return header, float(snapshot[1]) if is_snapshot else None
@@ -291,7 +295,7 @@ def load_recording(path: str | list[str]) -> Recording:
         elif kind == "C":
             commands.append(CommandRecord(rec[1], rec[2], rec[3], rec[4], rec[5]))
         elif kind == "V":
-            vision.append(VisionRecord(rec[1], rec[2], _observation(rec[2], robot_id)))
+            vision.append(VisionRecord(rec[1], rec[2], observation(rec[2], robot_id)))
         elif kind == "U":
             pose = (float(rec[3]), float(rec[4]), float(rec[5]))
             vision.append(VisionRecord(rec[1], {"capture_time_s": rec[2]}, pose))
@@ -367,7 +371,9 @@ def field_dtype(name: str) -> type:
     return np.float64
 
 
-def _observation(frame: dict[str, Any], robot_id: int) -> tuple[float, float, float] | None:
+def observation(frame: dict[str, Any], robot_id: int) -> tuple[float, float, float] | None:
+    """The pose a camera frame's wire map gives robot ``robot_id`` (None: not seen, or not
+    finite)."""
     for obs in frame.get("observations", ()):
         if obs.get("robot_id") == robot_id:
             x, y, h = obs.get("x_m"), obs.get("y_m"), obs.get("heading_rad")

@@ -41,7 +41,7 @@ import math
 import os
 import struct
 from collections import Counter, deque
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -294,10 +294,15 @@ class ReplayReport:
         return "\n".join(lines)
 
 
-def replay_recording(path: str | list[str]) -> ReplayReport:
+Observer = Callable[[Index, list[Any], SoftCore], None]
+"""Called with every record after the replay has handled it (the header, ``N`` and ``S``
+records excepted) and the soft core as the record left it (``racbotctl export``)."""
+
+
+def replay_recording(path: str | list[str], observer: Observer | None = None) -> ReplayReport:
     """Replay a recording file, the files of one run, or a directory's newest run (file by
     file, each from its own snapshot; see the module docstring). RecordingError: not a
-    readable recording of this format."""
+    readable recording of this format. ``observer`` sees each record as it is replayed."""
     files = recording_files(path) if isinstance(path, str) else list(path)
     if not files:
         raise RecordingError(f"{path}: no recording files")
@@ -311,7 +316,7 @@ def replay_recording(path: str | list[str]) -> ReplayReport:
         if snapshot[0] != "S" or len(snapshot) < 3 or not isinstance(snapshot[2], dict):
             raise RecordingError(f"{name}: the first record is not a snapshot")
         if replay is None:
-            replay = _Replay(_config(header, name), header, files)
+            replay = _Replay(_config(header, name), header, files, observer)
         elif header.get("run_id") != replay.run_id:
             raise RecordingError(
                 "the files are of different daemon runs: replay the files of one run"
@@ -370,8 +375,11 @@ class _Stream:
 class _Replay:
     """Both cores and the comparisons; one per replay."""
 
-    def __init__(self, config: Any, header: dict[str, Any], files: list[str]) -> None:
+    def __init__(
+        self, config: Any, header: dict[str, Any], files: list[str], observer: Observer | None
+    ) -> None:
         self.config = config
+        self.observer = observer
         self.run_id = header.get("run_id")
         self.report = ReplayReport(files=files, recorded_version=str(header.get("racbotd_version")))
         self.driver = ReplayDriver()
@@ -437,6 +445,8 @@ class _Replay:
             elif kind == "S":
                 raise RecordingError(f"{index[0]} record {index[1]}: a second snapshot")
             # "G": the true pose, not an input.
+            if self.observer is not None and kind != "N":
+                self.observer(index, rec, self.soft)
         self._end_file(None)
         self._continuing = True
 
