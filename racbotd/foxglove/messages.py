@@ -76,6 +76,7 @@ __all__ = [
     "pose_in_frame",
     "telemetry_messages",
     "tick_message",
+    "time_ns",
 ]
 
 FIELD_FRAME = "field"
@@ -150,7 +151,8 @@ def channel_specs(prefix: str) -> list[ChannelSpec]:
 
 
 # --- helpers ------------------------------------------------------------------------------------
-def _ns(time_s: float, clock_offset_s: float) -> int:
+def time_ns(time_s: float, clock_offset_s: float) -> int:
+    """A daemon time [s] as a log time: Unix nanoseconds (never negative)."""
     return max(round((time_s + clock_offset_s) * 1e9), 0)
 
 
@@ -183,7 +185,7 @@ def pose_in_frame(ns: int, x_m: float, y_m: float, h_rad: float) -> PoseInFrame:
 # --- the field ----------------------------------------------------------------------------------
 def field_message(time_s: float, clock_offset_s: float) -> Out:
     """/field: the field's lines and carpet (SSL Division B, :mod:`racbotd.field_geometry`)."""
-    ns = _ns(time_s, clock_offset_s)
+    ns = time_ns(time_s, clock_offset_s)
     white = _color("#ffffff")
     half_l, half_w = fg.FIELD_LENGTH_M / 2.0, fg.FIELD_WIDTH_M / 2.0
     lines: list[LinePrimitive] = []
@@ -227,7 +229,7 @@ def field_message(time_s: float, clock_offset_s: float) -> Out:
 def tick_message(channels: Channels, values: Sequence[Any], clock_offset_s: float) -> Out:
     """P/tick from a tick's fields in :func:`schemas.tick_field_names` order."""
     tick = schemas.Tick(**dict(zip(_TICK_NAMES, values, strict=True)))
-    return Out(channels.topic("tick"), _ns(tick.time_s, clock_offset_s), tick)
+    return Out(channels.topic("tick"), time_ns(tick.time_s, clock_offset_s), tick)
 
 
 def command_message(
@@ -240,7 +242,7 @@ def command_message(
     clock_offset_s: float,
 ) -> list[Out]:
     """P/command for a command and its answer (and a P/log line when it was refused)."""
-    ns = _ns(time_s, clock_offset_s)
+    ns = time_ns(time_s, clock_offset_s)
     kind = str(message.get("type", "?"))
     seq = message.get("seq")
     record = schemas.Command(
@@ -267,7 +269,7 @@ def camera_message(
     clock_offset_s: float,
 ) -> list[Out]:
     """P/camera for a camera frame (and P/vision_pose when it saw this robot)."""
-    ns = _ns(receive_s, clock_offset_s)
+    ns = time_ns(receive_s, clock_offset_s)
     x, y, h = pose if pose is not None else (math.nan, math.nan, math.nan)
     record = schemas.CameraFrame(
         receive_s=receive_s,
@@ -289,7 +291,7 @@ def camera_message(
 def event_messages(channels: Channels, event: list[Any], clock_offset_s: float) -> list[Out]:
     """P/event and a P/log line for a control-loop event ``[name, time_s, ...]``."""
     name, time_s = str(event[0]), float(event[1])
-    ns = _ns(time_s, clock_offset_s)
+    ns = time_ns(time_s, clock_offset_s)
     fields = json.dumps(event[2:], default=repr)
     level = Log.ERROR if name in ("fault", "card_dead") else Log.INFO
     record = schemas.Event(time_s=time_s, name=name, fields_json=fields)
@@ -314,7 +316,7 @@ def telemetry_messages(
     """P/telemetry, P/odometry, P/pose, P/tf, P/scene from one Telemetry snapshot; with
     ``observations`` also P/true_pose and P/vision_pose from the snapshot (the export writes
     those from the recorded camera frames and true poses instead, every one)."""
-    ns = _ns(tel.stamp_s, clock_offset_s)
+    ns = time_ns(tel.stamp_s, clock_offset_s)
     stamp = _stamp(ns)
     pose = tel.pose
     x, y, h = pose.x_m, pose.y_m, pose.heading_rad
