@@ -31,6 +31,10 @@ PROVIDED_BY = {
     "tomlkit": "tomlkit",
     "uvloop": "uvloop",
     "matplotlib": "matplotlib",
+    "mcap": "mcap",
+    "mcap_protobuf": "mcap-protobuf-support",
+    "foxglove_schemas_protobuf": "foxglove-schemas-protobuf",
+    "foxglove": "foxglove-sdk",
 }
 FIRST_PARTY = {"racbotd", "protocol", "sim", "tests"}
 
@@ -87,7 +91,8 @@ def test_the_product_never_imports_the_simulator():
 
 def test_every_third_party_import_is_a_declared_dependency():
     declared = _names(ROOT_PROJECT["project"]["dependencies"])
-    viz = _names(ROOT_PROJECT["project"]["optional-dependencies"]["viz"])
+    extras = ROOT_PROJECT["project"]["optional-dependencies"]
+    viz, foxglove = _names(extras["viz"]), _names(extras["foxglove"])
     for folder in ("racbotd", "protocol"):
         for mod, files in _third_party(ROOT / folder).items():
             name = PROVIDED_BY.get(mod)
@@ -95,6 +100,9 @@ def test_every_third_party_import_is_a_declared_dependency():
             if name in viz:
                 outside = {f for f in files if not f.startswith("racbotd/viz/")}
                 assert not outside, f"{mod} outside racbotd/viz (the viz extra): {outside}"
+            elif name in foxglove:
+                outside = {f for f in files if not f.startswith("racbotd/foxglove/")}
+                assert not outside, f"{mod} outside racbotd/foxglove (its extra): {outside}"
             else:
                 assert name in declared, f"{name} ({sorted(files)}) not in racbotd's dependencies"
     sim_declared = _names(SIM_PROJECT["project"]["dependencies"]) | declared | viz

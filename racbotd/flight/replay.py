@@ -299,10 +299,13 @@ Observer = Callable[[Index, list[Any], SoftCore], None]
 records excepted) and the soft core as the record left it (``racbotctl export``)."""
 
 
-def replay_recording(path: str | list[str], observer: Observer | None = None) -> ReplayReport:
+def replay_recording(
+    path: str | list[str], observer: Observer | None = None, hard: bool = True
+) -> ReplayReport:
     """Replay a recording file, the files of one run, or a directory's newest run (file by
     file, each from its own snapshot; see the module docstring). RecordingError: not a
-    readable recording of this format. ``observer`` sees each record as it is replayed."""
+    readable recording of this format. ``observer`` sees each record as it is replayed;
+    ``hard`` False replays the soft side only (the export's need: twice as fast)."""
     files = recording_files(path) if isinstance(path, str) else list(path)
     if not files:
         raise RecordingError(f"{path}: no recording files")
@@ -316,7 +319,7 @@ def replay_recording(path: str | list[str], observer: Observer | None = None) ->
         if snapshot[0] != "S" or len(snapshot) < 3 or not isinstance(snapshot[2], dict):
             raise RecordingError(f"{name}: the first record is not a snapshot")
         if replay is None:
-            replay = _Replay(_config(header, name), header, files, observer)
+            replay = _Replay(_config(header, name), header, files, observer, hard)
         elif header.get("run_id") != replay.run_id:
             raise RecordingError(
                 "the files are of different daemon runs: replay the files of one run"
@@ -376,10 +379,16 @@ class _Replay:
     """Both cores and the comparisons; one per replay."""
 
     def __init__(
-        self, config: Any, header: dict[str, Any], files: list[str], observer: Observer | None
+        self,
+        config: Any,
+        header: dict[str, Any],
+        files: list[str],
+        observer: Observer | None,
+        hard: bool = True,
     ) -> None:
         self.config = config
         self.observer = observer
+        self.hard_replayed = hard
         self.run_id = header.get("run_id")
         self.report = ReplayReport(files=files, recorded_version=str(header.get("racbotd_version")))
         self.driver = ReplayDriver()
@@ -468,7 +477,7 @@ class _Replay:
         self.hard.events.clear()
         self.backlog.clear()
         self.consumed.clear()
-        self.hard_paused = False
+        self.hard_paused = not self.hard_replayed
         self.expected = deque(self.soft.outbox)
         self.soft.outbox.clear()
         if not keep_commands:  # a long command compiling across the boundary goes on
@@ -481,7 +490,7 @@ class _Replay:
 
     def _compare_state(self, index: Index, time_s: float, state: dict[str, Any]) -> None:
         """The replay's state where the next file starts against the recorded one."""
-        mine_hard = self.hard.state()
+        mine_hard = self.hard.state() if self.hard_replayed else {}
         if self.last_tick_s is not None and time_s < self.last_tick_s:
             mine_hard = {}  # taken before the last tick (an R record follows): not comparable
         for key, recorded in (state.get("hard") or {}).items() if mine_hard else ():
@@ -555,7 +564,7 @@ class _Replay:
             self._diverged_tick = index
             self._hard_tick(stream, index, rec, record)
             self._diverged_tick = None
-        elif soft:
+        elif soft and self.hard_replayed:
             self.report.paused += 1
         if soft:
             self.soft.on_tick(record)

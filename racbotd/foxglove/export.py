@@ -1,8 +1,8 @@
 """A flight recording into an MCAP file of Foxglove channels, streamed (``racbotctl export``).
 
-The recording's files are walked once, record by record, through the offline replay
-(:func:`racbotd.flight.replay.replay_recording` with an observer): the soft core it
-rebuilds is what gives the estimate's covariance, the reference and the virtual points,
+The recording's files are walked once, record by record, through the offline replay of
+the soft side (:func:`racbotd.flight.replay.replay_recording` with an observer): the soft
+core it rebuilds is what gives the estimate's covariance, the reference and the virtual points,
 which a recording holds only as the soft side's inputs. What is written
 (:mod:`racbotd.foxglove.messages` has the table):
 
@@ -121,7 +121,7 @@ def export_mcap(
         writer.add_metadata("racbotd", _metadata(header, files))
         walker = _Walker(writer, header, start_s, rate_hz, prefix, files, summary, progress)
         walker.write(fm.field_message(start_s, walker.clock_offset_s))
-        report = replay_recording(files, observer=walker.observe)
+        report = replay_recording(files, observer=walker.observe, hard=False)
         writer.finish()
         handle.close()
         os.replace(part, output)
