@@ -1,7 +1,7 @@
 """``racbot-sim team``: a team of N robots on one simulated field, one vision, one brain.
 
     racbot-sim team --robots N [--duration S] [--json] [--rate-hz HZ] [--vision MODE]
-                    [--viz | --png FILE] [--keep-logs DIR]
+                    [--viz | --png FILE] [--foxglove PORT] [--keep-logs DIR]
 
 What runs (every process of it on loopback, or inside a network namespace of its own):
 
@@ -25,6 +25,12 @@ and collisions so far); at the end a table per robot. ``--json``: one JSON objec
 ``final_pose_error_m``, ``missed_tick_fraction``, ``faults``, its CPU and memory; for the
 team ``collisions`` and the field's, vision's and brain's costs. Exit status 0 when the run
 passed (:func:`judge`), 1 when it did not (the failures are listed), 2 on bad usage.
+
+``--foxglove PORT``: a live Foxglove view of the team on ws://127.0.0.1:PORT (this
+process, :class:`~racbotd.foxglove.live.LiveView`): robot ``i``'s channels under
+``/robot<i>`` from each Telemetry the brain hears once the play starts (no ``/tick``: a
+Telemetry does not carry the whole tick). Loopback only, so the team runs on this host's
+loopback (``--vision auto`` is unicast then; multicast's namespace is refused).
 
 Missed ticks are never hidden: the control loops' own counters (Status ``ticks`` and
 ``ticks_missed``) are in the table and the JSON for every robot, and the progress line shows
@@ -838,6 +844,16 @@ def _faults(faults: list[str]) -> str:
 
 def team_command(args: argparse.Namespace) -> int:
     """``racbot-sim team`` (module docstring)."""
+    if args.foxglove is not None and not args.inside_namespace:
+        if args.vision == "multicast":
+            print(
+                "racbot-sim team: error: --foxglove serves on this host's loopback, which a "
+                "team in a namespace of its own (--vision multicast) does not reach: use "
+                "--vision unicast",
+                file=sys.stderr,
+            )
+            return 2
+        args.vision = "unicast"
     if args.viz or args.png:
         try:
             import matplotlib  # noqa: F401
@@ -862,6 +878,22 @@ def team_command(args: argparse.Namespace) -> int:
         return _reexec_in_namespace()
     say = (lambda _line: None) if args.json else (lambda line: print(line, flush=True))
     view = _TeamFeed(args.robots) if (args.viz or args.png) else None
+    bridge: _FoxgloveBridge | None = None
+    if args.foxglove is not None:
+        from racbotd.foxglove.live import LiveViewError
+
+        try:
+            bridge = _FoxgloveBridge(args.foxglove, args.robots)
+        except LiveViewError as exc:
+            print(f"racbot-sim team: error: --foxglove: {exc}", file=sys.stderr)
+            return 2
+        last = args.robots - 1
+        print(
+            f"foxglove: live view on ws://{bridge.view.address} (/robot0 ... /robot{last})",
+            file=sys.stderr if args.json else sys.stdout,
+            flush=True,
+        )
+    feeds = [f.offer for f in (view, bridge) if f is not None]
     kwargs = dict(
         duration_s=args.duration,
         rate_hz=args.rate_hz,
@@ -869,7 +901,7 @@ def team_command(args: argparse.Namespace) -> int:
         multicast=mode == "multicast",
         on_progress=say,
         keep_logs=Path(args.keep_logs) if args.keep_logs else None,
-        on_telemetry=None if view is None else view.offer,
+        on_telemetry=_fan_out(feeds),
     )
     try:
         if args.viz:
@@ -883,6 +915,9 @@ def team_command(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:  # every process of the team was stopped on the way out
         print("racbot-sim team: interrupted", file=sys.stderr)
         return 130
+    finally:
+        if bridge is not None:
+            bridge.view.stop()
     if args.png and view is not None:
         from racbotd.viz.team import render_team_snapshot
 
@@ -923,6 +958,35 @@ class _TeamFeed:
             robot_id, telemetry = self._queue.popleft()
             self._histories[robot_id].add(telemetry)
         return self._histories
+
+
+def _fan_out(
+    feeds: list[Callable[[int, protocol.Telemetry], object]],
+) -> Callable[[int, protocol.Telemetry], object] | None:
+    """One ``on_telemetry`` for every view of the run (None: no view)."""
+    if not feeds:
+        return None
+    if len(feeds) == 1:
+        return feeds[0]
+    return lambda robot_id, telemetry: [feed(robot_id, telemetry) for feed in feeds]
+
+
+class _FoxgloveBridge:
+    """``--foxglove PORT``: one live Foxglove view on 127.0.0.1 with a ``/robot<id>`` set of
+    channels per daemon, filled from each Telemetry the brain hears (on the run's thread;
+    nothing is built while no viewer is subscribed). Raises LiveViewError."""
+
+    def __init__(self, port: int, robots: int) -> None:
+        from racbotd.foxglove.live import LiveView
+
+        self.view = LiveView("127.0.0.1", port, name=f"racbot team of {robots}")
+        self._channels = {i: self.view.add_robot(f"/robot{i}") for i in range(robots)}
+
+    def offer(self, robot_id: int, telemetry: protocol.Telemetry) -> None:
+        from racbotd.foxglove.messages import telemetry_messages
+
+        channels, offset = self._channels[robot_id], self.view.clock_offset_s
+        self.view.offer(lambda: telemetry_messages(channels, telemetry, offset))
 
 
 def _with_window(robots: int, kwargs: dict[str, Any], view: _TeamFeed) -> TeamSummary:
@@ -992,6 +1056,16 @@ def _robots(text: str) -> int:
     return value
 
 
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"a TCP port is 0 to 65535, not {value}")
+    return value
+
+
 def add_parser(commands: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register ``team`` on racbot-sim's subcommands."""
     team = commands.add_parser(
@@ -1024,6 +1098,16 @@ def add_parser(commands: argparse._SubParsersAction) -> argparse.ArgumentParser:
     view = team.add_mutually_exclusive_group()
     view.add_argument("--viz", action="store_true", help="show the team in a window")
     view.add_argument("--png", metavar="FILE", help="save the team view at the end")
+    team.add_argument(
+        "--foxglove",
+        type=_port,
+        metavar="PORT",
+        default=None,
+        help="serve a live Foxglove view on ws://127.0.0.1:PORT (0: any free port): each "
+        "robot's Telemetry under /robot<id> (pose, odometry, tf, scene, telemetry, true and "
+        "camera poses; no /tick: Telemetry does not carry the whole tick); the team then "
+        "runs on this host's loopback (vision unicast)",
+    )
     team.add_argument("--keep-logs", metavar="DIR", help="copy every process's log here")
     team.add_argument("--inside-namespace", action="store_true", help=argparse.SUPPRESS)
     team.set_defaults(handler=team_command)

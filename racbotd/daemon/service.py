@@ -19,8 +19,9 @@ This module is the service itself (its life, the records, the message handlers);
 and :mod:`~racbotd.daemon.os_tuning` (the frozen start-up heap).
 
 Start-up order (a bad step stops the start before anything moves):
-  [auth] key file read -> control socket checked and bound -> the card's window mapped (the
-  robot's card, or the simulated card's file, which must be running) -> links started
+  [auth] key file read -> control socket checked and bound -> [foxglove] live view bound
+  -> the card's window mapped (the robot's card, or the simulated card's file, which must
+  be running) -> links started
   -> start-up objects frozen for the collector -> control loop started (it configures the
   card and ticks) -> first tick record -> READY=1.
 Shutdown (SIGTERM/SIGINT or :meth:`Daemon.request_stop`): the control loop stops (PWM
@@ -35,6 +36,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+import os
 import random
 import time
 from collections.abc import Callable
@@ -63,6 +65,8 @@ from racbotd.daemon.status import LoopReport, build_status, link_states, status_
 from racbotd.daemon.timer import LoopStatistics
 from racbotd.flight.recorder import FlightRecorder
 from racbotd.flight.writer import RecordingWriter, default_directory
+from racbotd.foxglove.live import FoxgloveMissing, LiveView, LiveViewError, soft_messages
+from racbotd.foxglove.live import is_loopback as _is_loopback
 from racbotd.motion import Refused
 from racbotd.paths import control_socket_path
 from racbotd.realtime.records import TickRecord
@@ -106,6 +110,9 @@ class Daemon:
         self.stats = LoopStatistics(config.scheduler.stats_window_ticks)
         self.recording: RecordingWriter | None = None
         self.recorder: FlightRecorder | None = None
+        self.live: LiveView | None = None
+        """The live Foxglove view (``foxglove.enabled``; racbotd.foxglove.live)."""
+        self._live_channels: Any = None  # its Channels (racbotd.foxglove.messages)
         self.brain: ClientLink | None = None
         self.vision: ClientLink | None = None
         self.control_path = control_socket_path(config)
@@ -178,6 +185,8 @@ class Daemon:
         for level, line in exposure_warnings(config):
             log.log(level, "%s", line)
         await self.control.start(self._auth_key if self.config.auth.control else None)
+        if config.foxglove.enabled:
+            self._start_live()
         self.backend = backend = open_backend(config)
         log.info("card: %s (%s)", backend.name, backend.window[0])
         if config.recorder.enabled:
@@ -276,6 +285,37 @@ class Daemon:
         self.recorder = recorder
         log.info("flight recorder: %s (run %s)", directory, recorder.run_id)
 
+    def _start_live(self) -> None:
+        """The live Foxglove view (in this process: never in the control loop's way). Raises
+        LiveViewError (an OSError) when foxglove-sdk is missing or the address cannot be
+        bound: before the card, the links or the control loop started."""
+        from racbotd.realtime.process import affinity_cpus
+
+        fox = self.config.foxglove
+        allowed = os.sched_getaffinity(0)
+        loop_cpus = affinity_cpus(self.config.scheduler.cpu_affinity, allowed)
+        name = f"racbotd robot {self.config.robot.id}"
+        try:
+            self.live = LiveView(fox.host, fox.port, name, cpus=(allowed - loop_cpus) or None)
+        except FoxgloveMissing as exc:
+            raise FoxgloveMissing(
+                f"foxglove.enabled = true, but {exc} (or foxglove.enabled = false)"
+            ) from None
+        except LiveViewError as exc:
+            raise LiveViewError(
+                f"{exc} (set foxglove.port to a free port, or foxglove.enabled = false)"
+            ) from None
+        self._live_channels = self.live.add_robot(fox.topic_prefix)
+        log.info(
+            "foxglove: live view on ws://%s (topics %s/...)", self.live.address, fox.topic_prefix
+        )
+        if not _is_loopback(fox.host):
+            log.warning(
+                "foxglove.host %s is not a loopback address: whoever reaches it sees this "
+                "robot's data (the Foxglove server has no authentication)",
+                fox.host,
+            )
+
     async def _shutdown(self) -> None:
         self._commands.drop_all("the daemon is stopping")
         if self.loop is not None:
@@ -292,6 +332,11 @@ class Daemon:
                 self.recording.stats.bytes_written,
                 self.recording.current_path,
             )
+        if self.live is not None:
+            try:
+                self.live.stop()
+            except Exception:  # a viewer's server never holds up a stop
+                log.exception("foxglove: stopping the live view failed")
         self.notifier.stopping()
         for task in self._tasks:
             task.cancel()
@@ -585,6 +630,10 @@ class Daemon:
         if self.config.telemetry.to_brain and brain is not None and brain.state == "up":
             brain.send(telemetry)
         self.control.broadcast(telemetry)
+        live = self.live
+        if live is not None:  # builds and serializes only for a subscribed viewer
+            channels, core, offset = self._live_channels, self.core, live.clock_offset_s
+            live.offer(lambda: soft_messages(channels, core, telemetry, offset))
 
     def _on_link_state(self, name: str, state: protocol.LinkState) -> None:
         log.info("link %s %s", name, state)

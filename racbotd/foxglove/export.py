@@ -30,8 +30,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from racbotd.flight.format import (
-    TICK_FIELDS,
-    TICK_OUTPUTS_AT,
     RecordingError,
     observation,
     read_start,
@@ -46,7 +44,6 @@ DEFAULT_RATE_HZ = 50.0
 about a tenth of the tick channel's messages."""
 PROGRESS_EVERY = 5000
 """Records between two progress reports."""
-_TIME_AT = TICK_FIELDS.index("time_s")
 
 
 @dataclass
@@ -178,7 +175,6 @@ class _Walker:
         self.progress = progress
         self.records = 0
         self.seq = 0
-        self._tick_outputs = [TICK_OUTPUTS_AT + i for i in range(len(TICK_FIELDS)) if i != _TIME_AT]
 
     def write(self, out: fm.Out) -> None:
         self.writer.write_message(
@@ -191,8 +187,7 @@ class _Walker:
         kind, ch, offset = rec[0], self.channels, self.clock_offset_s
         outs: list[fm.Out]
         if kind == "T":
-            values = rec[1:TICK_OUTPUTS_AT] + [rec[i] for i in self._tick_outputs]
-            tick = fm.tick_message(ch, values, offset)
+            tick = fm.tick_message(ch, rec[1:], offset)
             outs = [tick]
             t = tick.message.time_s
             self.last_time_s = t

@@ -226,8 +226,10 @@ def field_message(time_s: float, clock_offset_s: float) -> Out:
 
 
 # --- from the recording's records -------------------------------------------------------------
-def tick_message(channels: Channels, values: Sequence[Any], clock_offset_s: float) -> Out:
-    """P/tick from a tick's fields in :func:`schemas.tick_field_names` order."""
+def tick_message(channels: Channels, fields: Sequence[Any], clock_offset_s: float) -> Out:
+    """P/tick from a tick record's fields: its timing, inputs and output in record order
+    (a ``T`` record after its kind, or ``(*record.timing, *record.inputs, *record.output)``)."""
+    values = [fields[i] for i in schemas.TICK_POSITIONS]
     tick = schemas.Tick(**dict(zip(_TICK_NAMES, values, strict=True)))
     return Out(channels.topic("tick"), time_ns(tick.time_s, clock_offset_s), tick)
 

@@ -25,6 +25,7 @@ from mcap_protobuf.schema import build_file_descriptor_set
 from racbotd.flight.format import TICK_FIELDS, TICK_INPUT_FIELDS, field_dtype
 
 __all__ = [
+    "TICK_POSITIONS",
     "CameraFrame",
     "Command",
     "Event",
@@ -38,14 +39,25 @@ _F = descriptor_pb2.FieldDescriptorProto
 _DOUBLE, _INT, _BOOL, _STRING = _F.TYPE_DOUBLE, _F.TYPE_INT64, _F.TYPE_BOOL, _F.TYPE_STRING
 
 
+def _tick_fields() -> tuple[tuple[str, ...], tuple[int, ...]]:
+    names: list[str] = []
+    positions: list[int] = []
+    for position, name in enumerate((*TICK_INPUT_FIELDS, *TICK_FIELDS)):
+        if name not in names:
+            names.append(name)
+            positions.append(position)
+    return tuple(names), tuple(positions)
+
+
+_TICK_NAMES, TICK_POSITIONS = _tick_fields()
+"""Where each tick message field is in a tick record's fields (timing, inputs, output: a
+``T`` record after its kind)."""
+
+
 def tick_field_names() -> tuple[str, ...]:
     """A tick message's fields: the recording's tick inputs, then its outputs, ``time_s``
     once (the inputs' and the step output's are the same value)."""
-    names: list[str] = []
-    for name in (*TICK_INPUT_FIELDS, *TICK_FIELDS):
-        if name not in names:
-            names.append(name)
-    return tuple(names)
+    return _TICK_NAMES
 
 
 def _tick_type(name: str) -> int:
