@@ -594,6 +594,9 @@ class OdometryVisionEKF:
                 recs.append(rec)
                 self._open_t0 = tc
                 self._open_ticks = after
+                # Frames faster than the interval and this recent would otherwise keep the
+                # open interval from ever closing, and the history from being trimmed.
+                self._trim(tc)
             return len(recs) - 1
         i = bisect_left(recs, tc, key=lambda r: r.t1_s)
         replayed = sum(len(r.frames) for r in recs[i:])

@@ -65,19 +65,31 @@ def test_protocol_and_odometry_only_mean_equals_dead_reckoning():
     assert est.status().mode == "odometry_only" and est.localised
 
 
-def test_history_is_bounded_over_a_long_run():
+@pytest.mark.parametrize(
+    ("every_ticks", "latency_s"),
+    [
+        (17, 0.08),
+        # Frames faster than the prediction interval (20 ms) and captured inside the open
+        # interval (a camera with less latency than that): each one cuts the open interval
+        # before it closes, and the history must still be trimmed.
+        (16, 0.0),
+        (13, 0.005),
+    ],
+)
+def test_history_is_bounded_over_a_long_run(every_ticks, latency_s):
     est = make()
     dl, dr = wheels()
     for k in range(1, 20001):
         est.propagate(dl, dr, k / 1000)
-        if k % 17 == 0 and k > 100:
-            est.correct(VisionSample(k / 1000 - 0.08, *true_pose(k / 1000 - 0.08)))
+        if k % every_ticks == 0 and k > 100:
+            t = k / 1000 - latency_s
+            est.correct(VisionSample(t, *true_pose(t)))
         if k in (10000, 20000):
             n = est.status().history_records
             ticks = sum(len(r.ticks) for r in est._records)
-            # 0.5 s of 10 ms records + one split per frame (30 frames in 0.5 s); a split
-            # shares the straddling tick, hence up to one extra tick per frame
-            assert n <= 50 + 31 and ticks <= 500 + 10 + 31
+            # 0.5 s of 20 ms records + one split per frame (up to 39 frames in 0.5 s); a
+            # split shares the straddling tick, hence up to one extra tick per frame
+            assert n <= 25 + 40 and ticks <= 500 + 20 + 40, (n, ticks)
     assert est.status().frames_accepted > 1000
 
 
