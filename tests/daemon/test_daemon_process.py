@@ -18,7 +18,6 @@ import socket
 import stat
 import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import Awaitable, Callable, Iterator
 from pathlib import Path
@@ -60,16 +59,6 @@ def _env(**extra: str) -> dict[str, str]:
     env["PYTHONUNBUFFERED"] = "1"
     env.update(extra)
     return env
-
-
-@pytest.fixture
-def workdir() -> Iterator[Path]:
-    """A short private directory under /tmp (Unix socket paths must stay < 108 bytes)."""
-    path = Path(tempfile.mkdtemp(prefix="rbd-", dir="/tmp"))
-    try:
-        yield path
-    finally:
-        shutil.rmtree(path, ignore_errors=True)
 
 
 def write_config(workdir: Path, extra: str = "", name: str = "racbotd.toml") -> tuple[Path, Path]:

@@ -275,3 +275,22 @@ def test_a_long_recording_streams_in_bounded_memory(tmp_path):
         assert out.stat().st_size > 0
     grown_mib = (peaks[1] - peaks[0]) / 1024
     assert grown_mib < 20.0, f"peak RSS grew by {grown_mib:.1f} MiB for 20 s more recording"
+
+
+def test_export_without_the_extra_names_it(tmp_path):
+    """On a machine without the foxglove extra (the robot), export says what to install."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; sys.modules['mcap_protobuf'] = None; "
+        "sys.modules['foxglove_schemas_protobuf'] = None; "
+        "import racbotd.ctl; "
+        f"sys.exit(racbotd.ctl.main(['export', {str(tmp_path)!r}, '--mcap', 'x.mcap']))"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=tmp_path
+    )
+    assert done.returncode == 2, done.stderr
+    assert "is not installed: pip install 'racbotd[foxglove]'" in done.stderr
+    assert not list(tmp_path.iterdir())

@@ -13,14 +13,11 @@ import argparse
 import asyncio
 import math
 import os
-import shutil
 import socket
 import subprocess
 import sys
-import tempfile
 import time
 import uuid
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -261,16 +258,6 @@ async def test_the_control_loop_keeps_its_timing_while_a_viewer_watches_everythi
 
 
 # --- refusing to start ------------------------------------------------------------------------
-@pytest.fixture
-def workdir() -> Iterator[Path]:
-    """A short private directory under /tmp (Unix socket paths must stay < 108 bytes)."""
-    path = Path(tempfile.mkdtemp(prefix="rbf-", dir="/tmp"))
-    try:
-        yield path
-    finally:
-        shutil.rmtree(path, ignore_errors=True)
-
-
 def _marked_processes(mark: str) -> list[int]:
     """Pids of this user's processes whose environment holds ``RACBOT_TEST_MARK=mark``."""
     needle = f"RACBOT_TEST_MARK={mark}".encode()
@@ -384,3 +371,13 @@ def test_the_module_imports_without_the_sdk() -> None:
         [sys.executable, "-c", code], cwd=REPO_ROOT, capture_output=True, text=True, timeout=60
     )
     assert out.returncode == 0 and "racbotd[foxglove]" in out.stdout, out.stderr
+
+
+def test_the_live_view_needs_telemetry_and_a_well_formed_prefix() -> None:
+    from racbotd.config_file import ConfigError, parse_config
+
+    with pytest.raises(ConfigError, match=r"telemetry\.rate_hz"):
+        parse_config({"foxglove": {"enabled": True}, "telemetry": {"rate_hz": 0.0}})
+    with pytest.raises(ConfigError, match=r"foxglove\.topic_prefix"):
+        parse_config({"foxglove": {"topic_prefix": "racbot/"}})
+    assert parse_config({"foxglove": {"enabled": True}}).foxglove.port == 8765
