@@ -534,6 +534,8 @@ class _Replay:
 
     # --- hard side ------------------------------------------------------------------------
     def _payload(self, message: list[Any]) -> None:
+        if not self.hard_replayed:  # payloads are the control loop's (trimmed as it ticks)
+            return
         by_id = self.payloads.get(message[0])
         if by_id is not None and len(message) > 1 and isinstance(message[1], int):
             by_id[message[1]] = message

@@ -237,14 +237,6 @@ def test_export_refuses_files_of_two_runs(exported, tmp_path, capsys):
     assert status == 2 and "different daemon runs" in capsys.readouterr().err
 
 
-_EXPORT_RSS = """
-import resource, sys
-from racbotd.foxglove.export import export_mcap
-export_mcap([sys.argv[1]], sys.argv[2])
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
-"""
-
-
 def _record_for(seconds: float, directory: Path) -> Path:
     run = RecordedRun()
     run.run(0.2)
@@ -255,26 +247,22 @@ def _record_for(seconds: float, directory: Path) -> Path:
 
 @pytest.mark.slow
 def test_a_long_recording_streams_in_bounded_memory(tmp_path):
-    """Six times the recording costs the export almost no memory: it streams (loading the
-    longer recording whole takes about 2 MB a second of it more)."""
-    import subprocess
-    import sys
+    """Six times the recording costs the export almost no memory: it streams. (Loading the
+    longer recording whole takes about 2 MiB a second of it.)"""
+    import tracemalloc
 
-    peaks: list[int] = []
-    for seconds in (4.0, 24.0):
-        source = _record_for(seconds, tmp_path / f"rec{seconds:g}")
-        out = tmp_path / f"rec{seconds:g}.mcap"
-        done = subprocess.run(
-            [sys.executable, "-c", _EXPORT_RSS, str(source), str(out)],
-            capture_output=True,
-            text=True,
-            timeout=300,
-            check=True,
-        )
-        peaks.append(int(done.stdout.split()[-1]))  # KiB
-        assert out.stat().st_size > 0
-    grown_mib = (peaks[1] - peaks[0]) / 1024
-    assert grown_mib < 20.0, f"peak RSS grew by {grown_mib:.1f} MiB for 20 s more recording"
+    sources = {seconds: _record_for(seconds, tmp_path / f"rec{seconds:g}") for seconds in (4, 24)}
+    export_mcap([str(sources[4])], str(tmp_path / "warm.mcap"))  # imports and caches first
+    peaks_mib: dict[int, float] = {}
+    for seconds, source in sources.items():
+        tracemalloc.start()
+        try:
+            summary = export_mcap([str(source)], str(tmp_path / f"rec{seconds}.mcap"))
+            peaks_mib[seconds] = tracemalloc.get_traced_memory()[1] / 2**20
+        finally:
+            tracemalloc.stop()
+        assert summary.messages["/racbot/tick"] > seconds * 900
+    assert peaks_mib[24] < peaks_mib[4] + 2.0, peaks_mib
 
 
 def test_export_without_the_extra_names_it(tmp_path):
