@@ -390,8 +390,8 @@ async def test_a_killed_daemon_leaves_a_stale_socket_and_a_restart_starts_safe()
         # A restarted daemon takes the socket over and starts safe: idle, counters zero; a
         # robot it finds still coasting (the card outlived the daemon) it brakes to rest
         # (idle is the Halt's reference: none) and then drives nothing: what is left on the
-        # PWM is the braking's disturbance estimate, under 1 % duty (far below what moves
-        # the robot).
+        # PWM is the braking's disturbance estimate, under 2 % duty (far below what moves
+        # the robot; 16 runs left up to 1.2 %, so a 1 % bound failed one run in eight).
         index = len(r.brain.received)
         restarted = await r.start_daemon("restarted")
         await wait_until(lambda: r.brain.writer is not first_writer, START_TIMEOUT_S)
@@ -406,7 +406,7 @@ async def test_a_killed_daemon_leaves_a_stale_socket_and_a_restart_starts_safe()
             now = time.monotonic()
             last = r.telemetry_since(index)[-1]
             still = r.truth.speed(now - 0.5, now) < 0.005
-            return still and max(abs(w) for w in last.pwm) < 0.01 * full_scale
+            return still and max(abs(w) for w in last.pwm) < 0.02 * full_scale
 
         await wait_until(at_rest_and_released, 5.0)
         await asyncio.sleep(0.5)
