@@ -13,7 +13,8 @@ which a recording holds only as the soft side's inputs. What is written
 - at ``rate_hz``, the soft core's Telemetry after a tick as ``P/telemetry``,
   ``P/odometry``, ``P/pose``, ``P/tf`` and ``P/scene``: at the first tick, then at the
   first tick at or after each ``1 / rate_hz`` since the previous one;
-- ``/field`` once at the start, and the recording's header as MCAP metadata ``racbotd``.
+- ``/field`` at the start and every ``FIELD_PERIOD_S`` of robot time (a viewer that seeks
+  keeps the lines), and the recording's header as MCAP metadata ``racbotd``.
 
 Memory stays bounded: the replay holds one record and the cores' state, the MCAP writer
 one chunk. The output is written to ``OUT.part`` and renamed at the end: an export that
@@ -169,6 +170,7 @@ class _Walker:
         self.start_s = start_s
         self.period_s = 1.0 / rate_hz
         self.next_sample_s = -float("inf")
+        self.next_field_s = start_s + fm.FIELD_PERIOD_S  # the first went out at the start
         self.last_time_s = start_s
         self.files = files
         self.summary = summary
@@ -191,6 +193,9 @@ class _Walker:
             outs = [tick]
             t = tick.message.time_s
             self.last_time_s = t
+            if t >= self.next_field_s:
+                self.next_field_s += fm.FIELD_PERIOD_S
+                outs.append(fm.field_message(t, offset))
             if t >= self.next_sample_s:
                 self.next_sample_s = max(self.next_sample_s + self.period_s, t)
                 self.seq += 1

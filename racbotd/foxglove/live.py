@@ -34,7 +34,6 @@ if TYPE_CHECKING:
     from racbotd.foxglove.messages import Channels, Out
 
 __all__ = [
-    "FIELD_PERIOD_S",
     "INSTALL_HINT",
     "FoxgloveMissing",
     "LiveView",
@@ -45,9 +44,6 @@ __all__ = [
 
 log = logging.getLogger("racbotd.foxglove")
 
-FIELD_PERIOD_S = 5.0
-"""/field is published when a client subscribes to it, and again this often [s] (a viewer
-that seeks or resets its 3D panel gets the lines back)."""
 INSTALL_HINT = "pip install 'racbotd[foxglove]'"
 
 
@@ -239,7 +235,7 @@ class LiveView:
         now = time.monotonic()
         if (self._field_wanted or now >= self._field_due_s) and field.has_sinks():
             self._field_wanted = False
-            self._field_due_s = now + FIELD_PERIOD_S
+            self._field_due_s = now + self._messages.FIELD_PERIOD_S
             out = self._messages.field_message(now, self.clock_offset_s)
             field.log(out.message.SerializeToString(), log_time=out.log_time_ns)
         for out in outs:

@@ -7,7 +7,7 @@ live view (:mod:`racbotd.foxglove.live`) and the team program's. ``P`` is the to
 ==================  =====================  ==============================================
 topic               type                   what, when
 ==================  =====================  ==============================================
-/field              foxglove.SceneUpdate   the field's lines (once, then every few s live)
+/field              foxglove.SceneUpdate   the field's lines (every FIELD_PERIOD_S)
 P/tick              racbotd.Tick           a control tick's inputs and outputs (export:
                                            every tick; live: the newest, per Telemetry)
 P/telemetry         racbotd.Telemetry      the Telemetry snapshot flattened: pose,
@@ -63,6 +63,7 @@ from racbotd.foxglove import schemas
 
 __all__ = [
     "FIELD_FRAME",
+    "FIELD_PERIOD_S",
     "FIELD_TOPIC",
     "ChannelSpec",
     "Channels",
@@ -82,6 +83,9 @@ __all__ = [
 FIELD_FRAME = "field"
 """The world frame: the field's centre, +x along its length (the daemon's poses)."""
 FIELD_TOPIC = "/field"
+FIELD_PERIOD_S = 5.0
+"""/field is sent again this often [s] (export: of robot time; live: also when a viewer
+subscribes): a viewer that seeks or resets its 3D panel gets the lines back."""
 CHI2_95_2D = 5.991
 """95 % quantile of the chi-squared distribution with 2 degrees of freedom: the ellipse's
 squared radius in standard deviations."""

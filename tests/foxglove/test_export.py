@@ -175,7 +175,9 @@ def test_the_estimate_channels_are_the_soft_cores_telemetry(exported):
     ids = Counter(e.id for s in scenes for e in s.entities)
     assert ids["robot"] == ids["covariance"] == len(scenes)
     assert 0 < ids["virtual_points"] < len(scenes)
-    [(_, field)] = topics["/field"]
+    fields = topics["/field"]
+    assert len(fields) == 1 + int(duration_s // fm.FIELD_PERIOD_S)
+    field = fields[-1][1]
     assert field.entities[0].frame_id == "field" and len(field.entities[0].lines) >= 5
 
 
