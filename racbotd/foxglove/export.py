@@ -12,7 +12,8 @@ which a recording holds only as the soft side's inputs. What is written
   ``P/event`` and ``P/log``, each ``G`` record as ``P/true_pose``;
 - at ``rate_hz``, the soft core's Telemetry after a tick as ``P/telemetry``,
   ``P/odometry``, ``P/pose``, ``P/tf`` and ``P/scene``: at the first tick, then at the
-  first tick at or after each ``1 / rate_hz`` since the previous one;
+  first tick at or after each time of a ``1 / rate_hz`` grid from it (a gap in the ticks
+  starts a new grid);
 - ``/field`` at the start and every ``FIELD_PERIOD_S`` of robot time (a viewer that seeks
   keeps the lines), and the recording's header as MCAP metadata ``racbotd``.
 
@@ -197,7 +198,9 @@ class _Walker:
                 self.next_field_s += fm.FIELD_PERIOD_S
                 outs.append(fm.field_message(t, offset))
             if t >= self.next_sample_s:
-                self.next_sample_s = max(self.next_sample_s + self.period_s, t)
+                self.next_sample_s += self.period_s
+                if self.next_sample_s <= t:  # the first sample, or after a gap: from here
+                    self.next_sample_s = t + self.period_s
                 self.seq += 1
                 tel = soft.telemetry(self.seq, t, None)
                 if tel is not None:

@@ -10,6 +10,7 @@ refused with a clear error and exit 2, and no half file is left.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -151,6 +152,9 @@ def test_the_estimate_channels_are_the_soft_cores_telemetry(exported):
     # 200 Hz of robot time over the run (a sample at the first tick at or after each 5 ms).
     duration_s = summary.duration_s
     assert len(telemetry) == pytest.approx(duration_s * 200.0, abs=2)
+    stamps = [t.stamp_s for t in telemetry]
+    gaps = [b - a for a, b in itertools.pairwise(stamps)]
+    assert min(gaps) >= 0.004 - 1e-9 and max(gaps) <= 0.006 + 1e-9  # 5 ms, +- a 1 ms tick
     fields = [f.name for f in schemas.Telemetry.DESCRIPTOR.fields]
     compared = 0
     for got in telemetry:
