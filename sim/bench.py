@@ -167,6 +167,7 @@ def run_bench(
     ``smoke``: the fewest repetitions, ~30 s, to check that the bench works: its figures
     are too few to report)."""
     from sim.bench_blocks import measure_estimator_us
+    from sim.bench_foxglove import measure_foxglove
     from sim.bench_live import measure_live
     from sim.lockstep import measure_sim_speed_x
     from sim.netns import measure_network
@@ -174,7 +175,7 @@ def run_bench(
     say = progress or (lambda _text: None)
 
     started = time.monotonic()
-    say("in-process: decoder, the daemon's tick (lock-step), EKF, lock-step speed ...")
+    say("in-process: decoder, the daemon's tick (lock-step), EKF, lock-step speed, Foxglove ...")
     # Repetitions (full, quick, smoke): decoder frames and batches, EKF updates, lock-step
     # ticks, lock-step seconds, ticks after a sleep.
     size = 2 if smoke else 1 if quick else 0
@@ -190,6 +191,7 @@ def run_bench(
         "ekf_late_frame_us": table_figures(ekf["frame_latent"]),
         "sim_speed_x": measure_sim_speed_x((10.0, 3.0, 1.0)[size]),
         **tick_after_sleep_us((3000, 1000, 300)[size]),
+        **measure_foxglove(*((20.0, 3), (10.0, 2), (2.0, 1))[size]),
     }
     results["in_process_s"] = round(time.monotonic() - started, 1)
     if smoke:
@@ -378,6 +380,10 @@ FIGURE_NOTES: dict[str, str] = {
     "ekf_floor_us": "floor: bare filterpy predict + update [us]",
     "ekf_late_frame_us": "EKF correct() of an 80 ms late frame (rewind, update, replay) [us]",
     "tick_after_sleep_us": "HardCore.tick right after a 0.8 ms sleep (and a plant step) [us]",
+    "foxglove_publish_us": "live Foxglove view: one Telemetry's messages built and serialized "
+    "(a setTrajectory's scene; only while a viewer is subscribed) [us]",
+    "export_x": "racbotctl export of a lock-step recording: robot s per wall s [x]",
+    "export_floor_x": "floor: the soft side's replay of the same recording alone [x]",
     "tick_after_sleep_pm_qos_us": "the same with /dev/cpu_dma_latency held at 0 [us]",
     "sim_speed_x": "lock-step simulated s per wall s, both cores at 1 kHz [x]",
     "jitter_us": "live control loop at 1 kHz: wake - deadline, vision/brain/Telemetry on [us]",
