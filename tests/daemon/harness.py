@@ -18,6 +18,7 @@ import tempfile
 import time
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import tomli_w
@@ -30,7 +31,7 @@ from racbotd.daemon.notify import Notifier
 from racbotd.daemon.service import Daemon
 from racbotd.daemon.streams import StreamMessages
 from racbotd.fpga.simcard import CardInfo, SimCardFile
-from sim._procs import stop_process
+from sim._procs import free_port, stop_process
 from sim.brain_service import BrainService
 from sim.card import spawn_card
 from sim.scenario import Scenario, ScenarioCommand
@@ -281,3 +282,22 @@ async def running_stack(
             await scripted.stop()
         await vision.stop()
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def write_config(workdir: Path, extra: str = "", name: str = "racbotd.toml") -> tuple[Path, Path]:
+    """A config file whose links go to free ports where nothing listens, and whose simulated
+    card is ``workdir/card``; (file, socket path)."""
+    control = workdir / "control.sock"
+    config = workdir / name
+    config.write_text(
+        "[links]\n"
+        f'brain_url = "tcp://127.0.0.1:{free_port()}"\n'
+        f'vision_url = "tcp://127.0.0.1:{free_port()}"\n'
+        f'control_socket_path = "{control}"\n'
+        "[sim]\n"
+        'truth_url = ""\n'
+        f'card_path = "{workdir / "card"}"\n'
+        "[recorder]\n"
+        f'directory = "{workdir / "recordings"}"\n' + extra
+    )
+    return config, control

@@ -28,7 +28,7 @@ import pytest
 import protocol
 from racbotd.control_client import ControlClient
 from racbotd.fpga.simcard import SimCardFile
-from sim._procs import free_port
+from tests.daemon.harness import write_config
 
 pytestmark = pytest.mark.skipif(
     not sys.platform.startswith("linux"), reason="racbotd's process tests need Linux"
@@ -59,25 +59,6 @@ def _env(**extra: str) -> dict[str, str]:
     env["PYTHONUNBUFFERED"] = "1"
     env.update(extra)
     return env
-
-
-def write_config(workdir: Path, extra: str = "", name: str = "racbotd.toml") -> tuple[Path, Path]:
-    """A config file whose links go to free ports where nothing listens, and whose simulated
-    card is ``workdir/card``; (file, socket path)."""
-    control = workdir / "control.sock"
-    config = workdir / name
-    config.write_text(
-        "[links]\n"
-        f'brain_url = "tcp://127.0.0.1:{free_port()}"\n'
-        f'vision_url = "tcp://127.0.0.1:{free_port()}"\n'
-        f'control_socket_path = "{control}"\n'
-        "[sim]\n"
-        'truth_url = ""\n'
-        f'card_path = "{workdir / "card"}"\n'
-        "[recorder]\n"
-        f'directory = "{workdir / "recordings"}"\n' + extra
-    )
-    return config, control
 
 
 def start_card(processes: list[Process], workdir: Path, config: Path) -> Process:

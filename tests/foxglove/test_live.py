@@ -31,7 +31,7 @@ from racbotd.fpga.simcard import SimCardFile
 from sim._procs import free_port
 from sim.team import _FoxgloveBridge, team_command
 from sim.team import add_parser as add_team_parser
-from tests.daemon.harness import WAIT_S, running_stack, wait_until
+from tests.daemon.harness import WAIT_S, running_stack, wait_until, write_config
 from tests.foxglove.wsclient import FoxgloveClient
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -307,7 +307,7 @@ def _stop(process: subprocess.Popen[bytes]) -> None:
 @pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="racbotd needs Linux")
 def test_a_port_in_use_stops_the_start_with_one_line_and_nothing_left(workdir: Path) -> None:
-    control, card_path = workdir / "control.sock", workdir / "card"
+    card_path = workdir / "card"
     env = {k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC")}
     env["PYTHONUNBUFFERED"] = "1"
     mark = uuid.uuid4().hex  # in the daemon's environment and its children's only
@@ -315,21 +315,7 @@ def test_a_port_in_use_stops_the_start_with_one_line_and_nothing_left(workdir: P
         busy.bind(("127.0.0.1", 0))
         busy.listen()
         port = busy.getsockname()[1]
-        config = workdir / "racbotd.toml"
-        config.write_text(
-            "[links]\n"
-            f'brain_url = "tcp://127.0.0.1:{free_port()}"\n'
-            f'vision_url = "tcp://127.0.0.1:{free_port()}"\n'
-            f'control_socket_path = "{control}"\n'
-            "[sim]\n"
-            'truth_url = ""\n'
-            f'card_path = "{card_path}"\n'
-            "[recorder]\n"
-            f'directory = "{workdir / "recordings"}"\n'
-            "[foxglove]\n"
-            "enabled = true\n"
-            f"port = {port}\n"
-        )
+        config, control = write_config(workdir, f"[foxglove]\nenabled = true\nport = {port}\n")
         card = _start_card(config, card_path, env)
         try:
             daemon = subprocess.Popen(
