@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 import tomli_w
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from racbotd.fpga.simcard import SimCardFile
@@ -151,6 +151,9 @@ def worst_overlap(plants: list[Plant]) -> tuple[float, float]:
 
 @PROPERTY
 @given(crowds(max_robots=5, max_move_m=0.002))
+@example(  # a chain of five, the last pushed 2 mm in: 16 passes left 1.2 um (CI found it)
+    robots=[(0.0, y, 0.0, 0.0) for y in (0.0, 0.18, 0.36, 0.54, 0.718046875)]
+)
 def test_after_resolution_no_overlap_is_left(robots):
     plants = plants_of(robots)
     model = ContactModel(FieldGeometry(), plants)
