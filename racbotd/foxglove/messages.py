@@ -59,7 +59,9 @@ from google.protobuf.timestamp_pb2 import Timestamp
 
 import protocol
 from racbotd import field_geometry as fg
+from racbotd.ctl.format import pose_std
 from racbotd.foxglove import schemas
+from racbotd.viz.series import covariance_ellipse
 
 __all__ = [
     "FIELD_FRAME",
@@ -71,7 +73,6 @@ __all__ = [
     "camera_message",
     "channel_specs",
     "command_message",
-    "covariance_axes",
     "event_messages",
     "field_message",
     "pose_in_frame",
@@ -86,9 +87,6 @@ FIELD_TOPIC = "/field"
 FIELD_PERIOD_S = 5.0
 """/field is sent again this often [s] (export: of robot time; live: also when a viewer
 subscribes): a viewer that seeks or resets its 3D panel gets the lines back."""
-CHI2_95_2D = 5.991
-"""95 % quantile of the chi-squared distribution with 2 degrees of freedom: the ellipse's
-squared radius in standard deviations."""
 _ROBOT_HEIGHT_M = 0.15
 """Height of the robot's box in the 3D view [m] (SSL robots are at most 0.15 m tall)."""
 _TICK_NAMES = schemas.tick_field_names()
@@ -354,6 +352,7 @@ def telemetry_messages(
 
 def _flat_telemetry(tel: protocol.Telemetry) -> Any:
     xx, xy, xh, yy, yh, hh = tel.covariance
+    std_x, std_y, std_h = pose_std(tel.covariance)
     ref, err, loop = tel.reference, tel.tracking_error, tel.loop
     return schemas.Telemetry(
         stamp_s=tel.stamp_s,
@@ -362,9 +361,9 @@ def _flat_telemetry(tel: protocol.Telemetry) -> Any:
         x_m=tel.pose.x_m,
         y_m=tel.pose.y_m,
         heading_rad=tel.pose.heading_rad,
-        std_x_m=math.sqrt(max(xx, 0.0)),
-        std_y_m=math.sqrt(max(yy, 0.0)),
-        std_heading_rad=math.sqrt(max(hh, 0.0)),
+        std_x_m=std_x,
+        std_y_m=std_y,
+        std_heading_rad=std_h,
         cov_xx=xx,
         cov_xy=xy,
         cov_xh=xh,
@@ -423,17 +422,6 @@ def _odometry(channels: Channels, stamp: Timestamp, tel: protocol.Telemetry) -> 
     )
 
 
-def covariance_axes(xx: float, xy: float, yy: float) -> tuple[float, float, float]:
-    """The 95 % ellipse of a 2x2 position covariance: full length along its major axis,
-    along its minor axis [m], and the major axis's angle from +x [rad]."""
-    half_trace, diff = (xx + yy) / 2.0, (xx - yy) / 2.0
-    root = math.hypot(diff, xy)
-    major, minor = max(half_trace + root, 0.0), max(half_trace - root, 0.0)
-    angle = 0.5 * math.atan2(2.0 * xy, xx - yy)
-    k = 2.0 * math.sqrt(CHI2_95_2D)
-    return k * math.sqrt(major), k * math.sqrt(minor), angle
-
-
 def _scene(
     channels: Channels,
     stamp: Timestamp,
@@ -465,7 +453,8 @@ def _scene(
             ),
         ],
     )
-    major, minor, angle = covariance_axes(cov[0], cov[1], cov[3])
+    major, minor, angle_deg = covariance_ellipse(cov[0], cov[1], cov[3])  # 95 %
+    angle = math.radians(angle_deg)
     ellipse = SceneEntity(
         timestamp=stamp,
         frame_id=FIELD_FRAME,
