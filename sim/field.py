@@ -99,10 +99,11 @@ CONTACT_SLOP_M = 1e-3
 """A body within this gap of another is still in contact (no new collision) [m]."""
 OVERLAP_EPS_M = 1e-9
 """Overlaps up to this are no contact (floating-point rounding after a separation) [m]."""
-MAX_PASSES = 32
+MAX_PASSES = 128
 """Resolution passes per step at most (several contacts at once). A chain of five touching
-robots pushed 2 mm together needs up to about 20 (16 left 1 um in 5 % of such chains);
-a pass whose corrections are all tiny ends the resolution earlier."""
+robots pushed 2 mm together needs up to about 20 passes, against a wall up to about 96
+(32 left 9 um in 14 % of such chains); a pass whose corrections are all tiny ends the
+resolution earlier, so only such crowds pay for the bound."""
 PASS_TOL_M = 1e-7
 """A pass whose corrections were all below this ends the resolution of a step [m]."""
 MAX_EVENTS = 100

@@ -154,6 +154,9 @@ def worst_overlap(plants: list[Plant]) -> tuple[float, float]:
 @example(  # a chain of five, the last pushed 2 mm in: 16 passes left 1.2 um (CI found it)
     robots=[(0.0, y, 0.0, 0.0) for y in (0.0, 0.18, 0.36, 0.54, 0.718046875)]
 )
+@example(  # the same against the wall, the first pushed 2 mm in: 32 passes left 8.8 um
+    robots=[(0.0, y, 0.0, 0.0) for y in (2.4919531249999998, 2.67, 2.85, 3.03, 3.21)]
+)
 def test_after_resolution_no_overlap_is_left(robots):
     plants = plants_of(robots)
     model = ContactModel(FieldGeometry(), plants)
